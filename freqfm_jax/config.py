@@ -1,0 +1,152 @@
+"""The one documented schema of an experiment config, and its validation.
+
+Every field is defined and documented here once; `configs/*.py` only override values. `validate`
+runs before anything is compiled and names the offending field in its error.
+"""
+import math
+
+import ml_collections
+
+from freqfm_jax import embodiment
+
+VARIANTS = ("freqfm", "temporal", "time_components", "no_source", "no_objective", "no_budget")
+
+
+def default_config() -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = 0  # one seed drives init, data order, dropout and evaluation keys (folded per use)
+    c.variant = "freqfm"  # a name from VARIANTS; sets flow.* and sampling.guidance (see flow.py)
+
+    c.data = ml_collections.ConfigDict()
+    c.data.dir = "data_cache"  # TFDS data_dir holding the RLDS dataset and its cached statistics
+    c.data.name = "libero_mjx"  # TFDS dataset name
+    c.data.suites = ("spatial", "goal")  # suites whose demonstrations are trained on
+    c.data.generate_if_missing = True  # build the dataset with the scripted MJX experts if absent
+    c.data.demos_per_task = 50  # demonstrations generated per task when building the dataset
+    c.data.horizon = 10  # H: action-chunk length (LIBERO: 10)
+    c.data.normalization = "quantile"  # "quantile" (q01/q99 -> [-1, 1], as pi05) or "zscore"
+    c.data.batch_size = 256  # global batch size, split over the data axis of the mesh
+    c.data.max_tokens = 24  # language tokens per instruction (padded / truncated)
+
+    c.model = ml_collections.ConfigDict()
+    c.model.backbone = "pi0"  # "pi0" (state as suffix token, MLP time fusion) or "pi05" (adaRMSNorm)
+    c.model.depth = 6  # layers, shared by the prefix backbone and the action expert
+    c.model.num_heads = 8  # attention heads (both streams)
+    c.model.head_dim = 64  # per-head width (both streams: attention is shared layer by layer)
+    c.model.width = 512  # prefix (condition) stream width
+    c.model.mlp_dim = 2048  # prefix stream MLP hidden width
+    c.model.expert_width = 256  # action-expert stream width
+    c.model.expert_mlp_dim = 1024  # action-expert MLP hidden width
+    c.model.compute_dtype = "bfloat16"  # activations / matmuls; parameters stay float32
+
+    c.flow = ml_collections.ConfigDict()
+    # The switches of DESIGN.md section 3; `variant` fills them in (flow.VARIANT_SWITCHES).
+    c.flow.coords = "dct"  # "dct" (frequency coordinates on smooth dims) or "time"
+    c.flow.source = "matched"  # "matched" (sqrt(P) eps, eq. colored_source) or "white"
+    c.flow.objective = "adaptive"  # "adaptive" (eq. adaptive_loss) or "mse"
+    c.flow.rho = 0.25  # PSD-normalisation exponent of eq. (psd_normalized_error), in [0, 1]
+    c.flow.eps = 1e-6  # stabiliser epsilon of P + eps (kept well below min P)
+    c.flow.time_sampling = "beta"  # "beta" (pi0's Beta(1.5, 1), mapped to t=0 source) or "uniform"
+    c.flow.p_drop = 0.05  # probability of replacing the prefix by the learned null prefix
+
+    c.sampling = ml_collections.ConfigDict()
+    c.sampling.guidance = "stb"  # "none" (conditional), "cfg" (standard) or "stb" (STB-CFG)
+    c.sampling.lambda0 = 1.0  # CFG extrapolation lambda0 = s0 - 1 (eq. cfg_residual), >= 0
+    c.sampling.beta = 1.0  # STB budget multiplier (eq. stb_projection), >= 0
+    c.sampling.num_steps = 10  # Euler steps from t=0 to t=1
+
+    c.optim = ml_collections.ConfigDict()
+    c.optim.lr = 2.5e-4  # peak learning rate
+    c.optim.warmup_steps = 500
+    c.optim.end_lr_ratio = 0.1  # cosine decays to lr * end_lr_ratio at train.steps
+    c.optim.weight_decay = 1e-4  # AdamW decay; never applied to the learned log-scales s[k,d]
+    c.optim.b1 = 0.9
+    c.optim.b2 = 0.95
+    c.optim.clip_norm = 1.0  # global gradient-norm clipping
+    c.optim.ema_decay = 0.999  # EMA of parameters, exported for inference
+
+    c.train = ml_collections.ConfigDict()
+    c.train.steps = 10_000
+    c.train.workdir = "runs/libero"  # checkpoints, metrics.jsonl, export/
+    c.train.resume = False  # continue the identical run from the latest checkpoint in workdir
+    c.train.log_every = 50
+    c.train.ckpt_every = 1000
+    c.train.keep_checkpoints = 2
+    c.train.export = True  # write the inference bundle to workdir/export at the end
+    c.train.mesh_data = -1  # devices on the data axis (-1: all devices / mesh_fsdp)
+    c.train.mesh_fsdp = 1  # devices on the fsdp axis (parameters sharded over it)
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.every = 0  # evaluate in the loop every this many steps (0: only at the end)
+    c.eval.at_end = True  # evaluate the final EMA policy on the test initial states
+    c.eval.suites = ("spatial", "goal")
+    c.eval.episodes_per_task = 50
+    return c
+
+
+def _fail(field, msg):
+    raise ValueError(f"config field '{field}': {msg}")
+
+
+def _check_keys(cfg, ref, prefix=""):
+    for key in cfg.keys():
+        name = f"{prefix}{key}"
+        if key not in ref:
+            _fail(name, f"unknown field (known: {', '.join(sorted(ref.keys()))})")
+        if isinstance(ref[key], ml_collections.ConfigDict):
+            if not isinstance(cfg[key], (ml_collections.ConfigDict, dict)):
+                _fail(name, "must be a group of fields")
+            _check_keys(cfg[key], ref[key], name + ".")
+
+
+def _one_of(cfg, field, options):
+    value = cfg
+    for part in field.split("."):
+        value = value[part]
+    if value not in options:
+        _fail(field, f"{value!r} is not one of {options}")
+
+
+def validate(cfg) -> None:
+    """Raises ValueError naming the first unknown or invalid field. Cheap: no JAX work."""
+    _check_keys(cfg, default_config())
+    _one_of(cfg, "variant", VARIANTS)
+    _one_of(cfg, "data.normalization", ("quantile", "zscore"))
+    _one_of(cfg, "model.backbone", ("pi0", "pi05"))
+    _one_of(cfg, "model.compute_dtype", ("bfloat16", "float32"))
+    _one_of(cfg, "flow.coords", ("dct", "time"))
+    _one_of(cfg, "flow.source", ("matched", "white"))
+    _one_of(cfg, "flow.objective", ("adaptive", "mse"))
+    _one_of(cfg, "flow.time_sampling", ("beta", "uniform"))
+    _one_of(cfg, "sampling.guidance", ("none", "cfg", "stb"))
+    if cfg.data.horizon < 2:
+        _fail("data.horizon", f"H must be >= 2 for a DCT along the horizon, got {cfg.data.horizon}")
+    for field in ("data.batch_size", "data.max_tokens", "model.depth", "model.num_heads",
+                  "model.head_dim", "model.width", "model.mlp_dim", "model.expert_width",
+                  "model.expert_mlp_dim", "sampling.num_steps", "train.steps", "train.log_every",
+                  "train.ckpt_every", "train.keep_checkpoints", "data.demos_per_task",
+                  "eval.episodes_per_task"):
+        group, name = field.split(".")
+        if int(cfg[group][name]) < 1:
+            _fail(field, f"must be a positive integer, got {cfg[group][name]}")
+    if not 0.0 <= cfg.flow.rho <= 1.0:
+        _fail("flow.rho", f"rho must lie in [0, 1], got {cfg.flow.rho}")
+    if not 0.0 <= cfg.flow.p_drop < 1.0:
+        _fail("flow.p_drop", f"must lie in [0, 1), got {cfg.flow.p_drop}")
+    if not cfg.flow.eps > 0:
+        _fail("flow.eps", f"must be > 0, got {cfg.flow.eps}")
+    if cfg.sampling.lambda0 < 0:
+        _fail("sampling.lambda0", f"lambda0 must be >= 0, got {cfg.sampling.lambda0}")
+    if cfg.sampling.beta < 0 or math.isnan(cfg.sampling.beta):
+        _fail("sampling.beta", f"beta must be >= 0 (inf is standard CFG), got {cfg.sampling.beta}")
+    if not 0.0 <= cfg.optim.ema_decay < 1.0:
+        _fail("optim.ema_decay", f"must lie in [0, 1), got {cfg.optim.ema_decay}")
+    if cfg.optim.lr <= 0:
+        _fail("optim.lr", f"must be > 0, got {cfg.optim.lr}")
+    if cfg.optim.warmup_steps < 0:
+        _fail("optim.warmup_steps", f"must be >= 0, got {cfg.optim.warmup_steps}")
+    for suite in tuple(cfg.data.suites) + tuple(cfg.eval.suites):
+        if suite not in ("spatial", "goal", "object", "long"):
+            _fail("data.suites / eval.suites", f"unknown suite {suite!r}")
+    if embodiment.ACTION_DIM != len(embodiment.SMOOTH_DIMS):
+        _fail("embodiment.SMOOTH_DIMS", "smooth mask length differs from ACTION_DIM")
