@@ -1,0 +1,1 @@
+"""MJX world: robot, controller, physics settings, objects, fixtures, scenes, tasks, env."""
