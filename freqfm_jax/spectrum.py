@@ -58,6 +58,11 @@ class NormStats:
 
     __hash__ = None
 
+    def _check_x(self, x, mode):
+        _check_mode(mode, "mode")
+        if np.ndim(x) < 1 or np.shape(x)[-1] != self.mean.shape[0]:
+            raise ValueError(f"x must have shape [..., D={self.mean.shape[0]}], got {np.shape(x)}")
+
     def _denominator(self, mode: str) -> np.ndarray:
         # float32, shared by normalize and affine so that compute_stats' P describes exactly the
         # chunks that normalize produces.
@@ -77,14 +82,14 @@ class NormStats:
         """[..., D] raw -> normalised. "zscore": (x - mean) / (std + 1e-6); "quantile": the affine
         map sending q01 -> -1 and q99 -> 1 (as pi05), NOT clipped so that moments transform
         exactly. numpy in -> numpy out; jax arrays (also inside jit) -> jax."""
-        _check_mode(mode, "mode")
+        self._check_x(x, mode)
         if mode == "zscore":
             return (x - self.mean) / self._denominator(mode)
         return (x - self.q01) / self._denominator(mode) * 2.0 - 1.0
 
     def unnormalize(self, x, mode: str):
         """Inverse of `normalize`, [..., D] -> [..., D]."""
-        _check_mode(mode, "mode")
+        self._check_x(x, mode)
         if mode == "zscore":
             return x * self._denominator(mode) + self.mean
         return (x + 1.0) * 0.5 * self._denominator(mode) + self.q01
