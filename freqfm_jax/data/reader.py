@@ -1,0 +1,107 @@
+"""Reads an RLDS dataset written by `builder.write_dataset` back into numpy, without TensorFlow.
+
+Goes through `tfds.builder_from_directory(...).as_data_source(split)` (random access over the
+array_record files), so neither TensorFlow nor the builder class is needed to read.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import tensorflow_datasets as tfds
+
+from freqfm_jax import embodiment
+from freqfm_jax.data import schema
+from freqfm_jax.data.builder import check_name, dataset_path
+
+
+@dataclasses.dataclass(frozen=True)
+class Episode:
+    """One demonstration as numpy arrays; T is its number of steps."""
+
+    actions: np.ndarray  # float32 [T, ACTION_DIM]
+    state: np.ndarray  # float32 [T, STATE_DIM]
+    joint_state: np.ndarray  # float32 [T, JOINT_DIM]
+    object_state: np.ndarray  # float32 [T, MAX_OBJECTS, OBJECT_FEATURES]
+    instruction: str
+    suite: str
+    task_id: int
+    seed: int
+    task_name: str = ""
+
+    @property
+    def length(self) -> int:
+        return int(self.actions.shape[0])
+
+    @classmethod
+    def from_dict(cls, episode: dict) -> "Episode":
+        """An episode dict in the writer's format (see builder.validate_episode) -> Episode."""
+        steps, metadata = episode["steps"], episode["episode_metadata"]
+        instruction = steps["language_instruction"]
+        if not isinstance(instruction, (str, bytes)):
+            instruction = instruction[0]
+        return cls(
+            actions=np.asarray(steps["action"], np.float32),
+            state=np.asarray(steps["observation"]["state"], np.float32),
+            joint_state=np.asarray(steps["observation"]["joint_state"], np.float32),
+            object_state=np.asarray(steps["observation"]["object_state"], np.float32),
+            instruction=_text(instruction), suite=_text(metadata["suite"]),
+            task_id=int(metadata["task_id"]), seed=int(metadata["seed"]),
+            task_name=_text(metadata.get("task_name", "")))
+
+
+def _text(value) -> str:
+    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def dataset_exists(data_dir: str, name: str = schema.DATASET_NAME) -> bool:
+    """Whether a complete dataset (written and moved into place) is at <data_dir>/<name>/<ver>."""
+    check_name(name)
+    return os.path.isfile(os.path.join(dataset_path(data_dir, name), "dataset_info.json"))
+
+
+def _decode_episode(example: dict, index: int) -> Episode:
+    steps = list(example["steps"])  # tfds decodes the nested dataset lazily, step by step
+    if not steps:
+        raise ValueError(f"episode {index} has no steps")
+    observation = [s["observation"] for s in steps]
+    metadata = example["episode_metadata"]
+    return Episode(
+        actions=np.stack([s["action"] for s in steps]).astype(np.float32),
+        state=np.stack([o["state"] for o in observation]).astype(np.float32),
+        joint_state=np.stack([o["joint_state"] for o in observation]).astype(np.float32),
+        object_state=np.stack([o["object_state"] for o in observation]).astype(np.float32),
+        instruction=_text(steps[0]["language_instruction"]), suite=_text(metadata["suite"]),
+        task_id=int(metadata["task_id"]), seed=int(metadata["seed"]),
+        task_name=_text(metadata["task_name"]))
+
+
+def load_episodes(data_dir: str, name: str = schema.DATASET_NAME, split: str = "train",
+                  suites=None) -> list[Episode]:
+    """All episodes of `split`, in written order; `suites` (names) keeps only those suites.
+
+    Raises FileNotFoundError naming the path when no dataset is there, ValueError when the split
+    is unknown or holds no episodes (after the suite filter).
+    """
+    path = dataset_path(data_dir, name)
+    if not dataset_exists(data_dir, name):
+        raise FileNotFoundError(f"no {name} dataset at {path} (write it with "
+                                f"freqfm_jax.data.write_dataset)")
+    builder = tfds.builder_from_directory(path)
+    if split not in builder.info.splits:
+        raise ValueError(f"dataset {path} has no split {split!r} "
+                         f"(has: {sorted(builder.info.splits.keys())})")
+    source = builder.as_data_source(split=split)
+    episodes = [_decode_episode(source[i], i) for i in range(len(source))]
+    if suites is not None:
+        wanted = {suites} if isinstance(suites, str) else set(suites)
+        episodes = [e for e in episodes if e.suite in wanted]
+    if not episodes:
+        raise ValueError(f"dataset {path} split {split!r} holds no episodes"
+                         + (f" of suites {sorted(wanted)}" if suites is not None else ""))
+    expected = (embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)
+    if episodes[0].object_state.shape[1:] != expected:
+        raise ValueError(f"dataset {path}: object_state rows {episodes[0].object_state.shape[1:]}"
+                         f" differ from embodiment's {expected}; regenerate the dataset")
+    return episodes

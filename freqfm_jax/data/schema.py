@@ -1,0 +1,56 @@
+"""The RLDS episode schema of the LIBERO datasets that OpenVLA and openpi train on (DESIGN.md 4).
+
+One episode is one TFDS example: `steps` is a nested dataset of per-step dicts, and
+`episode_metadata` names where the demonstration came from. Shapes come from
+`freqfm_jax.embodiment`, so the simulator, the writer and the reader agree on them.
+"""
+import numpy as np
+import tensorflow_datasets as tfds
+
+from freqfm_jax import embodiment
+
+DATASET_NAME = "libero_mjx"
+VERSION = "1.0.0"
+FILE_FORMAT = "array_record"  # needs no TensorFlow to write or read (tfds.data_source)
+
+# Per-step arrays of an episode dict, as (path inside `steps`, trailing shape). The leading dim
+# of each is T, the episode length.
+STEP_ARRAYS = (
+    (("observation", "state"), (embodiment.STATE_DIM,)),
+    (("observation", "joint_state"), (embodiment.JOINT_DIM,)),
+    (("observation", "object_state"), (embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)),
+    (("action",), (embodiment.ACTION_DIM,)),
+)
+STEP_SCALARS_FLOAT = ("reward", "discount")
+STEP_FLAGS = ("is_first", "is_last", "is_terminal")
+METADATA_FIELDS = {"suite": str, "task_id": int, "task_name": str, "seed": int}
+
+
+def _tensor(shape):
+    return tfds.features.Tensor(shape=shape, dtype=np.float32)
+
+
+def episode_features() -> tfds.features.FeaturesDict:
+    """The tfds feature spec of one episode."""
+    observation = {
+        "state": _tensor((embodiment.STATE_DIM,)),
+        "joint_state": _tensor((embodiment.JOINT_DIM,)),
+        "object_state": _tensor((embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)),
+    }
+    steps = tfds.features.Dataset({
+        "observation": observation,
+        "action": _tensor((embodiment.ACTION_DIM,)),
+        "language_instruction": tfds.features.Text(),
+        "reward": tfds.features.Scalar(dtype=np.float32),
+        "discount": tfds.features.Scalar(dtype=np.float32),
+        "is_first": tfds.features.Scalar(dtype=np.bool_),
+        "is_last": tfds.features.Scalar(dtype=np.bool_),
+        "is_terminal": tfds.features.Scalar(dtype=np.bool_),
+    })
+    metadata = {
+        "suite": tfds.features.Text(),
+        "task_id": tfds.features.Scalar(dtype=np.int32),
+        "task_name": tfds.features.Text(),
+        "seed": tfds.features.Scalar(dtype=np.int64),
+    }
+    return tfds.features.FeaturesDict({"steps": steps, "episode_metadata": metadata})
