@@ -76,6 +76,20 @@ def test_step_flags_reward_discount(written, episodes):
     assert all(float(s["discount"]) == 1.0 for s in steps)
 
 
+def test_fast_decode_equals_step_by_step(written):
+    import tensorflow_datasets as tfds
+
+    from freqfm_jax.data.reader import _columns_fast, _decode_episode
+    _, path = written
+    source = tfds.builder_from_directory(path).as_data_source(split="train")
+    assert _columns_fast(source[0]["steps"]) is not None  # the fast path is taken
+    for i in range(len(source)):
+        fast, slow = _decode_episode(source[i], i), _decode_episode(source[i], i, fast=False)
+        for field in ("actions", "state", "joint_state", "object_state"):
+            np.testing.assert_array_equal(getattr(fast, field), getattr(slow, field))
+        assert fast.instruction == slow.instruction
+
+
 def test_no_tensorflow_imported():
     import sys
     assert "tensorflow" not in sys.modules

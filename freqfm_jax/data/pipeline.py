@@ -101,8 +101,10 @@ class TrainData:
         if not episodes:
             raise ValueError("TrainData needs at least one episode")
         concatenated = chunks.ConcatenatedEpisodes.from_actions([e.actions for e in episodes])
-        state = np.concatenate([e.state for e in episodes]).astype(np.float32)
-        object_state = np.concatenate([e.object_state for e in episodes]).astype(np.float32)
+        # Episodes are float32 already; astype(copy=False) avoids a second ~200 MB copy.
+        state = np.concatenate([e.state for e in episodes]).astype(np.float32, copy=False)
+        object_state = np.concatenate([e.object_state for e in episodes]).astype(
+            np.float32, copy=False)
         expected = {"actions": (embodiment.ACTION_DIM,), "state": (embodiment.STATE_DIM,),
                     "object_state": (embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)}
         for field, array in (("actions", concatenated.actions), ("state", state),

@@ -61,18 +61,60 @@ def dataset_exists(data_dir: str, name: str = schema.DATASET_NAME) -> bool:
     return os.path.isfile(os.path.join(dataset_path(data_dir, name), "dataset_info.json"))
 
 
-def _decode_episode(example: dict, index: int) -> Episode:
-    steps = list(example["steps"])  # tfds decodes the nested dataset lazily, step by step
-    if not steps:
-        raise ValueError(f"episode {index} has no steps")
+def _columns_by_step(steps) -> dict:
+    """The general path: decode every step (tfds's public API), then stack -> [T, ...] arrays."""
+    steps = list(steps)
     observation = [s["observation"] for s in steps]
+    return {"action": np.stack([s["action"] for s in steps]),
+            "observation": {k: np.stack([o[k] for o in observation])
+                            for k in ("state", "joint_state", "object_state")},
+            "language_instruction": steps[0]["language_instruction"]}
+
+
+def _columns_fast(steps):
+    """The nested dataset's columns as tfds parsed them ([T, ...] arrays), or None.
+
+    tfds keeps them on the data source (`getitem.flat_example`) and decodes lazily step by step,
+    ~20x slower for these float tensors, whose decoding is the identity. Internal API: any
+    surprise falls back to `_columns_by_step`.
+    """
+    getitem = getattr(steps, "getitem", None)
+    flat, nest = getattr(getitem, "flat_example", None), getattr(getitem, "nest", None)
+    if flat is None or nest is None:
+        return None
+    try:
+        columns = nest(list(flat))
+        out = {"action": np.asarray(columns["action"]),
+               "observation": {k: np.asarray(columns["observation"][k])
+                               for k in ("state", "joint_state", "object_state")},
+               "language_instruction": columns["language_instruction"][0]}
+    except Exception:  # noqa: BLE001 - any layout change of tfds internals
+        return None
+    length = len(steps)
+    shapes = {"action": (embodiment.ACTION_DIM,), "state": (embodiment.STATE_DIM,),
+              "joint_state": (embodiment.JOINT_DIM,),
+              "object_state": (embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)}
+    arrays = {"action": out["action"], **out["observation"]}
+    if any(a.shape != (length, *shapes[k]) or a.dtype != np.float32 for k, a in arrays.items()):
+        return None
+    if not isinstance(out["language_instruction"], (bytes, str)):
+        return None
+    return out
+
+
+def _decode_episode(example: dict, index: int, fast: bool = True) -> Episode:
+    steps = example["steps"]
+    if len(steps) == 0:
+        raise ValueError(f"episode {index} has no steps")
+    columns = (_columns_fast(steps) if fast else None) or _columns_by_step(steps)
+    observation = columns["observation"]
     metadata = example["episode_metadata"]
     return Episode(
-        actions=np.stack([s["action"] for s in steps]).astype(np.float32),
-        state=np.stack([o["state"] for o in observation]).astype(np.float32),
-        joint_state=np.stack([o["joint_state"] for o in observation]).astype(np.float32),
-        object_state=np.stack([o["object_state"] for o in observation]).astype(np.float32),
-        instruction=_text(steps[0]["language_instruction"]), suite=_text(metadata["suite"]),
+        actions=np.array(columns["action"], np.float32),
+        state=np.array(observation["state"], np.float32),
+        joint_state=np.array(observation["joint_state"], np.float32),
+        object_state=np.array(observation["object_state"], np.float32),
+        instruction=_text(columns["language_instruction"]), suite=_text(metadata["suite"]),
         task_id=int(metadata["task_id"]), seed=int(metadata["seed"]),
         task_name=_text(metadata["task_name"]))
 
