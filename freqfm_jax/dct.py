@@ -32,7 +32,8 @@ def check_smooth_mask(smooth_mask, action_dim: int, name: str = "smooth_mask") -
 
 def check_horizon(horizon: int, name: str = "horizon") -> int:
     if int(horizon) != horizon or horizon < 2:
-        raise ValueError(f"{name} must be an integer >= 2 for a DCT along the horizon, got {horizon}")
+        raise ValueError(
+            f"{name} must be an integer >= 2 for a DCT along the horizon, got {horizon}")
     return int(horizon)
 
 

@@ -208,7 +208,7 @@ def optimal_log_scale(lbar_mean):
 
 
 def drop_mask(rng, batch: int, p_drop):
-    """bool [batch]: True = replace the condition prefix by the learned null prefix (prob p_drop)."""
+    """bool [batch]: True = replace the prefix by the learned null prefix (probability p_drop)."""
     if isinstance(p_drop, numbers.Real) and not 0.0 <= p_drop < 1.0:
         raise ValueError(f"p_drop must lie in [0, 1), got {p_drop}")
     return jax.random.bernoulli(rng, p_drop, (batch,))

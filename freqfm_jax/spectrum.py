@@ -295,7 +295,8 @@ def compute_stats(batches, smooth_mask, normalization: str, horizon: int, *,
         if actions.ndim != 3 or actions.shape[1] != horizon:
             raise ValueError(f"batch {i}: actions must be [n, H={horizon}, D], got {actions.shape}")
         if state.ndim != 2 or state.shape[0] != actions.shape[0]:
-            raise ValueError(f"batch {i}: state must be [n={actions.shape[0]}, S], got {state.shape}")
+            raise ValueError(
+                f"batch {i}: state must be [n={actions.shape[0]}, S], got {state.shape}")
         if action_dim is None:
             action_dim, state_dim = actions.shape[2], state.shape[1]
             mask = dct.check_smooth_mask(smooth_mask, action_dim)

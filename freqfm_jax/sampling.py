@@ -1,0 +1,171 @@
+"""Euler ODE sampling under lax.scan, with the ONE guidance function of the project.
+
+Guidance kinds: "none" (conditional), "cfg" (standard: v_cond + lambda0 (v_cond - v_uncond)) and
+"stb" (STB-CFG, paper eqs. cfg_residual .. guidance_scale): on smooth dims the CFG residual
+w0 = lambda0 (v_cond - v_uncond) is clipped per sample and per frequency into the reference
+transport ball of radius beta R_k under M_k = diag(P[k, :] + eps); non-smooth dims use standard
+CFG. `guidance` and `num_steps` are static; `lambda0` and `beta` may be traced scalars, so a sweep
+over them reuses one compiled sampler.
+"""
+import numbers
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from freqfm_jax import dct, flow, spectrum
+
+GUIDANCES = ("none", "cfg", "stb")
+
+
+def _check_nonneg(name, value):
+    # Only concrete Python / numpy scalars are checked: traced values are the caller's sweep.
+    if isinstance(value, (numbers.Real, np.generic)) or (
+            isinstance(value, np.ndarray) and value.ndim == 0):
+        value = float(value)
+        if np.isnan(value) or value < 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
+
+
+def _check_eps(eps):
+    if isinstance(eps, (numbers.Real, np.generic)) and not float(eps) > 0:
+        raise ValueError(f"eps must be > 0, got {eps}")
+
+
+def _check_velocity(v, name):
+    shape = tuple(np.shape(v))
+    if len(shape) != 3:
+        raise ValueError(f"{name} must be [B, H, D], got shape {shape}")
+    dct.check_horizon(shape[1], f"{name} H (shape[1])")
+    return shape
+
+
+def reference_radius_sq(power, eps, smooth_mask):
+    """R_k² = 2 Σ_{smooth d} P[k, d] / (P[k, d] + eps)  (eq. reference_radius), float32 [H]."""
+    if np.ndim(power) != 2:
+        raise ValueError(f"power must be [H, D], got shape {np.shape(power)}")
+    horizon, action_dim = np.shape(power)
+    mask = dct.check_smooth_mask(smooth_mask, action_dim)
+    flow.check_power(power, horizon, action_dim)
+    _check_eps(eps)
+    p = jnp.asarray(power, jnp.float32)
+    return 2.0 * jnp.sum(jnp.where(mask, p / (p + eps), 0.0), axis=-1)
+
+
+def stb_scale(w0, power, beta, eps, smooth_mask):
+    """gamma [B, H] of eq. stb_scale for the CFG residual w0 [B, H, D] (model coordinates).
+
+    Per sample and frequency k over smooth dims: b_k = ||w0_k||_{M_k^-1} with
+    M_k = diag(P[k, :] + eps), gamma_k = min(1, beta R_k / b_k); 1 where b_k = 0 or beta = inf.
+    """
+    _, horizon, action_dim = _check_velocity(w0, "w0")
+    mask = dct.check_smooth_mask(smooth_mask, action_dim)
+    flow.check_power(power, horizon, action_dim)
+    _check_nonneg("beta", beta)
+    _check_eps(eps)
+    p = jnp.asarray(power, jnp.float32)
+    w0 = jnp.asarray(w0, jnp.float32)
+    b = jnp.sqrt(jnp.sum(jnp.where(mask, w0 ** 2 / (p + eps), 0.0), axis=-1))  # [B, H]
+    radius = jnp.asarray(beta, jnp.float32) * jnp.sqrt(reference_radius_sq(p, eps, mask))  # [H]
+    # Comparisons with radius = inf (or inf * 0 = nan when R_k = 0) are False: gamma = 1, as CFG.
+    outside = b > radius
+    return jnp.where(outside, radius / jnp.where(outside, b, 1.0), 1.0)
+
+
+def guided_velocity(v_cond, v_uncond, guidance, lambda0, beta, power, eps, smooth_mask):
+    """The guided velocity [B, H, D] float32 from v_cond, v_uncond [B, H, D] (model coords).
+
+    "none": v_cond. "cfg": v_cond + lambda0 (v_cond - v_uncond). "stb": on smooth dims
+    v_cond + gamma_k w0_k (eq. guidance_scale, gamma from `stb_scale`), on non-smooth dims standard
+    CFG. `guidance` is static; lambda0 and beta may be traced scalars (v_uncond, beta, power and
+    eps are unused for "none", beta for "cfg").
+    """
+    if guidance not in GUIDANCES:
+        raise ValueError(f"guidance must be one of {GUIDANCES}, got {guidance!r}")
+    shape = _check_velocity(v_cond, "v_cond")
+    v_cond = jnp.asarray(v_cond, jnp.float32)
+    if guidance == "none":
+        return v_cond
+    if tuple(np.shape(v_uncond)) != shape:
+        raise ValueError(f"v_uncond must have the shape of v_cond {shape}, "
+                         f"got {tuple(np.shape(v_uncond))}")
+    _check_nonneg("lambda0", lambda0)
+    w0 = jnp.asarray(lambda0, jnp.float32) * (v_cond - jnp.asarray(v_uncond, jnp.float32))
+    if guidance == "cfg":
+        return v_cond + w0
+    mask = dct.check_smooth_mask(smooth_mask, shape[2])
+    gamma = stb_scale(w0, power, beta, eps, mask)[..., None]  # [B, H, 1]
+    return v_cond + jnp.where(mask, gamma, 1.0) * w0
+
+
+def euler_integrate(velocity_fn, z0, num_steps: int):
+    """Euler from t = 0 to 1: z_{i+1} = z_i + dt v(z_i, t_i), t_i = i / num_steps, dt = 1/num_steps,
+    under lax.scan. velocity_fn(z [B, ...], t [B]) -> v [B, ...]. Returns z at t = 1."""
+    if int(num_steps) != num_steps or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive integer, got {num_steps}")
+    num_steps = int(num_steps)
+    z0 = jnp.asarray(z0, jnp.float32)
+    dt = 1.0 / num_steps
+
+    def step(z, i):
+        t = jnp.full((z.shape[0],), i / num_steps, jnp.float32)
+        return z + dt * jnp.asarray(velocity_fn(z, t), z.dtype), None
+
+    z1, _ = jax.lax.scan(step, z0, jnp.arange(num_steps, dtype=jnp.float32))
+    return z1
+
+
+def sample_chunk(velocity_fn, rng, batch_size: int, *, horizon: int, action_dim: int, power, spec,
+                 smooth_mask, guidance: str, lambda0, beta, num_steps: int,
+                 action_stats: "spectrum.NormStats", normalization: str):
+    """Samples un-normalised action chunks [B, H, D] in time coordinates (traceable; jit it with
+    guidance / num_steps / spec static and lambda0 / beta as arguments to sweep them).
+
+    z0 = flow.sample_source(rng, [B, H, D], power, spec, smooth_mask) in model coordinates (power is
+    the P of those coordinates, `DatasetStats.coordinate_power(spec.coords)`), Euler-integrated in
+    `num_steps`, mapped back with flow.from_model_coords and un-normalised with
+    `action_stats.unnormalize(., normalization)`.
+
+    velocity_fn contract: `velocity_fn(z [N, H, D], t [N]) -> v [N, H, D]` (model coordinates, any
+    float dtype), with the prefix keys / values already cached by the model.
+      * guidance == "none": called once per step with N = B (conditional prefix).
+      * guidance in ("cfg", "stb"): called ONCE per step on the doubled batch
+        z = concat([z, z]), t = concat([t, t]), N = 2B: rows [0, B) must use the CONDITIONAL
+        prefix, rows [B, 2B) the learned NULL (unconditional) prefix, in the same sample order;
+        i.e. the model builds a doubled cache concat([cond_cache, null_cache]). The two halves
+        are then combined by `guided_velocity`.
+    """
+    if guidance not in GUIDANCES:
+        raise ValueError(f"guidance must be one of {GUIDANCES}, got {guidance!r}")
+    if int(batch_size) != batch_size or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive integer, got {batch_size}")
+    if int(num_steps) != num_steps or num_steps < 1:
+        raise ValueError(f"num_steps must be a positive integer, got {num_steps}")
+    horizon = dct.check_horizon(horizon)
+    mask = dct.check_smooth_mask(smooth_mask, action_dim)
+    flow.check_power(power, horizon, action_dim)
+    _check_nonneg("lambda0", lambda0)
+    _check_nonneg("beta", beta)
+    if normalization not in spectrum.NORMALIZATIONS:
+        raise ValueError(f"normalization must be one of {spectrum.NORMALIZATIONS}, "
+                         f"got {normalization!r}")
+    if action_stats.mean.shape != (action_dim,):
+        raise ValueError(f"action_stats are for D={action_stats.mean.shape[0]}, "
+                         f"action_dim is {action_dim}")
+    batch_size = int(batch_size)
+    shape = (batch_size, horizon, action_dim)
+
+    def velocity(z, t):
+        if guidance == "none":
+            return velocity_fn(z, t)
+        both = velocity_fn(jnp.concatenate([z, z]), jnp.concatenate([t, t]))
+        if tuple(both.shape) != (2 * batch_size, horizon, action_dim):
+            raise ValueError(f"velocity_fn must return [2B, H, D] = "
+                             f"{(2 * batch_size, horizon, action_dim)} on the doubled batch, "
+                             f"got {tuple(both.shape)}")
+        return guided_velocity(both[:batch_size], both[batch_size:], guidance, lambda0, beta,
+                               power, spec.eps, mask)
+
+    z0 = flow.sample_source(rng, shape, power, spec, mask)
+    z1 = euler_integrate(velocity, z0, num_steps)
+    return action_stats.unnormalize(flow.from_model_coords(z1, spec, mask), normalization)
