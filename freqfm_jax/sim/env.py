@@ -1,0 +1,157 @@
+"""Batched functional env in the MuJoCo Playground style (DESIGN.md section 5).
+
+    env = Env("empty")                       # or a registry scene, e.g. Env("kitchen_scene1")
+    reset = jax.jit(jax.vmap(env.reset))     # rng [B, 2], task_id [B]      -> State [B]
+    step = jax.jit(jax.vmap(env.step))       # State [B], action [B, 7]     -> State [B]
+
+Task variation is data: `task_id` indexes per-task tables (max_steps here; initial layouts, success
+predicates and object slots in `freqfm_jax.sim.tasks`), never a Python branch. A diverging env
+(non-finite or huge qpos / qvel) is marked done, failed and frozen: its data stops advancing and
+holds its last good qpos with zero velocity, so it never poisons its batch.
+"""
+from typing import Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from freqfm_jax import embodiment
+from freqfm_jax.sim import controller as controller_lib
+from freqfm_jax.sim import physics, world
+
+DEFAULT_MAX_STEPS = 300  # for the built-in "empty" scene (LIBERO-Goal's horizon)
+DIVERGENCE_LIMIT = 1e3  # |qpos| (m or rad) or |qvel| beyond this counts as diverged
+
+
+@struct.dataclass
+class State:
+    """One env's state (batched by vmap: every leaf gains a leading [B])."""
+    data: mjx.Data
+    obs: dict  # state [8], joint_state [7], object_state [MAX_OBJECTS, OBJECT_FEATURES]
+    reward: jax.Array  # [] float: 1 on a step where the task is satisfied
+    done: jax.Array  # [] bool, latched: success, timeout or divergence
+    success: jax.Array  # [] bool, latched (never true for a diverged env)
+    metrics: dict  # success, diverged (floats)
+    info: dict  # task_id, step, joint_target [7], diverged, last_good_qpos [nq]
+
+
+def _tree_where(cond, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(cond, x, y), a, b)
+
+
+def _sanitize(tree):
+    def fix(x):
+        if jnp.issubdtype(x.dtype, jnp.inexact):
+            return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+        return x
+    return jax.tree_util.tree_map(fix, tree)
+
+
+class Env:
+    """LIBERO-like tasks of one scene. `tasks`: registry task ids this env may be reset to (default:
+    every registry task of `scene`; ignored for "empty")."""
+
+    def __init__(self, scene: str = "empty", tasks: Optional[Sequence[int]] = None,
+                 max_steps: Optional[int] = None):
+        self.scene = scene
+        self.model = world.build_model(scene)
+        self.mjx_model = mjx.put_model(self.model)
+        self.indices = world.robot_indices(scene)
+        self.controller = controller_lib.Controller.from_indices(self.indices)
+        self._home_qpos = world.home_qpos(self.model).astype(np.float32)
+        self._home_ctrl = world.home_ctrl(self.model).astype(np.float32)
+        self.registry = None
+        if scene in world.BUILTIN_SCENES:
+            self.task_ids = (0,)
+            self._max_steps = np.array([max_steps or DEFAULT_MAX_STEPS], dtype=np.int32)
+        else:
+            from freqfm_jax.sim import tasks as registry
+
+            self.registry = registry
+            for i, t in enumerate(registry.TASKS):
+                if t.id != i:
+                    raise ValueError(f"tasks.TASKS[{i}].id is {t.id}; env indexes tasks by id")
+            in_scene = [t.id for t in registry.TASKS if t.scene == scene]
+            if not in_scene:
+                raise ValueError(f"no registry task uses scene {scene!r}")
+            ids = tuple(int(i) for i in (in_scene if tasks is None else tasks))
+            wrong = [i for i in ids if i not in in_scene]
+            if wrong:
+                raise ValueError(f"tasks {wrong} are not tasks of scene {scene!r} ({in_scene})")
+            self.task_ids = ids
+            self._max_steps = np.array([max_steps or t.max_steps for t in registry.TASKS],
+                                       dtype=np.int32)
+
+    # --- observations -------------------------------------------------------------------------
+    def _object_state(self, data):
+        if self.registry is None:
+            return jnp.zeros((embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES), jnp.float32)
+        return self.registry.object_state(self.model, data, self.scene)
+
+    def observe(self, data) -> dict:
+        return {"state": self.controller.proprio(data),
+                "joint_state": self.controller.arm_q(data),
+                "object_state": self._object_state(data)}
+
+    def _success(self, data, task_id):
+        if self.registry is None:
+            return jnp.zeros((), bool)
+        return jnp.asarray(self.registry.success(self.model, data, task_id), bool)
+
+    # --- API ----------------------------------------------------------------------------------
+    def reset(self, rng: jax.Array, task_id) -> State:
+        """rng [2] key, task_id [] int -> State at the task's initial layout (robot at home)."""
+        task_id = jnp.asarray(task_id, jnp.int32)
+        if self.registry is None:
+            qpos = jnp.asarray(self._home_qpos)
+        else:
+            qpos = jnp.asarray(self.registry.initial_qpos(self.model, task_id, rng), jnp.float32)
+        arm_q = qpos[self.indices.arm_qpos]
+        ctrl = jnp.asarray(self._home_ctrl).at[self.indices.arm_actuators].set(arm_q)
+        ctrl = ctrl.at[self.indices.finger_actuators].set(qpos[self.indices.finger_qpos])
+        data = mjx.make_data(self.mjx_model)
+        data = data.replace(qpos=qpos, qvel=jnp.zeros_like(data.qvel), ctrl=ctrl)
+        data = mjx.forward(self.mjx_model, data)
+        zero = jnp.zeros((), jnp.float32)
+        return State(
+            data=data, obs=self.observe(data), reward=zero, done=jnp.zeros((), bool),
+            success=jnp.zeros((), bool), metrics={"success": zero, "diverged": zero},
+            info={"task_id": task_id, "step": jnp.zeros((), jnp.int32), "joint_target": arm_q,
+                  "diverged": jnp.zeros((), bool), "last_good_qpos": qpos})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """action [7] in [-1, 1] (clipped) -> State one 20 Hz control step later."""
+        action = jnp.asarray(action, jnp.float32)
+        data, joint_target = self.controller.step(self.mjx_model, state.data, action)
+        bad = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+        bad = bad | (jnp.max(jnp.abs(jnp.nan_to_num(data.qpos))) > DIVERGENCE_LIMIT)
+        bad = bad | (jnp.max(jnp.abs(jnp.nan_to_num(data.qvel))) > DIVERGENCE_LIMIT)
+        bad = bad | ~jnp.all(jnp.isfinite(joint_target))
+        diverged = state.info["diverged"] | bad
+        # Frozen: the previous data with its last good qpos, zero velocity and no NaN anywhere.
+        frozen = _sanitize(state.data).replace(qpos=state.info["last_good_qpos"],
+                                               qvel=jnp.zeros_like(state.data.qvel))
+        data = _tree_where(diverged, frozen, data)
+        joint_target = jnp.where(diverged, jnp.nan_to_num(state.info["joint_target"]),
+                                 joint_target)
+        task_id = state.info["task_id"]
+        step = state.info["step"] + 1
+        success_now = self._success(data, task_id) & ~diverged
+        success = (state.success | success_now) & ~diverged
+        max_steps = jnp.take(jnp.asarray(self._max_steps), task_id, mode="clip")
+        done = state.done | success | diverged | (step >= max_steps)
+        obs = self.observe(data)
+        obs = _tree_where(diverged, _sanitize(state.obs), obs)
+        return State(
+            data=data, obs=obs, reward=success_now.astype(jnp.float32), done=done,
+            success=success,
+            metrics={"success": success.astype(jnp.float32),
+                     "diverged": diverged.astype(jnp.float32)},
+            info={**state.info, "step": step, "joint_target": joint_target,
+                  "diverged": diverged, "last_good_qpos": data.qpos})
+
+    @property
+    def control_dt(self) -> float:
+        return physics.CONTROL_DT
