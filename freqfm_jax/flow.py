@@ -96,11 +96,12 @@ def check_power(power, horizon: int, action_dim: int, name: str = "power") -> No
         raise ValueError(f"{name} must be finite and >= 0")
 
 
-def _check_chunk_shape(shape, name):
+def _check_chunk_shape(shape, name, min_ndim=3, max_ndim=3):
     shape = tuple(shape)
-    if len(shape) != 3:
-        raise ValueError(f"{name} must be [B, H, D], got shape {shape}")
-    dct.check_horizon(shape[1], f"{name} H (shape[1])")
+    if not min_ndim <= len(shape) <= max_ndim:
+        want = "[B, H, D]" if min_ndim == max_ndim == 3 else "[..., H, D]"
+        raise ValueError(f"{name} must be {want}, got shape {shape}")
+    dct.check_horizon(shape[-2], f"{name} H (shape[-2])")
     return shape
 
 
@@ -135,13 +136,14 @@ def sample_time(rng, batch: int, schedule: str):
 
 
 def sample_source(rng, shape, power, spec: FlowSpec, smooth_mask):
-    """z0 float32 `shape` = [B, H, D] in model coordinates.
+    """z0 float32 of `shape` = [..., H, D] (e.g. [B, H, D], or [H, D] per example under vmap) in
+    model coordinates.
 
     "white": N(0, I). "matched": sqrt(P[k, d]) eps on smooth dims (eq. colored_source), white on
     the others, so that E[z0²] = P and the path keeps its relative spectrum
     (eq. matched_path_spectrum).
     """
-    _, horizon, action_dim = _check_chunk_shape(shape, "shape")
+    *_, horizon, action_dim = _check_chunk_shape(shape, "shape", min_ndim=2, max_ndim=64)
     mask = dct.check_smooth_mask(smooth_mask, action_dim)
     check_power(power, horizon, action_dim)
     noise = jax.random.normal(rng, shape, jnp.float32)
@@ -152,12 +154,15 @@ def sample_source(rng, shape, power, spec: FlowSpec, smooth_mask):
 
 
 def linear_path(z0, z1, t):
-    """z0, z1 [B, H, D], t [B] -> (z_t, u), both [B, H, D]: z_t = (1 - t) z0 + t z1, u = z1 - z0."""
+    """z0, z1 [..., H, D], t of the leading shape [...] (e.g. [B], or a scalar per example under
+    vmap) -> (z_t, u), both [..., H, D]: z_t = (1 - t) z0 + t z1, u = z1 - z0."""
     if np.shape(z0) != np.shape(z1):
         raise ValueError(f"z0 and z1 shapes differ: {np.shape(z0)} vs {np.shape(z1)}")
-    if np.shape(t) != np.shape(z0)[:1]:
-        raise ValueError(f"t must be [B] = {np.shape(z0)[:1]}, got {np.shape(t)}")
-    t = jnp.reshape(t, (-1,) + (1,) * (len(np.shape(z0)) - 1))
+    _check_chunk_shape(np.shape(z0), "z0", min_ndim=2, max_ndim=64)
+    if tuple(np.shape(t)) != tuple(np.shape(z0)[:-2]):
+        raise ValueError(f"t must have the leading shape of z0 {tuple(np.shape(z0)[:-2])}, "
+                         f"got {tuple(np.shape(t))}")
+    t = jnp.asarray(t)[..., None, None]
     return (1.0 - t) * z0 + t * z1, z1 - z0
 
 

@@ -120,6 +120,26 @@ def test_optimal_log_scale_is_log_mean_lbar():
     assert np.ptp(s_star[:, :6]) > 2  # the test spans a real range of scales
 
 
+def test_per_example_under_vmap():
+    """The train step draws t, z0 and the path per example under vmap: [H, D] and scalar t."""
+    power = _power()
+    spec = flow.FlowSpec()
+    z1 = jnp.asarray(np.random.default_rng(0).normal(size=(5, H, D)), jnp.float32)
+
+    def one(key, a):
+        t = flow.sample_time(key, 1, "beta")[0]
+        z0 = flow.sample_source(key, a.shape, power, spec, MASK)
+        return flow.linear_path(z0, a, t) + (z0, t)
+
+    keys = jax.random.split(jax.random.key(0), 5)
+    zt, u, z0, t = jax.vmap(one)(keys, z1)
+    zt_b, u_b = flow.linear_path(z0, z1, t)
+    np.testing.assert_allclose(np.asarray(zt), np.asarray(zt_b), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(u), np.asarray(z1 - z0), rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="t must"):
+        flow.linear_path(z0, z1, t[:3])
+
+
 def test_drop_mask_rate():
     m = np.asarray(flow.drop_mask(jax.random.key(0), 100000, 0.05))
     assert m.dtype == bool and abs(m.mean() - 0.05) < 0.003
