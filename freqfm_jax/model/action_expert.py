@@ -1,0 +1,426 @@
+"""pi0-style condition backbone + Flow-Matching action expert with attention shared layer by layer.
+
+Two parameter sets run side by side (as openpi's pi0 with its Gemma backbone and action expert):
+
+- the prefix (condition) stream, width `width`: language tokens, one token per object slot and, for
+  `pi05`, one proprio-state token;
+- the expert (suffix) stream, width `expert_width`: H action tokens and, for `pi0`, the state token.
+
+In every layer each stream pre-norms (RMSNorm) and projects its own Q, K, V with the same
+`num_heads x head_dim`; attention runs over the concatenated [prefix; suffix] sequence; each stream
+then applies its own output projection and GeGLU MLP. Mask: prefix queries see valid prefix keys
+only (never the suffix); suffix queries see all valid prefix keys and every suffix key. Because the
+prefix never sees the suffix, its per-layer K, V are computed once per sample (`prefix_cache`) and
+reused at every solver step (`velocity`).
+
+Positions: RoPE on Q and K with pi0's positions `cumsum(valid) - 1` over [prefix; suffix], so
+padding neither takes a position nor shifts the suffix; object slots are additionally told apart by
+a learned slot embedding (they are a set, not a sequence).
+
+Time conditioning: `pi0` concatenates the action embedding with a sinusoidal time embedding and
+fuses them with a swish MLP per action token; `pi05` feeds a time MLP into adaRMSNorm
+(scale / shift / gate) in every expert norm, and action tokens carry no time.
+
+Condition dropout (the unconditional branch of CFG / STB-CFG, DESIGN.md section 3): a learned null
+prefix `[Lp, width]`, all valid, replaces the whole prefix embedding where `drop_mask` is True.
+pi0's state token lives in the suffix and is never dropped.
+"""
+import dataclasses
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from freqfm_jax import embodiment
+from freqfm_jax.model.layers import (AdaRMSNorm, GatedMLP, RMSNorm, apply_rope, attention,
+                                     linear, sinusoidal_time_embedding)
+
+BACKBONES = ("pi0", "pi05")
+COMPUTE_DTYPES = ("bfloat16", "float32")
+_EMBED_INIT_STD = 0.02  # learned slot embeddings and the null prefix
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Static, hashable description of an ActionExpert (safe as a jit static argument)."""
+
+    backbone: str
+    depth: int
+    num_heads: int
+    head_dim: int
+    width: int
+    mlp_dim: int
+    expert_width: int
+    expert_mlp_dim: int
+    compute_dtype: str
+    horizon: int
+    action_dim: int
+    state_dim: int
+    max_tokens: int
+    vocab_size: int
+    max_objects: int
+    object_features: int
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"ModelConfig.backbone: {self.backbone!r} is not one of {BACKBONES}")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"ModelConfig.compute_dtype: {self.compute_dtype!r} is not one of "
+                             f"{COMPUTE_DTYPES}")
+        for field in ("depth", "num_heads", "head_dim", "width", "mlp_dim", "expert_width",
+                      "expert_mlp_dim", "horizon", "action_dim", "state_dim", "max_tokens",
+                      "vocab_size", "max_objects", "object_features"):
+            value = getattr(self, field)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ModelConfig.{field}: must be a positive integer, got {value!r}")
+        if self.object_features != embodiment.OBJECT_FEATURES:
+            raise ValueError(f"ModelConfig.object_features: must be embodiment.OBJECT_FEATURES = "
+                             f"{embodiment.OBJECT_FEATURES} (the object mask reads its present "
+                             f"column), got {self.object_features}")
+        if self.head_dim % 2:
+            raise ValueError(f"ModelConfig.head_dim: RoPE needs an even head_dim, got "
+                             f"{self.head_dim}")
+        if self.expert_width % 2:
+            raise ValueError(f"ModelConfig.expert_width: the sinusoidal time embedding needs an "
+                             f"even width, got {self.expert_width}")
+
+    @classmethod
+    def from_config(cls, cfg, vocab_size: int) -> "ModelConfig":
+        """From the experiment ConfigDict (model.*, data.horizon, data.max_tokens); the action,
+        state and object shapes come from `freqfm_jax.embodiment`."""
+        m = cfg.model
+        return cls(backbone=str(m.backbone), depth=int(m.depth), num_heads=int(m.num_heads),
+                   head_dim=int(m.head_dim), width=int(m.width), mlp_dim=int(m.mlp_dim),
+                   expert_width=int(m.expert_width), expert_mlp_dim=int(m.expert_mlp_dim),
+                   compute_dtype=str(m.compute_dtype), horizon=int(cfg.data.horizon),
+                   action_dim=embodiment.ACTION_DIM, state_dim=embodiment.STATE_DIM,
+                   max_tokens=int(cfg.data.max_tokens), vocab_size=int(vocab_size),
+                   max_objects=embodiment.MAX_OBJECTS,
+                   object_features=embodiment.OBJECT_FEATURES)
+
+    @property
+    def prefix_length(self) -> int:
+        """Lp: language tokens + object slots (+ the state token for pi05)."""
+        return self.max_tokens + self.max_objects + (1 if self.backbone == "pi05" else 0)
+
+    @property
+    def suffix_length(self) -> int:
+        """S: H action tokens (+ the state token for pi0)."""
+        return self.horizon + (1 if self.backbone == "pi0" else 0)
+
+
+@flax.struct.dataclass
+class PrefixCache:
+    """Per-layer keys / values of the prefix, batch first (tree_map over axis 0 to split / concat).
+
+    k, v: [B, depth, Lp, num_heads, head_dim] (compute dtype, RoPE applied to k);
+    mask: bool [B, Lp] (which prefix tokens are valid keys).
+    """
+
+    k: jax.Array
+    v: jax.Array
+    mask: jax.Array
+
+
+class Stream(nnx.Module):
+    """One stream's half of a shared-attention layer (its own norms, projections and MLP).
+
+    `kv_only` (the prefix stream of the last layer): only K, V are needed there, since nothing
+    reads the prefix's last-layer outputs, so Q, output projection and MLP are not created.
+    """
+
+    def __init__(self, width, mlp_dim, num_heads, head_dim, dtype, *, cond_width, kv_only,
+                 rngs: nnx.Rngs):
+        def norm():
+            if cond_width:
+                return AdaRMSNorm(width, cond_width, dtype, rngs)
+            return RMSNorm(width, dtype)
+
+        inner = num_heads * head_dim
+        self.num_heads, self.head_dim, self.kv_only = num_heads, head_dim, kv_only
+        self.attn_norm = norm()
+        self.kv_proj = linear(width, 2 * inner, dtype, rngs)
+        if not kv_only:
+            self.q_proj = linear(width, inner, dtype, rngs)
+            self.out_proj = linear(inner, width, dtype, rngs)
+            self.mlp_norm = norm()
+            self.mlp = GatedMLP(width, mlp_dim, dtype, rngs)
+
+    def project(self, x, positions, cond):
+        """x [B, T, W] (float32 residual) -> q (None if kv_only), k, v [B, T, heads, hd], gate."""
+        h, gate = self.attn_norm(x, cond)
+        split = lambda y: y.reshape(*y.shape[:2], self.num_heads, self.head_dim)  # noqa: E731
+        k, v = jnp.split(self.kv_proj(h), 2, axis=-1)
+        k, v = apply_rope(split(k), positions), split(v)
+        q = None if self.kv_only else apply_rope(split(self.q_proj(h)), positions)
+        return q, k, v, gate
+
+    def finish(self, x, attn_out, gate, cond):
+        """Output projection + MLP with (gated, for pi05) residuals: -> x [B, T, W] float32."""
+        def residual(x, y, gate):
+            y = y.astype(jnp.float32)
+            return x + (y if gate is None else gate * y)
+
+        x = residual(x, self.out_proj(attn_out), gate)
+        h, gate = self.mlp_norm(x, cond)
+        return residual(x, self.mlp(h), gate)
+
+
+class SharedLayer(nnx.Module):
+    def __init__(self, config: ModelConfig, dtype, *, last: bool, rngs: nnx.Rngs):
+        c = config
+        self.prefix = Stream(c.width, c.mlp_dim, c.num_heads, c.head_dim, dtype, cond_width=None,
+                             kv_only=last, rngs=rngs)
+        self.expert = Stream(c.expert_width, c.expert_mlp_dim, c.num_heads, c.head_dim, dtype,
+                             cond_width=c.expert_width if c.backbone == "pi05" else None,
+                             kv_only=False, rngs=rngs)
+
+
+def _suffix_positions_and_mask(prefix_mask, suffix_length):
+    """prefix_mask [B, Lp] -> suffix positions int [B, S], suffix-query mask bool [B, S, Lp + S]."""
+    batch = prefix_mask.shape[0]
+    positions = (jnp.sum(prefix_mask, axis=-1, dtype=jnp.int32)[:, None]
+                 + jnp.arange(suffix_length, dtype=jnp.int32))
+    key_valid = jnp.concatenate([prefix_mask, jnp.ones((batch, suffix_length), bool)], axis=-1)
+    mask = jnp.broadcast_to(key_valid[:, None, :], (batch, suffix_length, key_valid.shape[-1]))
+    return positions, mask
+
+
+def _prefix_positions(prefix_mask):
+    return jnp.cumsum(prefix_mask, axis=-1, dtype=jnp.int32) - 1
+
+
+class ActionExpert(nnx.Module):
+    """v_theta(z_t, t | observation): velocity [B, H, D] float32 (see the module docstring)."""
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        if not isinstance(config, ModelConfig):
+            raise ValueError(f"ActionExpert: config must be a ModelConfig, got {type(config)}")
+        c = self.config = config
+        dtype = jnp.dtype(c.compute_dtype)
+        pi05 = c.backbone == "pi05"
+        embed_init = nnx.initializers.normal(_EMBED_INIT_STD)
+        # Prefix embeddings.
+        self.token_embed = nnx.Embed(c.vocab_size, c.width, dtype=dtype, param_dtype=jnp.float32,
+                                     rngs=rngs)
+        self.object_in_proj = linear(c.object_features, c.width, dtype, rngs, use_bias=True)
+        self.object_slot_embed = nnx.Param(embed_init(rngs.params(), (c.max_objects, c.width)))
+        self.null_prefix = nnx.Param(embed_init(rngs.params(), (c.prefix_length, c.width)))
+        # State token: in the prefix for pi05, in the suffix for pi0.
+        self.state_token_proj = linear(c.state_dim, c.width if pi05 else c.expert_width, dtype,
+                                       rngs, use_bias=True)
+        # Suffix embeddings and time conditioning.
+        ew = c.expert_width
+        self.action_in_proj = linear(c.action_dim, ew, dtype, rngs, use_bias=True)
+        if pi05:
+            self.time_mlp_in = linear(ew, ew, dtype, rngs, use_bias=True)
+            self.time_mlp_out = linear(ew, ew, dtype, rngs, use_bias=True)
+            self.final_norm = AdaRMSNorm(ew, ew, dtype, rngs)
+        else:
+            self.action_time_mlp_in = linear(2 * ew, ew, dtype, rngs, use_bias=True)
+            self.action_time_mlp_out = linear(ew, ew, dtype, rngs, use_bias=True)
+            self.final_norm = RMSNorm(ew, dtype)
+        self.layers = nnx.List([SharedLayer(c, dtype, last=i == c.depth - 1, rngs=rngs)
+                                for i in range(c.depth)])
+        # The velocity head runs in float32 whatever the compute dtype.
+        self.action_out_proj = linear(ew, c.action_dim, jnp.float32, rngs, use_bias=True)
+
+    # ----------------------------------------------------------------------------- input checks
+    def _check_prefix_obs(self, obs, drop_mask):
+        c = self.config
+        for key in ("tokens", "token_mask", "object_state"):
+            if key not in obs:
+                raise ValueError(f"observation is missing {key!r} (has {sorted(obs)})")
+        batch = obs["tokens"].shape[0] if obs["tokens"].ndim else None
+        expected = {"tokens": (batch, c.max_tokens), "token_mask": (batch, c.max_tokens),
+                    "object_state": (batch, c.max_objects, c.object_features)}
+        if c.backbone == "pi05":
+            expected["state"] = (batch, c.state_dim)
+        for key, shape in expected.items():
+            if key not in obs:
+                raise ValueError(f"observation is missing {key!r} (has {sorted(obs)})")
+            if tuple(obs[key].shape) != shape:
+                raise ValueError(f"observation[{key!r}] has shape {tuple(obs[key].shape)}, "
+                                 f"expected {shape} ([B, ...] with B = {batch})")
+        if tuple(jnp.shape(drop_mask)) != (batch,):
+            raise ValueError(f"drop_mask has shape {tuple(jnp.shape(drop_mask))}, "
+                             f"expected ({batch},)")
+        return batch
+
+    def _check_suffix_inputs(self, obs, z_t, t):
+        c = self.config
+        if z_t.ndim != 3 or tuple(z_t.shape[1:]) != (c.horizon, c.action_dim):
+            raise ValueError(f"z_t has shape {tuple(z_t.shape)}, expected [B, {c.horizon}, "
+                             f"{c.action_dim}]")
+        batch = z_t.shape[0]
+        t = jnp.asarray(t)
+        if t.ndim == 0:
+            t = jnp.broadcast_to(t, (batch,))
+        if tuple(t.shape) != (batch,):
+            raise ValueError(f"t has shape {tuple(t.shape)}, expected ({batch},) or ()")
+        if c.backbone == "pi0":
+            if obs is None or "state" not in obs:
+                raise ValueError("observation is missing 'state' (pi0's suffix state token)")
+            if tuple(obs["state"].shape) != (batch, c.state_dim):
+                raise ValueError(f"observation['state'] has shape {tuple(obs['state'].shape)}, "
+                                 f"expected ({batch}, {c.state_dim})")
+        return t
+
+    # ------------------------------------------------------------------------------- embeddings
+    def embed_prefix(self, obs, drop_mask):
+        """-> prefix tokens [B, Lp, width] float32, prefix mask bool [B, Lp].
+
+        Order: language tokens [L], object slots [N], (pi05) state token [1].
+        """
+        c = self.config
+        self._check_prefix_obs(obs, drop_mask)
+        objects = obs["object_state"]
+        object_mask = embodiment.object_mask(objects)
+        obj = self.object_in_proj(objects).astype(jnp.float32) + self.object_slot_embed[...]
+        # where, not multiply: an absent slot may hold anything (even NaN) and must not leak.
+        obj = jnp.where(object_mask[..., None], obj, 0.0)
+        parts = [self.token_embed(obs["tokens"]).astype(jnp.float32), obj]
+        masks = [obs["token_mask"].astype(bool), object_mask]
+        if c.backbone == "pi05":
+            parts.append(self.state_token_proj(obs["state"])[:, None].astype(jnp.float32))
+            masks.append(jnp.ones((objects.shape[0], 1), bool))
+        tokens = jnp.concatenate(parts, axis=1)
+        mask = jnp.concatenate(masks, axis=1)
+        drop = jnp.asarray(drop_mask, bool)
+        tokens = jnp.where(drop[:, None, None], self.null_prefix[...][None], tokens)
+        mask = mask | drop[:, None]  # the null prefix is all valid
+        return tokens, mask
+
+    def embed_suffix(self, obs, z_t, t):
+        """-> suffix tokens [B, S, expert_width] float32, adaRMS condition [B, ew] or None."""
+        c = self.config
+        t = self._check_suffix_inputs(obs, z_t, t)
+        actions = self.action_in_proj(z_t)
+        time_emb = sinusoidal_time_embedding(t, c.expert_width)
+        if c.backbone == "pi05":
+            cond = nnx.swish(self.time_mlp_out(nnx.swish(self.time_mlp_in(time_emb))))
+            return actions.astype(jnp.float32), cond
+        time_tokens = jnp.broadcast_to(time_emb[:, None].astype(actions.dtype), actions.shape)
+        fused = self.action_time_mlp_out(
+            nnx.swish(self.action_time_mlp_in(jnp.concatenate([actions, time_tokens], -1))))
+        state = self.state_token_proj(obs["state"])[:, None]
+        return jnp.concatenate([state, fused], axis=1).astype(jnp.float32), None
+
+    def _decode(self, suffix, cond):
+        h, _ = self.final_norm(suffix[:, -self.config.horizon:], cond)
+        return self.action_out_proj(h.astype(jnp.float32))
+
+    # ------------------------------------------------------------------------------- full pass
+    def __call__(self, obs, z_t, t, drop_mask):
+        """Training pass over the concatenated [prefix; suffix] sequence.
+
+        obs: dict of [B, ...]; z_t [B, H, D]; t [B]; drop_mask bool [B] -> velocity [B, H, D] f32.
+        """
+        self._check_prefix_obs(obs, drop_mask)  # all inputs checked before any work
+        self._check_suffix_inputs(obs, z_t, t)
+        if z_t.shape[0] != obs["tokens"].shape[0]:
+            raise ValueError(f"z_t batch {z_t.shape[0]} != observation batch "
+                             f"{obs['tokens'].shape[0]}")
+        prefix, prefix_mask = self.embed_prefix(obs, drop_mask)
+        suffix, cond = self.embed_suffix(obs, z_t, t)
+        lp, s = prefix.shape[1], suffix.shape[1]
+        prefix_pos = _prefix_positions(prefix_mask)
+        suffix_pos, suffix_mask = _suffix_positions_and_mask(prefix_mask, s)
+        # Joint mask [B, Lp + S, Lp + S]: prefix queries see prefix keys only.
+        key_is_prefix = jnp.arange(lp + s) < lp
+        query_is_prefix = key_is_prefix
+        joint_mask = suffix_mask[:, :1, :] & (key_is_prefix[None, None, :]
+                                              | ~query_is_prefix[None, :, None])
+        for layer in self.layers:
+            qp, kp, vp, gp = layer.prefix.project(prefix, prefix_pos, None)
+            qs, ks, vs, gs = layer.expert.project(suffix, suffix_pos, cond)
+            k, v = jnp.concatenate([kp, ks], 1), jnp.concatenate([vp, vs], 1)
+            if qp is None:  # last layer: nothing reads the prefix any more
+                out_s = attention(qs, k, v, suffix_mask)
+            else:
+                out = attention(jnp.concatenate([qp, qs], 1), k, v, joint_mask)
+                out_p, out_s = out[:, :lp], out[:, lp:]
+                prefix = layer.prefix.finish(prefix, out_p, gp, None)
+            suffix = layer.expert.finish(suffix, out_s, gs, cond)
+        return self._decode(suffix, cond)
+
+    # --------------------------------------------------------------------------- cached passes
+    def _encode_prefix(self, prefix, prefix_mask) -> PrefixCache:
+        positions = _prefix_positions(prefix_mask)
+        batch, lp = prefix_mask.shape
+        mask = jnp.broadcast_to(prefix_mask[:, None, :], (batch, lp, lp))
+        keys, values = [], []
+        for layer in self.layers:
+            q, k, v, gate = layer.prefix.project(prefix, positions, None)
+            keys.append(k)
+            values.append(v)
+            if q is not None:
+                prefix = layer.prefix.finish(prefix, attention(q, k, v, mask), gate, None)
+        return PrefixCache(k=jnp.stack(keys, 1), v=jnp.stack(values, 1), mask=prefix_mask)
+
+    def prefix_cache(self, obs, drop_mask) -> PrefixCache:
+        """Per-layer prefix K, V: computed once per sample, reused at every solver step."""
+        return self._encode_prefix(*self.embed_prefix(obs, drop_mask))
+
+    def null_prefix_cache(self, batch_size: int) -> PrefixCache:
+        """The cache of the null prefix (observation-independent): computed for one sample and
+        broadcast, so the unconditional branch costs no prefix pass per sample."""
+        lp = self.config.prefix_length
+        cache = self._encode_prefix(self.null_prefix[...][None], jnp.ones((1, lp), bool))
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch_size,) + x.shape[1:]), cache)
+
+    def velocity(self, cache: PrefixCache, obs, z_t, t):
+        """Suffix-only pass against a cached prefix: z_t [N, H, D], t [N] -> v [N, H, D] f32.
+
+        obs only supplies pi0's suffix state token (`obs["state"]` [N, state_dim]); pi05 ignores
+        it (None is fine).
+        """
+        c = self.config
+        if not isinstance(cache, PrefixCache):
+            raise ValueError(f"cache must be a PrefixCache, got {type(cache)}")
+        if cache.k.shape[0] != z_t.shape[0]:
+            raise ValueError(f"cache batch {cache.k.shape[0]} != z_t batch {z_t.shape[0]}")
+        if tuple(cache.k.shape[1:3]) != (c.depth, c.prefix_length):
+            raise ValueError(f"cache.k has shape {tuple(cache.k.shape)}, expected "
+                             f"[N, {c.depth}, {c.prefix_length}, {c.num_heads}, {c.head_dim}]")
+        suffix, cond = self.embed_suffix(obs, z_t, t)
+        positions, mask = _suffix_positions_and_mask(cache.mask, suffix.shape[1])
+        for i, layer in enumerate(self.layers):
+            q, k, v, gate = layer.expert.project(suffix, positions, cond)
+            k = jnp.concatenate([cache.k[:, i].astype(k.dtype), k], 1)
+            v = jnp.concatenate([cache.v[:, i].astype(v.dtype), v], 1)
+            suffix = layer.expert.finish(suffix, attention(q, k, v, mask), gate, cond)
+        return self._decode(suffix, cond)
+
+
+def _concat_batch(a, b):
+    return jax.tree.map(lambda x, y: jnp.concatenate([x, y], axis=0), a, b)
+
+
+def doubled_cache(model: ActionExpert, obs) -> PrefixCache:
+    """Cache for the doubled batch concat([cond, null]) of size 2B: rows [:B] conditional, rows
+    [B:] the null prefix (as drop_mask=True), so one velocity call evaluates both CFG branches."""
+    batch = obs["tokens"].shape[0]
+    cond = model.prefix_cache(obs, jnp.zeros((batch,), bool))
+    return _concat_batch(cond, model.null_prefix_cache(batch))
+
+
+def make_velocity_fn(model: ActionExpert, obs, guided: bool):
+    """-> velocity_fn(z [N, H, D], t [N]) -> v [N, H, D] float32, closing over one prefix cache.
+
+    guided=False: N = B, conditional. guided=True: N = 2B, the caller passes concat([z, z]) and
+    gets concat([v_cond, v_uncond]) (the pi0 state token is duplicated here to match).
+    """
+    if guided:
+        cache = doubled_cache(model, obs)
+        suffix_obs = {"state": jnp.concatenate([obs["state"], obs["state"]], axis=0)}
+    else:
+        batch = obs["tokens"].shape[0]
+        cache = model.prefix_cache(obs, jnp.zeros((batch,), bool))
+        suffix_obs = {"state": obs["state"]}
+
+    def velocity_fn(z, t):
+        return model.velocity(cache, suffix_obs, z, t)
+
+    return velocity_fn
