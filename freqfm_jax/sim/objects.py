@@ -1,0 +1,371 @@
+"""LIBERO-like objects and fixtures built from MJX-safe primitives (boxes and capsules only).
+
+Every builder returns an `ObjectFragment`: the MJCF <body> text (placed at a pose), and the names
+of the geoms that other parts of a scene pair with (`roles`). Sizes follow LIBERO's assets where
+they are published (the wooden cabinet's three drawers, the flat stove's 19 cm burner and its knob
+range come from LIBERO's articulated_objects XML) and are otherwise scaled so that LIBERO's
+placement regions do not overlap.
+
+Frames: every free object's body origin is the centre of its BOTTOM face (so `xpos[2]` is the
+height it rests at, which is what LIBERO's On / under tests compare); fixtures' origins are on the
+table surface. A fixture's front faces -x (towards the robot) at yaw 0.
+
+Collision convention (matches freqfm_jax.sim.world: bit value 1 is "ordinary contact", which the
+robot's hand_palm / pad_left / pad_right carry as contype = conaffinity = 1; bit value 2 is the
+floor). Geoms built here NEVER initiate contacts by bits:
+  * ROBOT_TOUCHABLE geoms (contype 0, conaffinity ROBOT_BIT = 1): every free object's collision
+    geoms, the table top, the three drawer handles and the stove knob fin. They collide with the
+    robot's colliding geoms (contype 1) and with nothing else through the bit filter.
+  * everything else (cabinet carcass, drawer boxes, burner, rack, plate rims, visuals):
+    contype = conaffinity = 0.
+  * object <-> table / fixture / object contacts exist ONLY as explicit <pair> elements that a scene
+    lists (scenes.py): an object's support geom against the surfaces it can rest on, and the
+    stacking / insertion pairs a task needs. This keeps MJX's static contact count small
+    (DESIGN.md section 9: contacts dominate cost).
+"""
+import dataclasses
+
+import numpy as np
+
+ROBOT_BIT = 1  # the robot's colliding geoms have contype = conaffinity = ROBOT_BIT (world.py)
+FLOOR_BIT = 2  # world.py's floor: contype 2, conaffinity 0 (unused by objects: nothing rests there)
+
+# Object categories: the one-hot index in the object-state row (embodiment.NUM_OBJECT_CATEGORIES).
+CATEGORIES = (
+    "bowl", "plate", "ramekin", "cookie_box", "cream_cheese", "wine_bottle", "wine_rack",
+    "drawer", "stove_knob", "wooden_cabinet", "flat_stove", "basket", "can", "bottle_small",
+    "mug", "other",
+)
+CATEGORY_INDEX = {c: i for i, c in enumerate(CATEGORIES)}
+
+# Contact parameters. Graspable objects use condim 4 (torsional friction) so a pinched bowl rim or
+# bottle does not spin out of the pads; resting pairs use condim 3.
+OBJECT_FRICTION = "1.0 0.01 0.001"
+PAIR_FRICTION = "0.9 0.9 0.005 0.0001 0.0001"  # pair friction has 5 entries
+SOLREF = "0.01 1"
+SOLIMP = "0.95 0.99 0.001"
+
+# --- Sizes (m, half extents unless noted) ------------------------------------------------------
+BOWL_HALF = 0.045  # outer half width (a 9 cm square bowl), LIBERO's akita black bowl is ~round
+BOWL_HEIGHT = 0.045
+BOWL_WALL = 0.004  # wall half thickness; the gripper pinches a wall (the rim)
+BOWL_BASE_HALF_Z = 0.005
+PLATE_HALF = 0.065
+PLATE_HALF_Z = 0.008  # a 16 mm thick plate body (pushable), rims are visual
+RAMEKIN_HALF = 0.035
+RAMEKIN_HEIGHT = 0.045
+COOKIE_HALF = (0.06, 0.04, 0.02)
+CREAM_CHEESE_HALF = (0.03, 0.02, 0.016)
+BOTTLE_RADIUS = 0.03
+BOTTLE_BASE_HALF = (0.026, 0.026, 0.01)
+BOTTLE_BODY = (0.045, 0.14)  # z from / to of the body capsule's segment
+BOTTLE_NECK = (0.17, 0.23, 0.012)  # z from / to, radius
+BOTTLE_HEIGHT = BOTTLE_NECK[1] + BOTTLE_NECK[2]
+RACK_HALF = 0.06
+RACK_WALL = 0.005
+RACK_HEIGHT = 0.06
+RACK_INNER = RACK_HALF - 2 * RACK_WALL  # 0.05: slot half width
+
+# Wooden cabinet (LIBERO: 25 cm wide, 19 cm deep, 22 cm tall; drawers travel 16 cm).
+CABINET_HALF = (0.095, 0.125)  # x depth, y width
+CABINET_HEIGHT = 0.222
+CABINET_TOP_HALF_Z = 0.005
+DRAWER_LEVELS = {"bottom": 0.012, "middle": 0.082, "top": 0.152}  # z of each drawer's floor bottom
+DRAWER_FLOOR_HALF_Z = 0.003
+DRAWER_WALL_HEIGHT = 0.05
+DRAWER_INNER = (0.08, 0.105)  # interior half extents (x depth, y width)
+DRAWER_RANGE = (0.0, 0.16)  # slide range (m); positive = pulled out towards -x (the robot)
+HANDLE_OFFSET = 0.03  # handle bar clearance in front of the drawer face (room for a finger)
+HANDLE_HALF = (0.006, 0.04, 0.006)
+
+# Flat stove (LIBERO flat_stove.xml: burner box 0.19 x 0.19 x 0.04 at +0.15 m from the knob).
+BURNER_OFFSET_X = 0.15
+BURNER_HALF = (0.095, 0.095, 0.02)
+COOK_REGION_HALF = (0.075, 0.075, 0.0025)  # LIBERO's cook_region site size
+KNOB_RANGE = (-0.005, 2.1)  # rad, LIBERO's knob joint range
+KNOB_FIN_HALF = (0.005, 0.025, 0.012)
+KNOB_FIN_Z = 0.032  # fin centre height above the table (grasp point)
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectFragment:
+    """MJCF of one object/fixture. roles: role name -> geom / site / joint / body name(s)."""
+    name: str
+    category: str
+    body: str
+    roles: dict
+    asset: str = ""
+
+
+def _v(values):
+    return " ".join(f"{float(x):.6g}" for x in values)
+
+
+def yaw_quat(yaw):
+    """[4] wxyz quaternion of a rotation by `yaw` about +z."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def _box(name, pos, half, rgba, touch=False, mass=None, condim=3, group=0):
+    """A box geom. touch=True: the robot collides with it (conaffinity ROBOT_BIT)."""
+    aff = ROBOT_BIT if touch else 0
+    m = f' mass="{mass:g}"' if mass is not None else ' density="0"'
+    return (f'<geom name="{name}" type="box" pos="{_v(pos)}" size="{_v(half)}" rgba="{rgba}" '
+            f'contype="0" conaffinity="{aff}" condim="{condim}" friction="{OBJECT_FRICTION}" '
+            f'solref="{SOLREF}" solimp="{SOLIMP}"{m} group="{group}"/>')
+
+
+def _open_body(name, pos, yaw, free):
+    joint = f'\n  <freejoint name="{name}_free"/>' if free else ""
+    return f'<body name="{name}" pos="{_v(pos)}" quat="{_v(yaw_quat(yaw))}">{joint}'
+
+
+def _square_container(name, half, height, wall, base_half_z, rgba, mass, touch_walls, walls=True):
+    """Geoms of a square container (base + 4 walls) whose body origin is its bottom centre."""
+    geoms = [_box(f"{name}_base", (0, 0, base_half_z), (half - 0.001, half - 0.001, base_half_z),
+                  rgba, touch=True, mass=0.4 * mass, condim=4)]
+    if walls:
+        wz = base_half_z * 2
+        wh = (height - wz) / 2
+        c = half - wall
+        wm = 0.15 * mass
+        for tag, pos, hs in (
+            ("px", (c, 0, wz + wh), (wall, half, wh)),
+            ("nx", (-c, 0, wz + wh), (wall, half, wh)),
+            ("py", (0, c, wz + wh), (half - 2 * wall, wall, wh)),
+            ("ny", (0, -c, wz + wh), (half - 2 * wall, wall, wh)),
+        ):
+            geoms.append(_box(f"{name}_wall_{tag}", pos, hs, rgba, touch=touch_walls, mass=wm,
+                              condim=4))
+    return geoms
+
+
+def bowl(name, pos, yaw=0.0):
+    """LIBERO's akita black bowl: base + 4 walls, all robot-touchable (the rim is the grasp)."""
+    geoms = _square_container(name, BOWL_HALF, BOWL_HEIGHT, BOWL_WALL, BOWL_BASE_HALF_Z,
+                              "0.08 0.08 0.08 1", mass=0.15, touch_walls=True)
+    walls = tuple(f"{name}_wall_{t}" for t in ("px", "nx", "py", "ny"))
+    body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
+    return ObjectFragment(name, "bowl", body, dict(support=f"{name}_base", walls=walls,
+                                                   top=f"{name}_base"))
+
+
+def plate(name, pos, yaw=0.0):
+    """A plate: one 16 mm slab (support, pushing and robot contact) plus visual rims."""
+    rgba = "0.95 0.95 0.93 1"
+    geoms = [_box(f"{name}_base", (0, 0, PLATE_HALF_Z), (PLATE_HALF, PLATE_HALF, PLATE_HALF_Z),
+                  rgba, touch=True, mass=0.2, condim=4)]
+    rz = 2 * PLATE_HALF_Z + 0.004
+    c = PLATE_HALF - 0.004
+    for tag, p, hs in (("px", (c, 0, rz), (0.004, PLATE_HALF, 0.004)),
+                       ("nx", (-c, 0, rz), (0.004, PLATE_HALF, 0.004)),
+                       ("py", (0, c, rz), (PLATE_HALF, 0.004, 0.004)),
+                       ("ny", (0, -c, rz), (PLATE_HALF, 0.004, 0.004))):
+        geoms.append(_box(f"{name}_rim_{tag}", p, hs, rgba, group=1))
+    body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
+    return ObjectFragment(name, "plate", body, dict(support=f"{name}_base", top=f"{name}_base"))
+
+
+def ramekin(name, pos, yaw=0.0):
+    """LIBERO's glazed-rim porcelain ramekin: visual base + walls, one collision hull box."""
+    rgba = "0.93 0.9 0.82 1"
+    geoms = _square_container(name, RAMEKIN_HALF, RAMEKIN_HEIGHT, 0.004, 0.004, rgba, mass=0.0,
+                              touch_walls=False)
+    geoms[0] = _box(f"{name}_base", (0, 0, 0.004), (RAMEKIN_HALF - 0.001,) * 2 + (0.004,), rgba,
+                    group=1)
+    # Why a hull: nothing goes inside the ramekin in these suites, so a single box is its exact
+    # collision shape for the table, the robot and a bowl resting on its rim (4 contacts, not 16).
+    hull = _box(f"{name}_hull", (0, 0, RAMEKIN_HEIGHT / 2),
+                (RAMEKIN_HALF, RAMEKIN_HALF, RAMEKIN_HEIGHT / 2), "0 0 0 0", touch=True, mass=0.1,
+                group=3)
+    body = (_open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms + [hull]) + "\n</body>")
+    return ObjectFragment(name, "ramekin", body, dict(support=f"{name}_hull", top=f"{name}_hull"))
+
+
+def _solid_box(name, category, pos, yaw, half, rgba, mass):
+    g = _box(f"{name}_box", (0, 0, half[2]), half, rgba, touch=True, mass=mass, condim=4)
+    body = _open_body(name, pos, yaw, True) + "\n  " + g + "\n</body>"
+    return ObjectFragment(name, category, body, dict(support=f"{name}_box", top=f"{name}_box"))
+
+
+def cookie_box(name, pos, yaw=0.0):
+    """LIBERO's "cookies" box, lying flat."""
+    return _solid_box(name, "cookie_box", pos, yaw, COOKIE_HALF, "0.85 0.55 0.2 1", 0.1)
+
+
+def cream_cheese(name, pos, yaw=0.0):
+    """LIBERO's cream-cheese box."""
+    return _solid_box(name, "cream_cheese", pos, yaw, CREAM_CHEESE_HALF, "0.35 0.55 0.9 1", 0.06)
+
+
+def wine_bottle(name, pos, yaw=0.0):
+    """A wine bottle standing upright: base box (support) + body capsule + neck capsule."""
+    rgba = "0.2 0.05 0.08 1"
+    base = _box(f"{name}_base", (0, 0, BOTTLE_BASE_HALF[2]), BOTTLE_BASE_HALF, rgba, touch=True,
+                mass=0.1, condim=4)
+
+    def cap(tag, z0, z1, r, mass):
+        return (f'<geom name="{name}_{tag}" type="capsule" fromto="0 0 {z0:g} 0 0 {z1:g}" '
+                f'size="{r:g}" rgba="{rgba}" contype="0" conaffinity="{ROBOT_BIT}" condim="4" '
+                f'friction="{OBJECT_FRICTION}" solref="{SOLREF}" solimp="{SOLIMP}" '
+                f'mass="{mass:g}"/>')
+
+    geoms = [base, cap("body", BOTTLE_BODY[0], BOTTLE_BODY[1], BOTTLE_RADIUS, 0.2),
+             cap("neck", BOTTLE_NECK[0], BOTTLE_NECK[1], BOTTLE_NECK[2], 0.03)]
+    body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
+    return ObjectFragment(name, "wine_bottle", body,
+                          dict(support=f"{name}_base", body=f"{name}_body", neck=f"{name}_neck"))
+
+
+def wine_rack(name, pos, yaw=0.0):
+    """A bottle rack (fixture): a floor and a square 10 cm sleeve the bottle stands in."""
+    rgba = "0.45 0.3 0.18 1"
+    geoms = [_box(f"{name}_floor", (0, 0, RACK_WALL), (RACK_HALF, RACK_HALF, RACK_WALL), rgba)]
+    wz = 2 * RACK_WALL + RACK_HEIGHT / 2
+    c = RACK_HALF - RACK_WALL
+    walls = []
+    for tag, p, hs in (("px", (c, 0, wz), (RACK_WALL, RACK_HALF, RACK_HEIGHT / 2)),
+                       ("nx", (-c, 0, wz), (RACK_WALL, RACK_HALF, RACK_HEIGHT / 2)),
+                       ("py", (0, c, wz), (RACK_HALF - 2 * RACK_WALL, RACK_WALL, RACK_HEIGHT / 2)),
+                       ("ny", (0, -c, wz), (RACK_HALF - 2 * RACK_WALL, RACK_WALL,
+                                            RACK_HEIGHT / 2))):
+        walls.append(f"{name}_wall_{tag}")
+        geoms.append(_box(walls[-1], p, hs, rgba))
+    site = (f'<site name="{name}_top_region" type="box" pos="0 0 {2 * RACK_WALL:g}" '
+            f'size="{RACK_INNER:g} {RACK_INNER:g} 0.0025" rgba="0 1 0 0"/>')
+    body = (_open_body(name, pos, yaw, False) + "\n  " + "\n  ".join(geoms) + "\n  " + site
+            + "\n</body>")
+    return ObjectFragment(name, "wine_rack", body,
+                          dict(floor=f"{name}_floor", walls=tuple(walls),
+                               top_region=f"{name}_top_region"))
+
+
+def wooden_cabinet(name, pos, yaw=0.0):
+    """LIBERO's wooden cabinet: a fixed carcass with a top surface and 3 sliding drawers.
+
+    Drawer `level` in (top, middle, bottom): body `{name}_{level}`, slide joint `{name}_{level}_level`
+    (q in DRAWER_RANGE, + = open, pulled along the cabinet's -x), handle geom `{name}_{level}_handle`,
+    interior site `{name}_{level}_region`. The top surface site is `{name}_top_side`.
+    """
+    rgba = "0.42 0.26 0.14 1"
+    hx, hy = CABINET_HALF
+    t = 0.005
+    geoms = [
+        _box(f"{name}_top", (0, 0, CABINET_HEIGHT - CABINET_TOP_HALF_Z),
+             (hx, hy, CABINET_TOP_HALF_Z), rgba),
+        _box(f"{name}_bottom", (0, 0, t), (hx, hy, t), rgba, group=1),
+        _box(f"{name}_side_l", (0, hy - t, CABINET_HEIGHT / 2), (hx, t, CABINET_HEIGHT / 2), rgba,
+             group=1),
+        _box(f"{name}_side_r", (0, -hy + t, CABINET_HEIGHT / 2), (hx, t, CABINET_HEIGHT / 2),
+             rgba, group=1),
+        _box(f"{name}_back", (hx - t, 0, CABINET_HEIGHT / 2), (t, hy - 2 * t, CABINET_HEIGHT / 2),
+             rgba, group=1),
+    ]
+    top_site = (f'<site name="{name}_top_side" type="box" pos="0 0 {CABINET_HEIGHT:g}" '
+                f'size="{hx - 0.005:g} {hy - 0.005:g} 0.0015" rgba="1 1 0 0"/>')
+    roles = dict(top=f"{name}_top", top_side=f"{name}_top_side", drawers={})
+    drawers = []
+    ix, iy = DRAWER_INNER
+    w = 0.004
+    for level, z0 in DRAWER_LEVELS.items():
+        d = f"{name}_{level}"
+        fz = z0 + DRAWER_FLOOR_HALF_Z
+        wz = z0 + DRAWER_WALL_HEIGHT / 2
+        wh = DRAWER_WALL_HEIGHT / 2
+        front_x = -hx + w
+        dg = [
+            _box(f"{d}_floor", (0, 0, fz), (ix, iy, DRAWER_FLOOR_HALF_Z), rgba, mass=0.5),
+            _box(f"{d}_front", (front_x, 0, z0 + 0.03), (w, hy - 0.012, 0.03), rgba, mass=0.2),
+            _box(f"{d}_back", (ix + w, 0, wz), (w, iy, wh), rgba, mass=0.1),
+            _box(f"{d}_side_l", (0, iy + w, wz), (ix, w, wh), rgba, mass=0.1),
+            _box(f"{d}_side_r", (0, -iy - w, wz), (ix, w, wh), rgba, mass=0.1),
+        ]
+        hxp = -hx - HANDLE_OFFSET - HANDLE_HALF[0]
+        hz = z0 + 0.032
+        dg.append(_box(f"{d}_handle", (hxp, 0, hz), HANDLE_HALF, "0.75 0.75 0.78 1", touch=True,
+                       mass=0.05, condim=4))
+        for s in (-1, 1):  # visual standoffs
+            dg.append(_box(f"{d}_standoff{'lr'[s > 0]}", (-hx - HANDLE_OFFSET / 2, s * 0.032, hz),
+                           (HANDLE_OFFSET / 2, 0.004, 0.004), "0.75 0.75 0.78 1", group=1))
+        region = (f'<site name="{d}_region" type="box" pos="0 0 {z0 + 2 * DRAWER_FLOOR_HALF_Z + 0.03:g}" '
+                  f'size="{ix:g} {iy:g} 0.03" rgba="0 0 1 0"/>')
+        drawers.append(
+            f'<body name="{d}">\n    <joint name="{d}_level" type="slide" axis="-1 0 0" '
+            f'range="{DRAWER_RANGE[0]:g} {DRAWER_RANGE[1]:g}" damping="20" armature="0.05"/>\n    '
+            + "\n    ".join(dg) + "\n    " + region + "\n  </body>")
+        roles["drawers"][level] = dict(
+            body=d, joint=f"{d}_level", handle=f"{d}_handle", region=f"{d}_region",
+            floor=f"{d}_floor", walls=(f"{d}_front", f"{d}_back", f"{d}_side_l", f"{d}_side_r"))
+    body = (_open_body(name, pos, yaw, False) + "\n  " + "\n  ".join(geoms) + "\n  " + top_site
+            + "\n  " + "\n  ".join(drawers) + "\n</body>")
+    return ObjectFragment(name, "wooden_cabinet", body, roles)
+
+
+def flat_stove(name, pos, yaw=0.0):
+    """LIBERO's flat stove: the knob at the body origin (hinge about +z), the burner +0.15 m in x.
+
+    Knob body `{name}_knob`, joint `{name}_knob` (rad, KNOB_RANGE; + = counter-clockwise seen from
+    above), fin geom `{name}_knob_fin` (the robot pinches it across its thin x side); burner geom
+    `{name}_burner`; cook-region site `{name}_cook_region` at the burner centre (LIBERO's).
+    """
+    metal = "0.55 0.55 0.58 1"
+    bx = BURNER_OFFSET_X
+    geoms = [
+        _box(f"{name}_burner", (bx, 0, BURNER_HALF[2]), BURNER_HALF, metal),
+        _box(f"{name}_plate_vis", (bx, 0, 2 * BURNER_HALF[2] + 0.0005), (0.0625, 0.0625, 0.0005),
+             "0.9 0.1 0.05 1", group=1),
+        _box(f"{name}_knob_base", (0, 0, 0.005), (0.03, 0.03, 0.005), metal, group=1),
+    ]
+    site = (f'<site name="{name}_cook_region" type="box" pos="{bx:g} 0 {BURNER_HALF[2]:g}" '
+            f'size="{_v(COOK_REGION_HALF)}" rgba="1 1 0 0"/>')
+    knob = (f'<body name="{name}_knob" pos="0 0 0.01">\n    '
+            f'<joint name="{name}_knob" type="hinge" axis="0 0 1" range="{_v(KNOB_RANGE)}" '
+            f'damping="0.3" armature="0.002"/>\n    '
+            + _box(f"{name}_knob_disc", (0, 0, 0.006), (0.02, 0.02, 0.006), "0.1 0.1 0.1 1",
+                   mass=0.03, group=1)
+            + "\n    "
+            + _box(f"{name}_knob_fin", (0, 0, KNOB_FIN_Z - 0.01), KNOB_FIN_HALF, "0.1 0.1 0.1 1",
+                   touch=True, mass=0.02, condim=4)
+            + "\n  </body>")
+    body = (_open_body(name, pos, yaw, False) + "\n  " + "\n  ".join(geoms) + "\n  " + site
+            + "\n  " + knob + "\n</body>")
+    return ObjectFragment(name, "flat_stove", body,
+                          dict(burner=f"{name}_burner", cook_region=f"{name}_cook_region",
+                               knob_body=f"{name}_knob", knob_joint=f"{name}_knob",
+                               knob_fin=f"{name}_knob_fin"))
+
+
+def table(name, center_xy, top_z, half):
+    """The scene table: a box top whose surface is at top_z (robot-touchable) + visual legs."""
+    hx, hy, hz = half
+    rgba = "0.62 0.5 0.38 1"
+    leg_h = (top_z - 2 * hz) / 2
+    geoms = [_box(f"{name}_top", (0, 0, -hz), (hx, hy, hz), rgba, touch=True)]
+    for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+        geoms.append(_box(f"{name}_leg{i}", (sx * (hx - 0.05), sy * (hy - 0.05), -2 * hz - leg_h),
+                          (0.025, 0.025, leg_h), rgba, group=1))
+    body = (f'<body name="{name}" pos="{_v((center_xy[0], center_xy[1], top_z))}">\n  '
+            + "\n  ".join(geoms) + "\n</body>")
+    return ObjectFragment(name, "other", body, dict(top=f"{name}_top"))
+
+
+def pair(geom1, geom2, condim=3):
+    """An explicit contact pair (MJX honours <pair> regardless of contype/conaffinity)."""
+    return (f'<pair geom1="{geom1}" geom2="{geom2}" condim="{condim}" friction="{PAIR_FRICTION}" '
+            f'solref="{SOLREF}" solimp="{SOLIMP}"/>')
+
+
+# Footprint half extents (x, y) and heights of free objects: used for layouts and overlap tests.
+FOOTPRINT = {
+    "bowl": ((BOWL_HALF, BOWL_HALF), BOWL_HEIGHT),
+    "plate": ((PLATE_HALF, PLATE_HALF), 2 * PLATE_HALF_Z),
+    "ramekin": ((RAMEKIN_HALF, RAMEKIN_HALF), RAMEKIN_HEIGHT),
+    "cookie_box": (COOKIE_HALF[:2], 2 * COOKIE_HALF[2]),
+    "cream_cheese": (CREAM_CHEESE_HALF[:2], 2 * CREAM_CHEESE_HALF[2]),
+    "wine_bottle": ((BOTTLE_RADIUS, BOTTLE_RADIUS), BOTTLE_HEIGHT),
+}
+BUILDERS = {
+    "bowl": bowl, "plate": plate, "ramekin": ramekin, "cookie_box": cookie_box,
+    "cream_cheese": cream_cheese, "wine_bottle": wine_bottle, "wine_rack": wine_rack,
+    "wooden_cabinet": wooden_cabinet, "flat_stove": flat_stove,
+}

@@ -1,0 +1,247 @@
+"""Scenes: which objects and fixtures a LIBERO suite's table holds, their contact pairs, regions
+and object-state slots.
+
+Scenes (LIBERO names kept for every object, fixture and region):
+  "kitchen_table" (LIBERO-Spatial): akita_black_bowl_1/2, plate_1, glazed_rim_porcelain_ramekin_1,
+      cookies_1; fixtures wooden_cabinet_1 (3 drawers), flat_stove_1.
+  "kitchen_goal" (LIBERO-Goal): akita_black_bowl_1, plate_1, cream_cheese_1, wine_bottle_1;
+      fixtures wooden_cabinet_1, flat_stove_1, wine_rack_1.
+
+World frame (physics.py): table top at TABLE_HEIGHT, LIBERO's table-region coordinates are offsets
+from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBERO samples them in
+2 cm boxes; we keep their region centres), free objects get their pose per episode (tasks.py).
+
+`world_parts(scene)` -> dict(asset, worldbody, contact, default) for world.build_model.
+`object_slots(scene)` -> [(body, joint or None, category)] filling the MAX_OBJECTS state rows.
+`object_state(model, data, scene)` -> [MAX_OBJECTS, OBJECT_FEATURES] (JAX, mjx.Data or batched
+    under vmap).
+`regions(scene)` -> {region name: Region} (LIBERO's sites: cook_region, top_side, drawer regions,
+    the table's stove_front_region, the wine rack's top_region).
+"""
+import dataclasses
+import functools
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from freqfm_jax import embodiment
+from freqfm_jax.sim import objects, physics
+
+SCENES = ("kitchen_table", "kitchen_goal")
+TABLE = "main_table"
+CABINET = "wooden_cabinet_1"
+STOVE = "flat_stove_1"
+RACK = "wine_rack_1"
+DRAWERS = ("top", "middle", "bottom")
+
+# Free objects per scene: (category, name). Order = their order in the layout arrays (tasks.py).
+FREE_OBJECTS = {
+    "kitchen_table": (("bowl", "akita_black_bowl_1"), ("bowl", "akita_black_bowl_2"),
+                      ("plate", "plate_1"), ("ramekin", "glazed_rim_porcelain_ramekin_1"),
+                      ("cookie_box", "cookies_1")),
+    "kitchen_goal": (("bowl", "akita_black_bowl_1"), ("plate", "plate_1"),
+                     ("cream_cheese", "cream_cheese_1"), ("wine_bottle", "wine_bottle_1")),
+}
+# Fixtures: (category, name, (x, y) offset from TABLE_CENTER, yaw). The cabinet's front faces
+# the robot (-x); LIBERO-Spatial turns it ~26 deg, we keep it square to the table so drawer pulls
+# are along -x (noted for the scripted expert).
+FIXTURES = {
+    "kitchen_table": (("wooden_cabinet", CABINET, (0.03, -0.29), 0.0),
+                      ("flat_stove", STOVE, (-0.41, -0.14), 0.0)),
+    "kitchen_goal": (("wooden_cabinet", CABINET, (0.03, -0.24), 0.0),
+                     ("flat_stove", STOVE, (-0.41, 0.21), 0.0),
+                     ("wine_rack", RACK, (-0.26, -0.26), 0.0)),
+}
+# Table regions that goals refer to: name -> (cx, cy, half x, half y) from LIBERO's bddl ranges.
+TABLE_REGIONS = {
+    "kitchen_table": {},
+    "kitchen_goal": {"stove_front_region": (-0.05, 0.21, 0.04, 0.04)},
+}
+TABLE_REGION_HALF_Z = 0.001
+
+
+@dataclasses.dataclass(frozen=True)
+class Region:
+    """A LIBERO region: a box site, the body it must touch (or None), the joint it opens (or None)."""
+    site: str
+    parent: str | None
+    joint: str | None = None
+
+
+def _check_scene(scene):
+    if scene not in SCENES:
+        raise ValueError(f"unknown scene {scene!r}; known scenes: {SCENES}")
+
+
+def world_xy(offset):
+    cx, cy = physics.TABLE_CENTER
+    return (cx + offset[0], cy + offset[1])
+
+
+@functools.lru_cache(maxsize=None)
+def fragments(scene: str) -> dict:
+    """name -> ObjectFragment for every table, fixture and free object of `scene`."""
+    _check_scene(scene)
+    out = {TABLE: objects.table(TABLE, physics.TABLE_CENTER, physics.TABLE_HEIGHT,
+                                physics.TABLE_HALF_SIZE)}
+    for cat, name, off, yaw in FIXTURES[scene]:
+        x, y = world_xy(off)
+        out[name] = objects.BUILDERS[cat](name, (x, y, physics.TABLE_HEIGHT), yaw)
+    # Default free-object poses (qpos0): a row along the front of the table; every episode
+    # overwrites them with the task's layout (tasks.initial_qpos).
+    for i, (cat, name) in enumerate(FREE_OBJECTS[scene]):
+        x, y = world_xy((0.25, -0.3 + 0.15 * i))
+        out[name] = objects.BUILDERS[cat](name, (x, y, physics.TABLE_HEIGHT + 0.002), 0.0)
+    return out
+
+
+def _pairs(scene):
+    """(geom1, geom2) explicit contact pairs of `scene` (object supports and task insertions)."""
+    f = fragments(scene)
+    table_top = f[TABLE].roles["top"]
+    cab = f[CABINET].roles
+    top_drawer = cab["drawers"]["top"]
+    burner = f[STOVE].roles["burner"]
+    pairs = [(f[n].roles["support"], table_top) for _, n in FREE_OBJECTS[scene]]
+    if scene == "kitchen_table":
+        plate, ramekin, cookies = (f[n].roles["top"] for n in
+                                   ("plate_1", "glazed_rim_porcelain_ramekin_1", "cookies_1"))
+        for b in ("akita_black_bowl_1", "akita_black_bowl_2"):
+            base = f[b].roles["support"]
+            # bowl on plate (goal), on the cookie box / ramekin / cabinet / stove (initial states)
+            pairs += [(base, plate), (base, cookies), (base, ramekin), (base, cab["top"]),
+                      (base, burner)]
+        base = f["akita_black_bowl_1"].roles["support"]  # task 5: bowl_1 starts in the top drawer
+        pairs += [(base, top_drawer["floor"])] + [(base, w) for w in top_drawer["walls"]]
+    else:
+        bowl = f["akita_black_bowl_1"].roles
+        bottle = f["wine_bottle_1"].roles
+        cheese = f["cream_cheese_1"].roles["support"]
+        rack = f[RACK].roles
+        pairs += [(bowl["support"], f["plate_1"].roles["top"]), (bowl["support"], burner),
+                  (bowl["support"], cab["top"]), (bottle["support"], cab["top"]),
+                  (bowl["support"], top_drawer["floor"])]
+        pairs += [(bowl["support"], w) for w in top_drawer["walls"]]
+        pairs += [(cheese, bowl["support"])] + [(cheese, w) for w in bowl["walls"]]
+        pairs += [(bottle["support"], rack["floor"])] + [(bottle["body"], w) for w in rack["walls"]]
+    return tuple(pairs)
+
+
+def world_parts(scene: str) -> dict:
+    """MJCF fragments of `scene`: dict(asset, worldbody, contact, default)."""
+    f = fragments(scene)
+    bodies = [fr.body for fr in f.values()]
+    sites = []
+    for rname, (cx, cy, hx, hy) in TABLE_REGIONS[scene].items():
+        x, y = world_xy((cx, cy))
+        sites.append(f'<site name="{TABLE}_{rname}" type="box" pos="{x:g} {y:g} '
+                     f'{physics.TABLE_HEIGHT:g}" size="{hx:g} {hy:g} {TABLE_REGION_HALF_Z:g}" '
+                     f'rgba="0 1 0 0"/>')
+    contact = "\n".join(objects.pair(a, b) for a, b in _pairs(scene))
+    return dict(asset="", worldbody="\n".join(bodies + sites), contact=contact, default="")
+
+
+def pairs(scene: str) -> tuple:
+    """The explicit (geom1, geom2) contact pairs `scene` declares."""
+    return _pairs(scene)
+
+
+@functools.lru_cache(maxsize=None)
+def regions(scene: str) -> dict:
+    """LIBERO region name -> Region for `scene`."""
+    f = fragments(scene)
+    out = {f"{CABINET}_top_side": Region(f[CABINET].roles["top_side"], CABINET),
+           f"{STOVE}_cook_region": Region(f[STOVE].roles["cook_region"], STOVE)}
+    for level, d in f[CABINET].roles["drawers"].items():
+        # LIBERO's In() treats site regions as always "in contact" (SiteObjectState.check_contact).
+        out[f"{CABINET}_{level}_region"] = Region(d["region"], None, d["joint"])
+    if RACK in f:
+        out[f"{RACK}_top_region"] = Region(f[RACK].roles["top_region"], RACK)
+    for rname in TABLE_REGIONS[scene]:
+        out[f"{TABLE}_{rname}"] = Region(f"{TABLE}_{rname}", TABLE)
+    return out
+
+
+def object_slots(scene: str) -> list:
+    """[(body name, joint name or None, category)] in object-state row order (<= MAX_OBJECTS)."""
+    f = fragments(scene)
+    slots = [(name, None, cat) for cat, name in FREE_OBJECTS[scene]]
+    if RACK in f:
+        slots.append((RACK, None, "wine_rack"))
+    for level in DRAWERS:
+        d = f[CABINET].roles["drawers"][level]
+        slots.append((d["body"], d["joint"], "drawer"))
+    slots.append((f[STOVE].roles["knob_body"], f[STOVE].roles["knob_joint"], "stove_knob"))
+    assert len(slots) <= embodiment.MAX_OBJECTS
+    return slots
+
+
+def _id(model, kind, name):
+    i = mujoco.mj_name2id(model, kind, name)
+    if i < 0:
+        raise ValueError(f"{kind.name} {name!r} not found in the model (built for another scene?)")
+    return i
+
+
+_SLOT_CACHE = {}
+
+
+def slot_index(model: mujoco.MjModel, scene: str):
+    """Host-side ids: (body ids [S], qpos addresses [S] (-1: none), static rows [R, F]).
+
+    The static rows hold the category one-hot and the present flag, padded to MAX_OBJECTS.
+    """
+    key = (id(model), scene)
+    hit = _SLOT_CACHE.get(key)
+    if hit is not None and hit[0] is model:
+        return hit[1]
+    slots = object_slots(scene)
+    body = np.array([_id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b, _, _ in slots], np.int32)
+    qadr = np.array([model.jnt_qposadr[_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)] if j else -1
+                     for _, j, _ in slots], np.int32)
+    static = np.zeros((embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES), np.float32)
+    for i, (_, _, cat) in enumerate(slots):
+        static[i, 8 + objects.CATEGORY_INDEX[cat]] = 1.0
+        static[i, embodiment.OBJECT_PRESENT_COLUMN] = 1.0
+    out = (body, qadr, static)
+    _SLOT_CACHE[key] = (model, out)
+    return out
+
+
+def object_state(model: mujoco.MjModel, data, scene: str):
+    """[MAX_OBJECTS, OBJECT_FEATURES] object tokens from an mjx.Data (or anything with xpos,
+    xquat, qpos): pos (3), quat wxyz (4), joint position (1), category one-hot, present flag.
+    Padding rows are all zero."""
+    body, qadr, static = slot_index(model, scene)
+    n = len(body)
+    pos = data.xpos[body]
+    quat = data.xquat[body]
+    joint = jnp.where(jnp.asarray(qadr) >= 0, data.qpos[np.maximum(qadr, 0)], 0.0)
+    dyn = jnp.concatenate([pos, quat, joint[:, None]], axis=-1)  # [S, 8]
+    dyn = jnp.pad(dyn, ((0, embodiment.MAX_OBJECTS - n), (0, 0)))
+    out = jnp.asarray(static)
+    return out.at[:, :8].set(dyn.astype(out.dtype))
+
+
+def standalone_xml(scene: str) -> str:
+    """MJCF of `scene` alone (no robot, no floor): for tests and object-only checks."""
+    p = world_parts(scene)
+    return f"""<mujoco model="{scene}_standalone">
+<compiler angle="radian" autolimits="true"/>
+{physics.option_xml()}
+<default>{p["default"]}</default>
+<asset>{p["asset"]}</asset>
+<worldbody>
+{p["worldbody"]}
+</worldbody>
+<contact>
+{p["contact"]}
+</contact>
+</mujoco>"""
+
+
+@functools.lru_cache(maxsize=None)
+def standalone_model(scene: str) -> mujoco.MjModel:
+    """The compiled standalone MjModel of `scene` (cached; treat as read-only)."""
+    return mujoco.MjModel.from_xml_string(standalone_xml(scene))
