@@ -21,7 +21,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.data.dir = "data_cache"  # TFDS data_dir holding the RLDS dataset and its cached statistics
     c.data.name = "libero_mjx"  # TFDS dataset name
     c.data.suites = ("spatial", "goal")  # suites whose demonstrations are trained on
-    c.data.generate_if_missing = True  # build the dataset with the scripted MJX experts if absent
+    c.data.generate_if_missing = True  # build the dataset if absent (with data.generator)
+    c.data.generator = "mjx"  # "mjx": scripted experts in the MJX suites; "synthetic": smooth
+    #                           random trajectories (CPU debug runs and tests only)
     c.data.demos_per_task = 50  # demonstrations generated per task when building the dataset
     c.data.horizon = 10  # H: action-chunk length (LIBERO: 10)
     c.data.normalization = "quantile"  # "quantile" (q01/q99 -> [-1, 1], as pi05) or "zscore"
@@ -76,11 +78,6 @@ def default_config() -> ml_collections.ConfigDict:
     c.train.mesh_data = -1  # devices on the data axis (-1: all devices / mesh_fsdp)
     c.train.mesh_fsdp = 1  # devices on the fsdp axis (parameters sharded over it)
 
-    c.eval = ml_collections.ConfigDict()
-    c.eval.every = 0  # evaluate in the loop every this many steps (0: only at the end)
-    c.eval.at_end = True  # evaluate the final EMA policy on the test initial states
-    c.eval.suites = ("spatial", "goal")
-    c.eval.episodes_per_task = 50
     return c
 
 
@@ -112,6 +109,7 @@ def validate(cfg) -> None:
     _check_keys(cfg, default_config())
     _one_of(cfg, "variant", VARIANTS)
     _one_of(cfg, "data.normalization", ("quantile", "zscore"))
+    _one_of(cfg, "data.generator", ("mjx", "synthetic"))
     _one_of(cfg, "model.backbone", ("pi0", "pi05"))
     _one_of(cfg, "model.compute_dtype", ("bfloat16", "float32"))
     _one_of(cfg, "flow.coords", ("dct", "time"))
@@ -124,8 +122,7 @@ def validate(cfg) -> None:
     for field in ("data.batch_size", "data.max_tokens", "model.depth", "model.num_heads",
                   "model.head_dim", "model.width", "model.mlp_dim", "model.expert_width",
                   "model.expert_mlp_dim", "sampling.num_steps", "train.steps", "train.log_every",
-                  "train.ckpt_every", "train.keep_checkpoints", "data.demos_per_task",
-                  "eval.episodes_per_task"):
+                  "train.ckpt_every", "train.keep_checkpoints", "data.demos_per_task"):
         group, name = field.split(".")
         if int(cfg[group][name]) < 1:
             _fail(field, f"must be a positive integer, got {cfg[group][name]}")
@@ -145,8 +142,8 @@ def validate(cfg) -> None:
         _fail("optim.lr", f"must be > 0, got {cfg.optim.lr}")
     if cfg.optim.warmup_steps < 0:
         _fail("optim.warmup_steps", f"must be >= 0, got {cfg.optim.warmup_steps}")
-    for suite in tuple(cfg.data.suites) + tuple(cfg.eval.suites):
-        if suite not in ("spatial", "goal", "object", "long"):
-            _fail("data.suites / eval.suites", f"unknown suite {suite!r}")
+    for suite in cfg.data.suites:
+        if suite not in ("spatial", "goal"):
+            _fail("data.suites", f"unknown suite {suite!r} (built: spatial, goal)")
     if embodiment.ACTION_DIM != len(embodiment.SMOOTH_DIMS):
         _fail("embodiment.SMOOTH_DIMS", "smooth mask length differs from ACTION_DIM")

@@ -1,0 +1,117 @@
+"""Train-step throughput and MFU: FreqFM and the temporal baseline side by side.
+
+    python bench/train_step.py [--batch 256] [--backbone pi0] [--config configs/libero.py]
+
+Times the jitted, donated, sharded train step of the default model (configs/libero.py) on all
+local devices with random inputs of the real shapes. MFU counts the model's matmul FLOPs
+(freqfm_jax.model.flops_per_sample, forward + backward) against the card's bf16 dense peak.
+"""
+import argparse
+import importlib.util
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bench import common
+from freqfm_jax import embodiment, flow
+from freqfm_jax.model import flops_per_sample, ModelConfig
+from freqfm_jax.model.tokenizer import Tokenizer
+from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
+
+
+def load_config(path, arg):
+    spec = importlib.util.spec_from_file_location("cfg", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config(arg)
+
+
+def random_batch(cfg, vocab_size, batch, rng):
+    H, D = cfg.data.horizon, embodiment.ACTION_DIM
+    obj = rng.normal(size=(batch, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES))
+    obj[..., embodiment.OBJECT_PRESENT_COLUMN] = rng.random((batch, embodiment.MAX_OBJECTS)) < 0.7
+    return {
+        "tokens": rng.integers(2, vocab_size, (batch, cfg.data.max_tokens)).astype(np.int32),
+        "token_mask": np.arange(cfg.data.max_tokens)[None] < rng.integers(6, cfg.data.max_tokens,
+                                                                          (batch, 1)),
+        "state": rng.normal(size=(batch, embodiment.STATE_DIM)).astype(np.float32),
+        "object_state": obj.astype(np.float32),
+        "actions": rng.uniform(-1, 1, (batch, H, D)).astype(np.float32),
+    }
+
+
+def bench_variant(variant, args, steps):
+    cfg = load_config(args.config, f"{variant},{args.backbone}")
+    cfg.data.batch_size = args.batch
+    tokenizer = Tokenizer.load()
+    mesh = sharding.make_mesh(cfg.train)
+    spec = flow.FlowSpec.from_config(cfg.flow)
+    model = loop.build_model(cfg, tokenizer, 0)
+    from flax import nnx
+    graphdef, _ = nnx.split(model)
+    optimizer = optimizer_lib.make_optimizer(cfg.optim, 10_000)
+    state = step_lib.init_train_state(model, optimizer, cfg.data.horizon, embodiment.ACTION_DIM, 0)
+    H = cfg.data.horizon
+    power = jnp.asarray(np.outer(10.0 ** -np.linspace(0, 3, H), np.ones(embodiment.ACTION_DIM)),
+                        jnp.float32)
+    t0 = time.perf_counter()
+    step_fn = step_lib.jit_train_step(mesh, state, graphdef=graphdef, spec=spec,
+                                      smooth_mask=embodiment.SMOOTH_DIMS, optimizer=optimizer,
+                                      ema_decay=cfg.optim.ema_decay)
+    state = jax.device_put(state, step_lib.state_shardings(mesh, state))
+    rng = np.random.default_rng(0)
+    batches = [jax.device_put(random_batch(cfg, tokenizer.vocab_size, args.batch, rng),
+                              sharding.batch_sharding(mesh)) for _ in range(4)]
+    state, m = step_fn(state, batches[0], power)
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    for i in range(5):
+        state, m = step_fn(state, batches[i % 4], power)
+    jax.block_until_ready(m)
+    times = []
+    for i in range(steps):
+        t = time.perf_counter()
+        state, m = step_fn(state, batches[i % 4], power)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t)
+    step_s = float(np.median(times))
+    flops = flops_per_sample(ModelConfig.from_config(cfg, tokenizer.vocab_size), training=True)
+    return dict(variant=variant, step_s=step_s, compile_s=compile_s,
+                samples_per_s=args.batch / step_s,
+                mfu=flops * args.batch / step_s / (common.bf16_peak() * len(jax.devices())),
+                loss=float(m["loss"]), flops=flops)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--config", default="configs/libero.py")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--backbone", default="pi0")
+    p.add_argument("--steps", type=int, default=50)
+    args = p.parse_args()
+    results = [bench_variant(v, args, args.steps) for v in ("temporal", "freqfm")]
+    # A second pass of each: a difference smaller than this spread is noise.
+    results += [bench_variant(v, args, args.steps) for v in ("temporal", "freqfm")]
+    rows = [[r["variant"], f"{r['step_s'] * 1e3:.2f}", f"{r['samples_per_s']:.0f}",
+             f"{100 * r['mfu']:.1f}%", f"{r['compile_s']:.1f}", f"{r['flops'] / 1e9:.2f}"]
+            for r in results]
+    common.print_table(
+        f"train step, {args.backbone}, batch {args.batch}, {len(jax.devices())}x "
+        f"{common.device_name()}",
+        ["variant", "step ms (median)", "samples/s", "MFU (bf16 peak)", "compile s",
+         "GFLOP/sample"], rows)
+    by = {}
+    for r in results:
+        by.setdefault(r["variant"], []).append(r["step_s"])
+    ratio = min(by["freqfm"]) / min(by["temporal"])
+    print(f"\nfreqfm / temporal step time: {ratio:.3f} (best of two passes each)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Training: train state, optimizer, sharding, checkpoints, the loop and its logging."""

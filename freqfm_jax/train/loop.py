@@ -1,0 +1,107 @@
+"""The training loop: data -> statistics -> model -> sharded, jitted steps -> checkpoints -> export."""
+import json
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from absl import logging
+from flax import nnx
+from tqdm import tqdm
+
+from freqfm_jax import config as config_lib
+from freqfm_jax import embodiment
+from freqfm_jax import flow
+from freqfm_jax import spectrum
+from freqfm_jax.train import data as data_lib
+from freqfm_jax.model import ActionExpert, ModelConfig
+from freqfm_jax.model.tokenizer import Tokenizer
+from freqfm_jax.train import checkpoint as ckpt_lib
+from freqfm_jax.train import export as export_lib
+from freqfm_jax.train import logging as log_lib
+from freqfm_jax.train import optimizer as optimizer_lib
+from freqfm_jax.train import sharding as sharding_lib
+from freqfm_jax.train import step as step_lib
+
+
+def build_model(cfg, tokenizer: Tokenizer, seed: int) -> ActionExpert:
+    return ActionExpert(ModelConfig.from_config(cfg, tokenizer.vocab_size),
+                        rngs=nnx.Rngs(params=seed))
+
+
+def prepare_run(cfg, devices=None):
+    """Everything a run needs before its first step; fails fast on bad config or data."""
+    config_lib.validate(cfg)
+    tokenizer = Tokenizer.load()
+    train_data = data_lib.load_train_data(cfg, tokenizer)
+    mesh = sharding_lib.make_mesh(cfg.train, devices)
+    sharding_lib.check_batch_size(cfg.data.batch_size, mesh)
+    spec = flow.FlowSpec.from_config(cfg.flow)
+    model = build_model(cfg, tokenizer, cfg.seed)
+    graphdef, _ = nnx.split(model)
+    optimizer = optimizer_lib.make_optimizer(cfg.optim, cfg.train.steps)
+    state = step_lib.init_train_state(model, optimizer, cfg.data.horizon,
+                                      embodiment.ACTION_DIM, cfg.seed)
+    power = jnp.asarray(train_data.stats.coordinate_power(spec.coords), jnp.float32)
+    step_fn = step_lib.jit_train_step(
+        mesh, state, graphdef=graphdef, spec=spec, smooth_mask=embodiment.SMOOTH_DIMS,
+        optimizer=optimizer, ema_decay=cfg.optim.ema_decay)
+    state = jax.device_put(state, step_lib.state_shardings(mesh, state))
+    return dict(tokenizer=tokenizer, data=train_data, mesh=mesh, spec=spec, graphdef=graphdef,
+                state=state, power=power, step_fn=step_fn)
+
+
+def train(cfg) -> dict:
+    """Runs (or resumes) cfg.train.steps updates; returns final metrics and paths."""
+    run = prepare_run(cfg)
+    workdir = os.path.abspath(cfg.train.workdir)
+    cfg_dict = ckpt_lib.config_to_json(cfg)
+    checkpointer = ckpt_lib.Checkpointer(workdir, cfg.train.keep_checkpoints)
+    state, sampler, stats = run["state"], run["data"].sampler, run["data"].stats
+    latest = checkpointer.latest_step()
+    if latest is not None and not cfg.train.resume:
+        raise ValueError(
+            f"config field 'train.resume': {workdir} already holds checkpoints (latest step "
+            f"{latest}); pass --config.train.resume=True to continue, or choose another "
+            "train.workdir")
+    if cfg.train.resume and latest is not None:
+        ckpt_lib.check_model_config(checkpointer.read_config(latest), cfg_dict,
+                                    checkpointer.directory)
+        restored, data_state = checkpointer.restore(latest, ckpt_lib.abstract_like(state))
+        state = jax.device_put(restored, step_lib.state_shardings(run["mesh"], state))
+        sampler.load_state_dict(data_state)
+        logging.info("resumed from step %d", latest)
+    start = int(state.step)
+
+    assets = os.path.join(workdir, "assets")
+    os.makedirs(assets, exist_ok=True)
+    stats.save(os.path.join(assets, "stats.json"))
+    with open(os.path.join(assets, "config.json"), "w") as f:
+        json.dump(cfg_dict, f, indent=2)
+    spectrum.plot_spectrum(stats, os.path.join(assets, "spectrum.png"),
+                           title=f"{cfg.data.name}: action spectrum")
+
+    logger = log_lib.MetricsLogger(workdir, resume_from=start if cfg.train.resume else None)
+    batch_sharding = sharding_lib.batch_sharding(run["mesh"])
+    last = {}
+    progress = tqdm(range(start, cfg.train.steps), initial=start, total=cfg.train.steps,
+                    desc=f"train {cfg.variant}", dynamic_ncols=True)
+    t0 = time.perf_counter()
+    for step in progress:
+        batch = jax.device_put(sampler.next_batch(), batch_sharding)
+        state, metrics = run["step_fn"](state, batch, run["power"])
+        done = step + 1
+        if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+            last = jax.device_get(metrics)
+            last["steps_per_s"] = (done - start) / (time.perf_counter() - t0)
+            logger.log(done, last, progress)
+        if done % cfg.train.ckpt_every == 0 or done == cfg.train.steps:
+            checkpointer.save(done, state, sampler.state_dict(), cfg_dict, stats.to_json())
+    checkpointer.close()
+    logger.close()
+    result = {"workdir": workdir, "step": int(state.step), "metrics": last}
+    if cfg.train.export:
+        result["export"] = export_lib.export_bundle(
+            os.path.join(workdir, "export"), state.ema["model"], cfg_dict, stats)
+    return result

@@ -1,0 +1,49 @@
+"""optax AdamW with linear warmup + cosine decay, global-norm clipping, and EMA of parameters."""
+import jax
+import jax.numpy as jnp
+import optax
+
+# The learned Kendall log-scales s[k,d] (eq. adaptive_loss) live under this key of the params.
+LOG_SCALE_KEY = "log_scale"
+
+
+def learning_rate_schedule(optim_cfg, total_steps: int) -> optax.Schedule:
+    decay_steps = max(int(total_steps), int(optim_cfg.warmup_steps) + 1)
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=optim_cfg.lr,
+        warmup_steps=int(optim_cfg.warmup_steps),
+        decay_steps=decay_steps,
+        end_value=optim_cfg.lr * optim_cfg.end_lr_ratio,
+    )
+
+
+def weight_decay_mask(params):
+    """Decay matrices of the model only: never biases, norm scales, or the log-scales s[k,d].
+
+    s is a likelihood scale, not a weight: decaying it would pull the adaptive weights exp(-s)
+    towards 1 and bias the inner optimum s* = log E[l_bar] of eq. (adaptive_loss).
+    """
+
+    def decay(path, leaf):
+        top = path[0].key if hasattr(path[0], "key") else str(path[0])
+        return top != LOG_SCALE_KEY and jnp.ndim(leaf) >= 2
+
+    return jax.tree_util.tree_map_with_path(decay, params)
+
+
+def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
+    return optax.chain(
+        optax.clip_by_global_norm(optim_cfg.clip_norm),
+        optax.adamw(
+            learning_rate_schedule(optim_cfg, total_steps),
+            b1=optim_cfg.b1,
+            b2=optim_cfg.b2,
+            weight_decay=optim_cfg.weight_decay,
+            mask=weight_decay_mask,
+        ),
+    )
+
+
+def ema_update(ema, params, decay):
+    return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)

@@ -1,0 +1,168 @@
+"""The training pipeline end to end on the CPU: train, checkpoint, kill, resume, export, shard."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from configs import debug
+from freqfm_jax import data as data_lib
+from freqfm_jax import policy as policy_lib
+from freqfm_jax.train import logging as log_lib
+from freqfm_jax.train import loop
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS, LOG_EVERY, CKPT_EVERY = 60, 10, 20
+
+
+def small_config(tmp, name="run", variant="freqfm"):
+    cfg = debug.get_config(variant)
+    cfg.data.dir = os.path.join(tmp, "data")
+    cfg.train.workdir = os.path.join(tmp, name)
+    cfg.train.steps = STEPS
+    cfg.train.log_every = LOG_EVERY
+    cfg.train.ckpt_every = CKPT_EVERY
+    return cfg
+
+
+def overrides(cfg):
+    return [f"--config.data.dir={cfg.data.dir}", f"--config.train.workdir={cfg.train.workdir}",
+            f"--config.train.steps={STEPS}", f"--config.train.log_every={LOG_EVERY}",
+            f"--config.train.ckpt_every={CKPT_EVERY}"]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = str(tmp_path_factory.mktemp("train"))
+    cfg = small_config(tmp)
+    return cfg, loop.train(cfg)
+
+
+def test_loss_falls_and_everything_is_written(trained):
+    cfg, result = trained
+    records = log_lib.read_metrics(cfg.train.workdir)
+    assert [r["step"] for r in records] == list(range(LOG_EVERY, STEPS + 1, LOG_EVERY))
+    losses = [r["loss"] for r in records]
+    assert np.all(np.isfinite(losses))
+    assert losses[-1] < 0.8 * losses[0], losses
+    assert len(records[-1]["per_freq_loss"]) == cfg.data.horizon
+    assert np.asarray(records[-1]["log_scale"]).shape == (cfg.data.horizon, 7)
+    # The adaptive objective moves s away from its zero initialisation.
+    assert np.abs(np.asarray(records[-1]["log_scale"])[:, :6]).max() > 1e-3
+    assets = os.path.join(cfg.train.workdir, "assets")
+    for name in ("stats.json", "config.json", "spectrum.png"):
+        assert os.path.getsize(os.path.join(assets, name)) > 0
+    assert sorted(os.listdir(os.path.join(cfg.train.workdir, "checkpoints"))) == ["40", "60"]
+    assert result["step"] == STEPS
+
+
+def test_exported_policy_samples(trained):
+    cfg, result = trained
+    policy = policy_lib.load(result["export"])
+    ep = data_lib.Episode.from_dict(data_lib.synthetic_episodes(1, seed=123)[0])
+    obs = {"instruction": ep.instruction, "state": ep.state[:3],
+           "object_state": ep.object_state[:3]}
+    a1 = np.asarray(policy.sample(obs, jax.random.key(0)))
+    a2 = np.asarray(policy.sample(obs, jax.random.key(0)))
+    a3 = np.asarray(policy.sample(obs, jax.random.key(1)))
+    assert a1.shape == (3, cfg.data.horizon, 7) and np.all(np.isfinite(a1))
+    np.testing.assert_array_equal(a1, a2)
+    assert not np.allclose(a1, a3)
+    for guidance in ("none", "cfg"):
+        a = np.asarray(policy.sample(obs, jax.random.key(0), guidance=guidance))
+        assert a.shape == a1.shape and np.all(np.isfinite(a))
+
+
+def test_resume_refuses_a_different_model(trained):
+    cfg, _ = trained
+    cfg = cfg.copy_and_resolve_references()
+    cfg.train.resume = True
+    cfg.model.width = 96
+    with pytest.raises(ValueError, match=r"does not match the model config.*model.width"):
+        loop.train(cfg)
+
+
+def test_existing_workdir_needs_resume(trained):
+    cfg, _ = trained
+    with pytest.raises(ValueError, match="train.resume"):
+        loop.train(cfg)
+
+
+def test_missing_dataset_fails_fast(tmp_path):
+    cfg = small_config(str(tmp_path))
+    cfg.data.generate_if_missing = False
+    with pytest.raises(FileNotFoundError, match="data.dir"):
+        loop.prepare_run(cfg)
+
+
+@pytest.mark.slow
+def test_kill_then_resume_gives_the_same_losses(trained, tmp_path):
+    reference_cfg, _ = trained
+    cfg = small_config(str(tmp_path), name="killed")
+    cfg.data.dir = reference_cfg.data.dir  # the same dataset
+    cmd = [sys.executable, "train.py", "--config", "configs/debug.py"] + overrides(cfg)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    committed = os.path.join(cfg.train.workdir, "checkpoints", str(CKPT_EVERY))
+    deadline = time.time() + 300
+    while not os.path.exists(os.path.join(committed, "commit_success.txt")):
+        assert proc.poll() is None, proc.stderr.read()
+        assert time.time() < deadline, "no checkpoint appeared"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    logged = log_lib.read_metrics(cfg.train.workdir)
+    assert logged[-1]["step"] < STEPS, "the run finished before it was killed"
+    resumed = subprocess.run(cmd + ["--config.train.resume=True"], cwd=ROOT, env=env,
+                             capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    got = log_lib.read_metrics(cfg.train.workdir)
+    want = log_lib.read_metrics(reference_cfg.train.workdir)
+    assert [r["step"] for r in got] == [r["step"] for r in want]
+    np.testing.assert_allclose([r["loss"] for r in got], [r["loss"] for r in want], rtol=1e-5)
+    np.testing.assert_allclose([r["grad_norm"] for r in got], [r["grad_norm"] for r in want],
+                               rtol=1e-4)
+
+
+SHARDED_SCRIPT = r"""
+import os, sys, json
+sys.path.insert(0, {root!r})
+import jax, numpy as np
+from configs import debug
+from freqfm_jax.train import loop
+assert len(jax.devices()) == 8, jax.devices()
+losses = {{}}
+for n in (1, 8):
+    cfg = debug.get_config("freqfm")
+    cfg.data.dir = {data!r}
+    run = loop.prepare_run(cfg, devices=jax.devices()[:n])
+    state, out = run["state"], []
+    for _ in range(3):
+        batch = jax.device_put(run["data"].sampler.next_batch(),
+                               jax.sharding.NamedSharding(run["mesh"],
+                                                          jax.sharding.PartitionSpec(("data", "fsdp"))))
+        state, m = run["step_fn"](state, batch, run["power"])
+        out.append(float(m["loss"]))
+    losses[n] = out
+print(json.dumps(losses))
+"""
+
+
+@pytest.mark.slow
+def test_sharded_step_matches_one_device(trained):
+    cfg, _ = trained
+    env = dict(os.environ, JAX_PLATFORMS="cpu",
+               XLA_FLAGS="--xla_force_host_platform_device_count=8")
+    script = SHARDED_SCRIPT.format(root=ROOT, data=cfg.data.dir)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    losses = json.loads(proc.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(losses["8"], losses["1"], rtol=1e-5)
+    assert losses["1"][0] != losses["1"][1]

@@ -1,0 +1,26 @@
+"""Train a FreqFM (or baseline) action expert.
+
+    python train.py --config configs/libero.py[:VARIANT[,BACKBONE]] [--config.FIELD=VALUE ...]
+
+Fields are documented in freqfm_jax/config.py. The run writes workdir/{checkpoints, assets,
+metrics.jsonl, export}; --config.train.resume=True continues it where it stopped.
+"""
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/libero.py", "experiment config",
+                                          lock_config=True)
+
+
+def main(argv):
+    del argv
+    from freqfm_jax.train import loop  # after flag parsing: JAX starts only for a valid run
+
+    result = loop.train(_CONFIG.value)
+    print(f"trained {result['step']} steps; workdir {result['workdir']}")
+    if "export" in result:
+        print(f"inference bundle: {result['export']}")
+
+
+if __name__ == "__main__":
+    app.run(main)
