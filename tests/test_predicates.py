@@ -1,0 +1,171 @@
+"""LIBERO predicates on constructed states (plain MuJoCo), plus one jitted MJX success check."""
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from freqfm_jax.sim import objects, physics, predicates as P, scenes, tasks
+
+TOP = physics.TABLE_HEIGHT
+SINK = 0.0005  # a resting contact penetrates slightly; mj_forward reports dist < 0
+
+
+def _bid(m, n):
+    return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
+
+
+def _qadr(m, joint):
+    return m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, joint)]
+
+
+def _place(m, d, name, pos):
+    a = _qadr(m, f"{name}_free")
+    d.qpos[a:a + 3] = pos
+    d.qpos[a + 3:a + 7] = (1, 0, 0, 0)
+
+
+def _state(scene, placements, joints=()):
+    m = scenes.standalone_model(scene)
+    d = mujoco.MjData(m)
+    for i, (_, n) in enumerate(scenes.FREE_OBJECTS[scene]):  # park everything apart
+        _place(m, d, n, (0.35, -0.5 + 0.2 * i, TOP - SINK))
+    for n, p in placements.items():
+        _place(m, d, n, p)
+    for j, v in joints:
+        d.qpos[_qadr(m, j)] = v
+    mujoco.mj_forward(m, d)
+    return m, d, P.from_mujoco(d)
+
+
+def _site(m, d, name):
+    return d.site_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name)]
+
+
+def _bowl_on_plate(dz=0.0, dx=0.0):
+    plate_top = TOP + 2 * objects.PLATE_HALF_Z
+    return {"plate_1": (0.0, 0.1, TOP - SINK),
+            "akita_black_bowl_1": (dx, 0.1, plate_top - 2 * SINK + dz)}
+
+
+def test_on_object():
+    for dz, dx, want in ((0.0, 0.0, True), (0.10, 0.0, False), (0.0, 0.04, False),
+                         (0.0, 0.02, True)):
+        m, d, s = _state("kitchen_table", _bowl_on_plate(dz, dx))
+        got = P.on_object(s, m.geom_bodyid, _bid(m, "akita_black_bowl_1"), _bid(m, "plate_1"))
+        assert bool(got) == want, (dz, dx)
+    # the reverse relation fails: the plate is below the bowl
+    m, d, s = _state("kitchen_table", _bowl_on_plate())
+    assert not P.on_object(s, m.geom_bodyid, _bid(m, "plate_1"), _bid(m, "akita_black_bowl_1"))
+
+
+def _region_term(m, scene, spec):
+    kind, a, b, site, size, parent, qadr, thr = tasks.compile_term(m, scene, spec)
+    return kind, a, site, size, parent
+
+
+@pytest.mark.parametrize("scene,obj,region", [
+    ("kitchen_table", "akita_black_bowl_1", "flat_stove_1_cook_region"),
+    ("kitchen_table", "akita_black_bowl_2", "wooden_cabinet_1_top_side"),
+    ("kitchen_goal", "wine_bottle_1", "wine_rack_1_top_region"),
+    ("kitchen_goal", "wine_bottle_1", "wooden_cabinet_1_top_side"),
+    ("kitchen_goal", "plate_1", "main_table_stove_front_region"),
+])
+def test_on_region(scene, obj, region):
+    m0 = scenes.standalone_model(scene)
+    d0 = mujoco.MjData(m0)
+    mujoco.mj_forward(m0, d0)
+    r = scenes.regions(scene)[region]
+    site = d0.site_xpos[mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_SITE, r.site)]
+    # the supporting surface: the site's centre plane, except the cook region (burner centre)
+    surface = site[2] + (objects.BURNER_HALF[2] if region == "flat_stove_1_cook_region" else 0.0)
+    on = (site[0], site[1], surface - SINK)
+    for pos, want in ((on, True), ((on[0], on[1], on[2] + 0.05), False),
+                      ((on[0] + 0.3, on[1], TOP - SINK), False)):
+        m, d, s = _state(scene, {obj: pos})
+        kind, a, sid, ssize, parent = _region_term(m, scene, ("on", obj, region))
+        assert kind == P.KIND_INDEX["on_region"]
+        got = P.on_region(s, m.geom_bodyid, a, sid, ssize, parent)
+        assert bool(got) == want, (pos, region)
+
+
+def test_in_drawer_region():
+    scene = "kitchen_goal"
+    joint = "wooden_cabinet_1_top_level"
+    m0, d0, _ = _state(scene, {}, ((joint, 0.15),))
+    region = scenes.regions(scene)["wooden_cabinet_1_top_region"]
+    c = _site(m0, d0, region.site)
+    floor = TOP + objects.DRAWER_LEVELS["top"] + 2 * objects.DRAWER_FLOOR_HALF_Z
+    inside = (c[0], c[1], floor - SINK)
+    for pos, want in ((inside, True), ((c[0], c[1] + 0.3, TOP - SINK), False),
+                      ((c[0], c[1], floor + 0.08), False)):
+        m, d, s = _state(scene, {"akita_black_bowl_1": pos}, ((joint, 0.15),))
+        kind, a, sid, ssize, parent = _region_term(m, scene,
+                                                   ("in", "akita_black_bowl_1", region.site))
+        assert kind == P.KIND_INDEX["in_region"] and parent == -1
+        assert bool(P.in_region(s, a, sid, ssize)) == want, pos
+
+
+@pytest.mark.parametrize("q,open_,close", [(0.15, True, False), (0.145, True, False),
+                                           (0.0, False, True), (0.1, False, False)])
+def test_open_close_drawer(q, open_, close):
+    assert bool(P.is_open(jnp.float32(q))) == open_
+    assert bool(P.is_close(jnp.float32(q))) == close
+
+
+@pytest.mark.parametrize("q,on,off", [(0.6, True, False), (0.5, True, False), (0.0, False, True),
+                                      (0.3, False, False), (2.0, True, False)])
+def test_knob(q, on, off):
+    assert bool(P.turn_on(jnp.float32(q))) == on
+    assert bool(P.turn_off(jnp.float32(q))) == off
+
+
+def test_task_success_on_constructed_states():
+    """success_from_state over every goal task: exactly the ones the state satisfies hold."""
+    scene = "kitchen_goal"
+    m = scenes.standalone_model(scene)
+    goals = tasks.goal_table(m)
+    ids = [t.id for t in tasks.tasks_of_scene(scene)]
+    bowl_top = TOP + 2 * objects.PLATE_HALF_Z - 2 * SINK
+    bowl_xy = (0.0, 0.1)
+    cheese = (bowl_xy[0], bowl_xy[1], bowl_top + 2 * objects.BOWL_BASE_HALF_Z - SINK)
+    knob = "flat_stove_1_knob"
+    cases = [
+        ({"plate_1": (0.0, 0.1, TOP - SINK), "akita_black_bowl_1": (0.0, 0.1, bowl_top),
+          "cream_cheese_1": cheese}, ((knob, 0.7),),
+         {"put_the_bowl_on_the_plate", "put_the_cream_cheese_in_the_bowl", "turn_on_the_stove"}),
+        ({}, (("wooden_cabinet_1_middle_level", 0.15),),
+         {"open_the_middle_drawer_of_the_cabinet"}),
+        ({}, (), set()),
+    ]
+    for placements, joints, want in cases:
+        _, _, s = _state(scene, placements, joints)
+        got = {tasks.get(i).name for i in ids if bool(tasks.success_from_state(goals, s, i))}
+        assert got == want
+
+
+@pytest.fixture(scope="session")
+def mjx_goal_scene():
+    m = scenes.standalone_model("kitchen_goal")
+    return m, mjx.put_model(m), jax.jit(mjx.forward)
+
+
+def test_success_jitted_on_mjx(mjx_goal_scene):
+    m, mx, forward = mjx_goal_scene
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(tasks.initial_qpos(m, 18, jax.random.key(0)))
+    bowl = _qadr(m, "akita_black_bowl_1_free")
+    plate = _qadr(m, "plate_1_free")
+    # set the bowl onto the plate
+    d.qpos[bowl:bowl + 3] = d.qpos[plate:plate + 3] + [0, 0, 2 * objects.PLATE_HALF_Z - 0.0035]
+    dx = forward(mx, mjx.put_data(m, d))
+    goals = tasks.goal_table(m)
+    ids = jnp.array([t.id for t in tasks.tasks_of_scene("kitchen_goal")])
+    got = jax.vmap(lambda i: tasks.success(goals, dx, i))(ids)
+    want = [tasks.get(int(i)).name == "put_the_bowl_on_the_plate" for i in ids]
+    np.testing.assert_array_equal(np.asarray(got), want)
+    # at the untouched initial layout nothing is solved
+    d.qpos[:] = np.asarray(tasks.initial_qpos(m, 18, jax.random.key(0)))
+    dx = forward(mx, mjx.put_data(m, d))
+    assert not np.asarray(jax.vmap(lambda i: tasks.success(goals, dx, i))(ids)).any()

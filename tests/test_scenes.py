@@ -1,0 +1,87 @@
+"""Scenes: compile in MuJoCo and MJX, only MJX-supported pairs, objects settle, object-state rows."""
+import jax
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from mujoco.mjx._src import collision_driver
+
+from freqfm_jax import embodiment
+from freqfm_jax.sim import objects, physics, scenes, tasks
+
+
+@pytest.mark.parametrize("scene", scenes.SCENES)
+def test_scene_compiles_and_survives_put_model(scene):
+    m = scenes.standalone_model(scene)
+    assert m.npair == len(scenes.pairs(scene))
+    mjx.put_model(m)
+    # every enabled pair (explicit or by bits) has an MJX collision function
+    for g1, g2, _ in collision_driver.geom_pairs(m):
+        assert collision_driver.has_collision_fn(m.geom_type[g1], m.geom_type[g2]), (
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g1),
+            mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g2))
+
+
+@pytest.mark.parametrize("scene", scenes.SCENES)
+def test_no_bit_contacts_among_scene_geoms(scene):
+    """Scene geoms never collide with each other through contype/conaffinity, only via <pair>."""
+    m = scenes.standalone_model(scene)
+    assert not any(ip < 0 for _, _, ip in collision_driver.geom_pairs(m))
+    assert np.all(m.geom_contype == 0)
+    assert set(np.unique(m.geom_conaffinity)) <= {0, objects.ROBOT_BIT}
+
+
+@pytest.mark.parametrize("scene", scenes.SCENES)
+def test_full_world_builds(scene):
+    world = pytest.importorskip("freqfm_jax.sim.world")
+    m = world.build_model(scene)  # runs check_mjx (put_model + pair check)
+    for g1, g2, _ in collision_driver.geom_pairs(m):
+        assert collision_driver.has_collision_fn(m.geom_type[g1], m.geom_type[g2])
+
+
+@pytest.mark.parametrize("task", tasks.TASKS, ids=lambda t: f"{t.id}")
+def test_objects_settle_on_initial_layout(task):
+    m = scenes.standalone_model(task.scene)
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(tasks.initial_qpos(m, task.id, jax.random.key(3)))
+    mujoco.mj_forward(m, d)
+    ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
+           for _, n in scenes.FREE_OBJECTS[task.scene]]
+    start = d.xpos[ids].copy()
+    for _ in range(int(round(1.0 / m.opt.timestep))):
+        mujoco.mj_step(m, d)
+    end = d.xpos[ids]
+    assert np.all(np.isfinite(d.qpos))
+    # settled within a few mm of where they were placed (PLACE_CLEARANCE drop included)
+    assert np.abs(end[:, :2] - start[:, :2]).max() < 0.005
+    assert np.abs(end[:, 2] - (start[:, 2] - tasks.PLACE_CLEARANCE)).max() < 0.004
+    assert np.all(end[:, 2] > physics.TABLE_HEIGHT - 0.003)
+    assert np.abs(d.qvel).max() < 0.05
+
+
+@pytest.mark.parametrize("scene", scenes.SCENES)
+def test_object_state_rows(scene):
+    m = scenes.standalone_model(scene)
+    d = mujoco.MjData(m)
+    slots = scenes.object_slots(scene)
+    top = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "wooden_cabinet_1_top_level")
+    d.qpos[m.jnt_qposadr[top]] = 0.12
+    mujoco.mj_forward(m, d)
+    s = np.asarray(scenes.object_state(m, d, scene))
+    assert s.shape == (embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)
+    mask = np.asarray(embodiment.object_mask(s))
+    assert mask.sum() == len(slots) and mask[:len(slots)].all()
+    assert np.all(s[len(slots):] == 0)
+    for i, (body, joint, cat) in enumerate(slots):
+        b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+        np.testing.assert_allclose(s[i, :3], d.xpos[b], atol=1e-6)
+        np.testing.assert_allclose(s[i, 3:7], d.xquat[b], atol=1e-6)
+        onehot = s[i, 8:8 + embodiment.NUM_OBJECT_CATEGORIES]
+        assert onehot.sum() == 1 and onehot[objects.CATEGORY_INDEX[cat]] == 1
+    row = [b for b, _, _ in slots].index("wooden_cabinet_1_top")
+    assert s[row, 7] == pytest.approx(0.12)
+    # the open drawer's body moved 12 cm towards the robot (-x at yaw 0)
+    closed = [f for c, f, off, _ in scenes.FIXTURES[scene] if f == scenes.CABINET]
+    assert closed
+    cab = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, scenes.CABINET)
+    assert s[row, 0] == pytest.approx(d.xpos[cab][0] - 0.12, abs=1e-6)
