@@ -1,0 +1,161 @@
+"""Task registry: exact LIBERO instructions, layouts (bounded noise, no overlaps), seed splits."""
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from freqfm_jax.sim import objects, scenes, tasks
+
+SPATIAL = [
+    "pick up the black bowl between the plate and the ramekin and place it on the plate",
+    "pick up the black bowl next to the ramekin and place it on the plate",
+    "pick up the black bowl from table center and place it on the plate",
+    "pick up the black bowl on the cookie box and place it on the plate",
+    "pick up the black bowl in the top drawer of the wooden cabinet and place it on the plate",
+    "pick up the black bowl on the ramekin and place it on the plate",
+    "pick up the black bowl next to the cookie box and place it on the plate",
+    "pick up the black bowl on the stove and place it on the plate",
+    "pick up the black bowl next to the plate and place it on the plate",
+    "pick up the black bowl on the wooden cabinet and place it on the plate",
+]
+GOAL = [
+    "open the middle drawer of the cabinet",
+    "put the bowl on the stove",
+    "put the wine bottle on top of the cabinet",
+    "open the top drawer and put the bowl inside",
+    "put the bowl on top of the cabinet",
+    "push the plate to the front of the stove",
+    "put the cream cheese in the bowl",
+    "turn on the stove",
+    "put the bowl on the plate",
+    "put the wine bottle on the rack",
+]
+
+
+def test_instructions_exact_and_registry():
+    assert [t.instruction for t in tasks.tasks_of_suite("spatial")] == SPATIAL
+    assert [t.instruction for t in tasks.tasks_of_suite("goal")] == GOAL
+    assert [tasks.instruction(i) for i in range(20)] == SPATIAL + GOAL
+    assert [t.id for t in tasks.TASKS] == list(range(20))
+    assert {t.max_steps for t in tasks.tasks_of_suite("spatial")} == {220}
+    assert {t.max_steps for t in tasks.tasks_of_suite("goal")} == {300}
+    assert all(t.goal == (("on", "akita_black_bowl_1", "plate_1"),)
+               for t in tasks.tasks_of_suite("spatial"))
+    with pytest.raises(ValueError, match="task_id"):
+        tasks.get(20)
+    with pytest.raises(ValueError, match="suite"):
+        tasks.tasks_of_suite("libero_99")
+
+
+def test_seeds_disjoint():
+    seen = {}
+    for t, split in itertools.product(tasks.TASKS, tasks.SPLITS):
+        s = tasks.seeds(t.id, split, tasks.SEEDS_PER_TASK)
+        rng = {"demo": tasks.DEMO_SEEDS, "validation": tasks.VALIDATION_SEEDS,
+               "test": tasks.TEST_SEEDS}[split]
+        assert s.min() >= rng.start and s.max() < rng.stop
+        for x in s:
+            assert x not in seen
+            seen[int(x)] = (t.id, split)
+    ev = tasks.eval_seeds(3)
+    assert ev.shape == (50,) and ev.tolist() == tasks.eval_seeds(3).tolist()
+    assert not set(ev.tolist()) & set(range(tasks.DEMO_SEEDS.start, tasks.DEMO_SEEDS.stop))
+    with pytest.raises(ValueError):
+        tasks.eval_seeds(3, "demo")
+
+
+def _free_positions(m, qpos, scene):
+    out = {}
+    for _, n in scenes.FREE_OBJECTS[scene]:
+        a = m.jnt_qposadr[scenes._id(m, 3, f"{n}_free")]  # mjOBJ_JOINT = 3
+        out[n] = np.asarray(qpos[a:a + 3])
+    return out
+
+
+@pytest.mark.parametrize("scene", scenes.SCENES)
+def test_noise_bounded_and_jittable(scene):
+    m = scenes.standalone_model(scene)
+    lay = tasks.LAYOUTS[scene]
+    sample = jax.jit(jax.vmap(lambda i, k: tasks.initial_qpos(m, i, k, scene=scene)))
+    for row, t in enumerate(tasks.tasks_of_scene(scene)):
+        keys = jax.random.split(jax.random.key(t.id), 64)
+        q = np.asarray(sample(jnp.full((64,), t.id), keys))
+        names = [n for _, n in scenes.FREE_OBJECTS[scene]]
+        for j, n in enumerate(names):
+            a = m.jnt_qposadr[scenes._id(m, 3, f"{n}_free")]
+            dev = q[:, a:a + 2] - lay["pos"][row, j, :2]
+            sup = lay["support"][row, j]
+            bound = lay["noise"][row, j] + (lay["noise"][row, sup] if sup >= 0 else 0.0)
+            assert np.abs(dev).max() <= bound + 1e-6
+            assert np.abs(dev).max() > 0.3 * bound  # the noise is actually applied
+            np.testing.assert_allclose(q[:, a + 2], lay["pos"][row, j, 2], atol=1e-6)
+        # same key, same state
+        q2 = np.asarray(sample(jnp.full((64,), t.id), keys))
+        np.testing.assert_array_equal(q, q2)
+
+
+def _footprints(scene, m, qpos, task):
+    """name -> (xmin, xmax, ymin, ymax, zmin, zmax) of free objects and fixtures' parts."""
+    boxes = {}
+    cats = {n: c for c, n in scenes.FREE_OBJECTS[scene]}
+    for n, p in _free_positions(m, qpos, scene).items():
+        (hx, hy), h = objects.FOOTPRINT[cats[n]]
+        boxes[n] = (p[0] - hx, p[0] + hx, p[1] - hy, p[1] + hy, p[2], p[2] + h)
+    for cat, n, off, _ in scenes.FIXTURES[scene]:
+        x, y = scenes.world_xy(off)
+        z = tasks.physics.TABLE_HEIGHT
+        if cat == "wooden_cabinet":
+            hx, hy = objects.CABINET_HALF
+            boxes[n] = (x - hx, x + hx, y - hy, y + hy, z, z + objects.CABINET_HEIGHT)
+        elif cat == "flat_stove":
+            bx, (hx, hy, hz) = x + objects.BURNER_OFFSET_X, objects.BURNER_HALF
+            boxes[n] = (bx - hx, bx + hx, y - hy, y + hy, z, z + 2 * hz)
+            boxes[n + "_knob"] = (x - 0.03, x + 0.03, y - 0.03, y + 0.03, z, z + 0.05)
+        elif cat == "wine_rack":
+            h = objects.RACK_HALF
+            boxes[n] = (x - h, x + h, y - h, y + h, z, z + objects.RACK_HEIGHT + 0.01)
+    return boxes
+
+
+@pytest.mark.parametrize("task", tasks.TASKS, ids=lambda t: f"{t.id}")
+def test_initial_layouts_do_not_overlap(task):
+    m = scenes.standalone_model(task.scene)
+    for seed in tasks.eval_seeds(task.id, n=4):
+        q = np.asarray(tasks.initial_qpos(m, task.id, jax.random.key(int(seed))))
+        boxes = _footprints(task.scene, m, q, task)
+        for (a, ba), (b, bb) in itertools.combinations(boxes.items(), 2):
+            overlap = all(min(ba[2 * k + 1], bb[2 * k + 1]) - max(ba[2 * k], bb[2 * k]) > 1e-4
+                          for k in range(3))
+            assert not overlap, (task.name, a, b)
+
+
+def test_stacked_and_fixture_placements():
+    m = scenes.standalone_model("kitchen_table")
+    cab = scenes.FIXTURES["kitchen_table"][0]
+    for t in tasks.tasks_of_suite("spatial"):
+        q = np.asarray(tasks.initial_qpos(m, t.id, jax.random.key(0)))
+        p = _free_positions(m, q, "kitchen_table")
+        layout = dict(t.layout)
+        for n, pl in layout.items():
+            if pl == ("fixture", "wooden_cabinet_1_top_side"):
+                assert p[n][2] == pytest.approx(0.9 + objects.CABINET_HEIGHT + 0.002)
+                assert abs(p[n][0] - cab[2][0]) < 0.011
+            if pl[0] == "on":
+                assert abs(p[n][0] - p[pl[1]][0]) <= 0.5 * tasks.NOISE + 1e-6
+    top = m.jnt_qposadr[scenes._id(m, 3, "wooden_cabinet_1_top_level")]
+    q = np.asarray(tasks.initial_qpos(m, 4, jax.random.key(0)))
+    assert q[top] == pytest.approx(0.15)
+    assert np.asarray(tasks.initial_qpos(m, 0, jax.random.key(0)))[top] == 0.0
+    with pytest.raises(ValueError, match="not a task of scene"):
+        tasks.initial_qpos(m, 12, jax.random.key(0))
+
+
+def test_goal_table_shapes():
+    for scene in scenes.SCENES:
+        m = scenes.standalone_model(scene)
+        g = tasks.goal_table(m)
+        n = len(tasks.tasks_of_scene(scene))
+        assert g.kind.shape == (n, tasks.MAX_GOAL_TERMS) and g.mask.shape == g.kind.shape
+        assert np.asarray(g.mask).sum() == sum(len(t.goal) for t in tasks.tasks_of_scene(scene))
