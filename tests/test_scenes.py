@@ -1,4 +1,4 @@
-"""Scenes: compile in MuJoCo and MJX, only MJX-supported pairs, objects settle, object-state rows."""
+"""Scenes: compile in MuJoCo and MJX, MJX-supported pairs only, objects settle, object rows."""
 import jax
 import mujoco
 import numpy as np

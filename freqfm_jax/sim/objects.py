@@ -243,8 +243,9 @@ def wine_rack(name, pos, yaw=0.0):
 def wooden_cabinet(name, pos, yaw=0.0):
     """LIBERO's wooden cabinet: a fixed carcass with a top surface and 3 sliding drawers.
 
-    Drawer `level` in (top, middle, bottom): body `{name}_{level}`, slide joint `{name}_{level}_level`
-    (q in DRAWER_RANGE, + = open, pulled along the cabinet's -x), handle geom `{name}_{level}_handle`,
+    Drawer `level` in (top, middle, bottom): body `{name}_{level}`, slide joint
+    `{name}_{level}_level` (q in DRAWER_RANGE, + = open, pulled along the cabinet's -x), handle
+    geom `{name}_{level}_handle`,
     interior site `{name}_{level}_region`. The top surface site is `{name}_top_side`.
     """
     rgba = "0.42 0.26 0.14 1"
@@ -287,7 +288,8 @@ def wooden_cabinet(name, pos, yaw=0.0):
         for s in (-1, 1):  # visual standoffs
             dg.append(_box(f"{d}_standoff{'lr'[s > 0]}", (-hx - HANDLE_OFFSET / 2, s * 0.032, hz),
                            (HANDLE_OFFSET / 2, 0.004, 0.004), "0.75 0.75 0.78 1", group=1))
-        region = (f'<site name="{d}_region" type="box" pos="0 0 {z0 + 2 * DRAWER_FLOOR_HALF_Z + 0.03:g}" '
+        rz = z0 + 2 * DRAWER_FLOOR_HALF_Z + 0.03
+        region = (f'<site name="{d}_region" type="box" pos="0 0 {rz:g}" '
                   f'size="{ix:g} {iy:g} 0.03" rgba="0 0 1 0"/>')
         drawers.append(
             f'<body name="{d}">\n    <joint name="{d}_level" type="slide" axis="-1 0 0" '

@@ -63,7 +63,7 @@ TABLE_REGION_HALF_Z = 0.001
 
 @dataclasses.dataclass(frozen=True)
 class Region:
-    """A LIBERO region: a box site, the body it must touch (or None), the joint it opens (or None)."""
+    """A LIBERO region: a box site, the body it must touch and the joint it opens (or None)."""
     site: str
     parent: str | None
     joint: str | None = None

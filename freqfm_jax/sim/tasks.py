@@ -300,7 +300,8 @@ def _local_index(scene, task_id):
     ids = np.array([t.id for t in tasks_of_scene(scene)])
     if isinstance(task_id, (int, np.integer)):
         if int(task_id) not in ids:
-            raise ValueError(f"task {task_id} is not a task of scene {scene!r} (ids {ids.tolist()})")
+            raise ValueError(f"task {task_id} is not a task of scene {scene!r} "
+                             f"(ids {ids.tolist()})")
     lut = np.zeros(len(TASKS), np.int32)
     lut[ids] = np.arange(len(ids))
     return jnp.asarray(lut)[jnp.clip(task_id, 0, len(TASKS) - 1)]
