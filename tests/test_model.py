@@ -151,18 +151,39 @@ def test_guided_velocity_fn_is_cond_and_uncond_in_one_pass(model):
         velocity_fn = make_velocity_fn(m, obs, guided=True)
         return velocity_fn(jnp.concatenate([z, z]), jnp.concatenate([t, t]))
 
-    @nnx.jit
-    def plain(m, obs, z, t):
-        return make_velocity_fn(m, obs, guided=False)(z, t)
-
     both = guided(model, obs, z, t)
     assert both.shape == (2 * B, c.horizon, c.action_dim)
     cond = full_pass(model, obs, z, t, jnp.zeros((B,), bool))
     uncond = full_pass(model, obs, z, t, jnp.ones((B,), bool))
     np.testing.assert_allclose(both[:B], cond, atol=2e-5, rtol=2e-5)
     np.testing.assert_allclose(both[B:], uncond, atol=2e-5, rtol=2e-5)
-    np.testing.assert_allclose(plain(model, obs, z, t), cond, atol=2e-5, rtol=2e-5)
     assert nnx.eval_shape(doubled_cache, model, obs).k.shape[0] == 2 * B
+
+
+def test_velocity_fn_runs_inside_a_jitted_scan_of_merged_state():
+    """The sampler's usage: split once, merge inside jit, Euler steps under lax.scan."""
+    model = build(tiny_config("pi05"))
+    c = model.config
+    obs = make_obs(c)
+    graphdef, params = nnx.split(model)
+    num_steps = 3
+
+    @jax.jit
+    def euler(params, obs, z0):
+        velocity_fn = make_velocity_fn(nnx.merge(graphdef, params), obs, guided=False)
+
+        def step(z, i):
+            t = jnp.full((z.shape[0],), i / num_steps)
+            return z + velocity_fn(z, t) / num_steps, None
+
+        return jax.lax.scan(step, z0, jnp.arange(num_steps))[0]
+
+    z0, _ = make_suffix(c)
+    z = z0
+    for i in range(num_steps):  # the same integration, eagerly, against the full pass
+        t = jnp.full((B,), i / num_steps)
+        z = z + full_pass(model, obs, z, t, jnp.zeros((B,), bool)) / num_steps
+    np.testing.assert_allclose(euler(params, obs, z0), z, atol=1e-4, rtol=1e-4)
 
 
 def _param_paths(model):
@@ -209,6 +230,10 @@ def test_flops_per_sample_matches_xla_cost_analysis():
         cfg = dataclasses.replace(base, backbone=backbone)
         graphdef, params = nnx.split(build(cfg))
         obs = make_obs(cfg)
+        # NaN in absent object slots must not reach the gradients (checked on "train" below).
+        absent = ~embodiment.object_mask(obs["object_state"])
+        obs["object_state"] = jnp.where(absent[..., None] & (jnp.arange(cfg.object_features) < 3),
+                                        jnp.nan, obs["object_state"])
         z, t = make_suffix(cfg)
         drop = jnp.zeros((B,), bool)
         forward = lambda p: nnx.merge(graphdef, p)(obs, z, t, drop)  # noqa: E731
@@ -224,8 +249,12 @@ def test_flops_per_sample_matches_xla_cost_analysis():
         }
         for name in passes:
             fn, arg, analytic = fns[name]
-            measured = jax.jit(fn).lower(arg).compile().cost_analysis()["flops"] / B
+            compiled = jax.jit(fn).lower(arg).compile()
+            measured = compiled.cost_analysis()["flops"] / B
             assert measured == pytest.approx(analytic, rel=0.15), (backbone, name)
+            if name == "train":
+                grads = compiled(arg)
+                assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
 
 
 def test_from_config_and_validation():

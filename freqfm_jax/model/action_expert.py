@@ -277,8 +277,10 @@ class ActionExpert(nnx.Module):
         self._check_prefix_obs(obs, drop_mask)
         objects = obs["object_state"]
         object_mask = embodiment.object_mask(objects)
+        # where, not multiply: an absent slot may hold anything (even NaN) and must not leak into
+        # the output or, through the projection's kernel gradient, into the parameters.
+        objects = jnp.where(object_mask[..., None], objects, 0.0)
         obj = self.object_in_proj(objects).astype(jnp.float32) + self.object_slot_embed[...]
-        # where, not multiply: an absent slot may hold anything (even NaN) and must not leak.
         obj = jnp.where(object_mask[..., None], obj, 0.0)
         parts = [self.token_embed(obs["tokens"]).astype(jnp.float32), obj]
         masks = [obs["token_mask"].astype(bool), object_mask]
