@@ -25,11 +25,17 @@ from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
 
 
-def load_config(path, arg):
+def load_config(path, arg, sets=()):
+    """The config of `path:arg` with `--set group.field=value` overrides applied."""
     spec = importlib.util.spec_from_file_location("cfg", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.get_config(arg)
+    cfg = module.get_config(arg)
+    for item in sets:
+        field, value = item.split("=", 1)
+        group, name = field.split(".")
+        cfg[group][name] = type(cfg[group][name])(value)
+    return cfg
 
 
 def random_batch(cfg, vocab_size, batch, rng):
@@ -47,7 +53,7 @@ def random_batch(cfg, vocab_size, batch, rng):
 
 
 def bench_variant(variant, args, steps):
-    cfg = load_config(args.config, f"{variant},{args.backbone}")
+    cfg = load_config(args.config, f"{variant},{args.backbone}", args.set)
     cfg.data.batch_size = args.batch
     tokenizer = Tokenizer.load()
     mesh = sharding.make_mesh(cfg.train)
@@ -94,6 +100,7 @@ def main():
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--backbone", default="pi0")
     p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--set", action="append", default=[], help="group.field=value override")
     args = p.parse_args()
     results = [bench_variant(v, args, args.steps) for v in ("temporal", "freqfm")]
     # A second pass of each: a difference smaller than this spread is noise.
@@ -103,7 +110,7 @@ def main():
             for r in results]
     common.print_table(
         f"train step, {args.backbone}, batch {args.batch}, {len(jax.devices())}x "
-        f"{common.device_name()}",
+        f"{common.device_name()} {' '.join(args.set)}",
         ["variant", "step ms (median)", "samples/s", "MFU (bf16 peak)", "compile s",
          "GFLOP/sample"], rows)
     by = {}
