@@ -60,8 +60,8 @@ def _cameras() -> str:
     z = physics.TABLE_HEIGHT
     # agentview: in front of the table, looking back at the robot and down at the table (LIBERO's
     # agentview sits at about (0.66, 0, 1.61) in its table frame).
-    return (f'<camera name="{AGENTVIEW_CAMERA}" mode="fixed" pos="{cx + 1.0:g} {cy:g} {z + 0.55:g}" '
-            f'xyaxes="0 1 0 -0.447 0 0.894" fovy="45"/>\n'
+    return (f'<camera name="{AGENTVIEW_CAMERA}" mode="fixed" pos="{cx + 0.9:g} {cy:g} {z + 0.85:g}" '
+            f'xyaxes="0 1 0 -0.539 0 0.842" fovy="50"/>\n'
             f'<camera name="{FRONTVIEW_CAMERA}" mode="fixed" pos="{cx + 1.5:g} {cy:g} {z + 0.35:g}" '
             f'xyaxes="0 1 0 -0.2 0 0.98" fovy="45"/>')
 

@@ -1,0 +1,88 @@
+"""Render a recorded episode (qpos sequence) to GIF / MP4 with mujoco.Renderer on the CPU.
+
+MuJoCo picks its GL backend when it is first imported, from MUJOCO_GL; this module sets
+MUJOCO_GL=egl if nothing chose one yet. If no GL context can be made, `render_episode` raises a
+RuntimeError saying so (set MUJOCO_GL=osmesa for software rendering).
+"""
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from freqfm_jax.sim import world  # noqa: E402
+
+
+def make_renderer(model: mujoco.MjModel, size=(256, 256)) -> mujoco.Renderer:
+    """A mujoco.Renderer of `size` (width, height); RuntimeError if no GL backend works."""
+    width, height = int(size[0]), int(size[1])
+    if width <= 0 or height <= 0:
+        raise ValueError(f"size must be positive (width, height), got {size}")
+    try:
+        return mujoco.Renderer(model, height=height, width=width)
+    except Exception as e:  # GL missing / no display: one clear error for callers and tests
+        raise RuntimeError(
+            f"no OpenGL context for mujoco.Renderer (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}): "
+            f"{type(e).__name__}: {e}. Install EGL (libegl1) or OSMesa (libosmesa6) and set "
+            "MUJOCO_GL=egl or MUJOCO_GL=osmesa before importing mujoco.") from e
+
+
+def render_frames(model: mujoco.MjModel, qpos_seq, camera=None, size=(256, 256)) -> np.ndarray:
+    """qpos_seq [T, nq] -> uint8 frames [T, height, width, 3] (camera: name or id; default
+    world.AGENTVIEW_CAMERA when the model has it, else the free camera)."""
+    qpos_seq = np.asarray(qpos_seq, dtype=np.float64)
+    if qpos_seq.ndim != 2 or qpos_seq.shape[1] != model.nq:
+        raise ValueError(f"qpos_seq must be [T, nq={model.nq}], got {qpos_seq.shape}")
+    if camera is None and mujoco.mj_name2id(
+            model, mujoco.mjtObj.mjOBJ_CAMERA, world.AGENTVIEW_CAMERA) >= 0:
+        camera = world.AGENTVIEW_CAMERA
+    renderer = make_renderer(model, size)
+    data = mujoco.MjData(model)
+    frames = []
+    try:
+        for qpos in qpos_seq:
+            data.qpos[:] = np.nan_to_num(qpos)
+            mujoco.mj_forward(model, data)
+            if camera is None:
+                renderer.update_scene(data)
+            else:
+                renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render().copy())
+    finally:
+        renderer.close()
+    return np.stack(frames)
+
+
+def write_video(frames, path: str, fps: int = 20) -> str:
+    """frames [T, H, W, 3] uint8 -> GIF (Pillow) or MP4 (imageio, if installed) at `path`."""
+    path = str(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:],
+                       duration=max(1, int(round(1000.0 / fps))), loop=0)
+    elif ext == ".mp4":
+        try:
+            import imageio.v2 as imageio
+        except ImportError as e:
+            raise RuntimeError("MP4 output needs imageio[ffmpeg]; write a .gif instead") from e
+        imageio.mimwrite(path, list(frames), fps=fps)
+    else:
+        raise ValueError(f"video path must end in .gif or .mp4, got {path!r}")
+    return path
+
+
+def render_episode(model: mujoco.MjModel, qpos_seq, path: str, fps: int = 20, camera=None,
+                   size=(256, 256)) -> str:
+    """Render qpos_seq [T, nq] from `camera` and write it to `path` (.gif / .mp4); returns path."""
+    return write_video(render_frames(model, qpos_seq, camera=camera, size=size), path, fps=fps)
+
+
+def qpos_from_states(datas) -> np.ndarray:
+    """A list of mjx.Data / mujoco.MjData (or a stacked mjx.Data with qpos [T, nq]) -> [T, nq]."""
+    if hasattr(datas, "qpos"):
+        return np.asarray(datas.qpos)
+    return np.stack([np.asarray(d.qpos) for d in datas])
