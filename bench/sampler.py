@@ -12,6 +12,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from bench import jax_compat  # noqa: F401  (before flax)
 import jax
 import jax.numpy as jnp
 import numpy as np
