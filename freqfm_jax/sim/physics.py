@@ -4,15 +4,13 @@ World frame: z up, the floor at z = 0, the table top surface at z = TABLE_HEIGHT
 TABLE_CENTER (xy); +x points away from the robot (the robot base sits behind the table at
 x = TABLE_CENTER[0] + ROBOT_BASE_X_OFFSET, like LIBERO's "main_table" layout), +y to the robot's left.
 """
-import numpy as np
-
 # --- World contract (shared with scenes.py / tasks.py) ---------------------------------------
 TABLE_HEIGHT = 0.9  # m, world z of the table top surface (LIBERO's main table offset)
 TABLE_CENTER = (0.0, 0.0)  # m, world xy of the table-top centre
 TABLE_HALF_SIZE = (0.5, 0.6, 0.025)  # m, half extents (x, y, thickness) of the default table top
 ROBOT_BASE_X_OFFSET = -0.66  # m, robot base x relative to TABLE_CENTER (LIBERO's main_table)
-# The base link origin sits this far above the table top (a pedestal under it; robosuite's
-# mounted Panda puts the base ~1 cm above a 0.8 m table top at its base).
+# The base link origin sits this far above the table top (a visual pedestal under it reaches the
+# floor); at LIBERO's home pose the TCP is then ~0.25 m above the table, 0.21 m behind its centre.
 ROBOT_BASE_Z_OFFSET = 0.0
 ROBOT_BASE_POS = (TABLE_CENTER[0] + ROBOT_BASE_X_OFFSET, TABLE_CENTER[1],
                   TABLE_HEIGHT + ROBOT_BASE_Z_OFFSET)
@@ -29,9 +27,7 @@ SOLVER = "Newton"
 SOLVER_ITERATIONS = 5  # few: Newton converges fast; MJX cost scales with it
 LS_ITERATIONS = 8  # line-search iterations
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper
-NCONMAX_HINT = None  # MJX sizes contacts from the model's collision pairs
 GRAVITY = (0.0, 0.0, -9.81)
-# MJX: no warm-start across vmap matters less than determinism; keep the defaults otherwise.
 
 
 def option_xml() -> str:
@@ -39,7 +35,7 @@ def option_xml() -> str:
     g = " ".join(f"{v:g}" for v in GRAVITY)
     return (f'<option timestep="{TIMESTEP:g}" integrator="{INTEGRATOR}" solver="{SOLVER}" '
             f'iterations="{SOLVER_ITERATIONS}" ls_iterations="{LS_ITERATIONS}" cone="{CONE}" '
-            f'gravity="{g}">\n  <flag eulerdamp="disable"/>\n</option>')
+            f'gravity="{g}"/>')
 
 
 def table_top_z() -> float:
@@ -47,4 +43,3 @@ def table_top_z() -> float:
 
 
 __all__ = [n for n in dir() if n.isupper()] + ["option_xml", "table_top_z"]
-_ = np
