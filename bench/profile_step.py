@@ -1,0 +1,90 @@
+"""Where the train step's GPU time goes: a jax.profiler trace of a few steps, kernels aggregated.
+
+    python bench/profile_step.py [--batch 256] [--variant freqfm] [--set group.field=value ...]
+
+Prints the top kernels by total device time and writes the raw trace under --out.
+"""
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench import jax_compat  # noqa: F401  (before flax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from bench import common
+from bench.train_step import load_config, random_batch
+from freqfm_jax import embodiment, flow
+from freqfm_jax.model.tokenizer import Tokenizer
+from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
+
+
+def kernel_table(trace_dir, top):
+    files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True)
+    if not files:
+        print("no perfetto trace found under", trace_dir)
+        return
+    with gzip.open(sorted(files)[-1]) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    pids = {e["pid"]: e["args"]["name"] for e in events
+            if e.get("ph") == "M" and e.get("name") == "process_name"}
+    gpu = {pid for pid, name in pids.items() if "/device:GPU" in name}
+    totals, counts = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and e.get("pid") in gpu:
+            totals[e["name"]] += e.get("dur", 0.0)
+            counts[e["name"]] += 1
+    total = sum(totals.values())
+    rows = [[name[:70], counts[name], f"{us / 1e3:.2f}", f"{100 * us / total:.1f}%"]
+            for name, us in totals.most_common(top)]
+    common.print_table(f"GPU kernels over the traced steps (total {total / 1e3:.1f} ms)",
+                       ["kernel", "calls", "ms", "share"], rows)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--config", default="configs/libero.py")
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--variant", default="freqfm")
+    p.add_argument("--set", action="append", default=[])
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--top", type=int, default=25)
+    p.add_argument("--out", default="/tmp/freqfm_trace")
+    args = p.parse_args()
+    cfg = load_config(args.config, args.variant, args.set)
+    tokenizer = Tokenizer.load()
+    mesh = sharding.make_mesh(cfg.train)
+    model = loop.build_model(cfg, tokenizer, 0)
+    graphdef, _ = nnx.split(model)
+    optimizer = optimizer_lib.make_optimizer(cfg.optim, 10_000)
+    state = step_lib.init_train_state(model, optimizer, cfg.data.horizon, embodiment.ACTION_DIM, 0)
+    step_fn = step_lib.jit_train_step(mesh, state, graphdef=graphdef,
+                                      spec=flow.FlowSpec.from_config(cfg.flow),
+                                      smooth_mask=embodiment.SMOOTH_DIMS, optimizer=optimizer,
+                                      ema_decay=cfg.optim.ema_decay)
+    state = jax.device_put(state, step_lib.state_shardings(mesh, state))
+    power = jnp.ones((cfg.data.horizon, embodiment.ACTION_DIM), jnp.float32)
+    batch = jax.device_put(random_batch(cfg, tokenizer.vocab_size, args.batch,
+                                        np.random.default_rng(0)), sharding.batch_sharding(mesh))
+    for _ in range(5):
+        state, m = step_fn(state, batch, power)
+    jax.block_until_ready(m)
+    jax.profiler.start_trace(args.out, create_perfetto_trace=True)
+    for _ in range(args.steps):
+        state, m = step_fn(state, batch, power)
+    jax.block_until_ready(m)
+    jax.profiler.stop_trace()
+    kernel_table(args.out, args.top)
+
+
+if __name__ == "__main__":
+    main()
