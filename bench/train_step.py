@@ -81,12 +81,15 @@ def bench_variant(variant, args, steps):
     for i in range(5):
         state, m = step_fn(state, batches[i % 4], power)
     jax.block_until_ready(m)
+    # Throughput as the training loop sees it: steps are dispatched back to back (the loop only
+    # blocks when it logs), so host dispatch overlaps device work. Median over 5 windows.
     times = []
-    for i in range(steps):
+    for _ in range(5):
         t = time.perf_counter()
-        state, m = step_fn(state, batches[i % 4], power)
+        for i in range(steps):
+            state, m = step_fn(state, batches[i % 4], power)
         jax.block_until_ready(m)
-        times.append(time.perf_counter() - t)
+        times.append((time.perf_counter() - t) / steps)
     step_s = float(np.median(times))
     flops = flops_per_sample(ModelConfig.from_config(cfg, tokenizer.vocab_size), training=True)
     return dict(variant=variant, step_s=step_s, compile_s=compile_s,
@@ -100,7 +103,7 @@ def main():
     p.add_argument("--config", default="configs/libero.py")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--backbone", default="pi0")
-    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--steps", type=int, default=20, help="steps per timed window")
     p.add_argument("--set", action="append", default=[], help="group.field=value override")
     args = p.parse_args()
     results = [bench_variant(v, args, args.steps) for v in ("temporal", "freqfm")]
@@ -112,7 +115,7 @@ def main():
     common.print_table(
         f"train step, {args.backbone}, batch {args.batch}, {len(jax.devices())}x "
         f"{common.device_name()} {' '.join(args.set)}",
-        ["variant", "step ms (median)", "samples/s", "MFU (bf16 peak)", "compile s",
+        ["variant", "step ms (median of 5 windows)", "samples/s", "MFU (bf16 peak)", "compile s",
          "GFLOP/sample"], rows)
     by = {}
     for r in results:

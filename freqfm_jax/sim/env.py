@@ -67,9 +67,10 @@ class Env:
             self.task_ids = (0,)
             self._max_steps = np.array([max_steps or DEFAULT_MAX_STEPS], dtype=np.int32)
         else:
-            from freqfm_jax.sim import tasks as registry
+            from freqfm_jax.sim import scenes, tasks as registry
 
             self.registry = registry
+            self._scenes = scenes
             for i, t in enumerate(registry.TASKS):
                 if t.id != i:
                     raise ValueError(f"tasks.TASKS[{i}].id is {t.id}; env indexes tasks by id")
@@ -81,6 +82,7 @@ class Env:
             if wrong:
                 raise ValueError(f"tasks {wrong} are not tasks of scene {scene!r} ({in_scene})")
             self.task_ids = ids
+            self._goals = registry.goal_table(self.model, scene)  # host-compiled index arrays
             self._max_steps = np.array([max_steps or t.max_steps for t in registry.TASKS],
                                        dtype=np.int32)
 
@@ -88,7 +90,7 @@ class Env:
     def _object_state(self, data):
         if self.registry is None:
             return jnp.zeros((embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES), jnp.float32)
-        return self.registry.object_state(self.model, data, self.scene)
+        return self._scenes.object_state(self.model, data, self.scene)
 
     def observe(self, data) -> dict:
         return {"state": self.controller.proprio(data),
@@ -98,7 +100,7 @@ class Env:
     def _success(self, data, task_id):
         if self.registry is None:
             return jnp.zeros((), bool)
-        return jnp.asarray(self.registry.success(self.model, data, task_id), bool)
+        return jnp.asarray(self.registry.success(self._goals, data, task_id), bool)
 
     # --- API ----------------------------------------------------------------------------------
     def reset(self, rng: jax.Array, task_id) -> State:
@@ -107,7 +109,8 @@ class Env:
         if self.registry is None:
             qpos = jnp.asarray(self._home_qpos)
         else:
-            qpos = jnp.asarray(self.registry.initial_qpos(self.model, task_id, rng), jnp.float32)
+            qpos = jnp.asarray(self.registry.initial_qpos(self.model, task_id, rng, self.scene),
+                               jnp.float32)
         arm_q = qpos[self.indices.arm_qpos]
         ctrl = jnp.asarray(self._home_ctrl).at[self.indices.arm_actuators].set(arm_q)
         ctrl = ctrl.at[self.indices.finger_actuators].set(qpos[self.indices.finger_qpos])

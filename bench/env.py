@@ -1,0 +1,75 @@
+"""MJX env throughput with a stand-in policy, and the compile time of a batched episode rollout.
+
+    python bench/env.py [--envs 1024 4096] [--steps 100] [--scenes kitchen_table kitchen_goal]
+
+The stand-in policy is a fixed random linear map of the proprio state plus noise (no network),
+so the figure is the simulator's: control steps/s = envs x steps / wall time, each control step
+being SUBSTEPS physics steps, IK included.
+"""
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench import jax_compat  # noqa: F401  (before flax)
+import jax
+import jax.numpy as jnp
+
+from bench import common
+from freqfm_jax import embodiment
+from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import physics, tasks
+
+
+def make_rollout(env, num_steps):
+    weights = 0.3 * jax.random.normal(jax.random.key(7), (embodiment.STATE_DIM,
+                                                           embodiment.ACTION_DIM))
+
+    def rollout(rng, task_ids):
+        n = task_ids.shape[0]
+        state = jax.vmap(env.reset)(jax.random.split(rng, n), task_ids)
+
+        def body(state, key):
+            noise = 0.3 * jax.random.normal(key, (n, embodiment.ACTION_DIM))
+            action = jnp.tanh(state.obs["state"] @ weights + noise)
+            return jax.vmap(env.step)(state, action), None
+
+        state, _ = jax.lax.scan(body, state, jax.random.split(rng, num_steps))
+        return state.success.mean(), state.info["diverged"].mean()
+
+    return jax.jit(rollout)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--envs", type=int, nargs="+", default=[1024, 4096])
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--scenes", nargs="+", default=["kitchen_table", "kitchen_goal"])
+    args = p.parse_args()
+    rows = []
+    for scene in args.scenes:
+        env = env_lib.Env(scene)
+        ids = jnp.asarray(env.task_ids, jnp.int32)
+        for n in args.envs:
+            task_ids = jnp.resize(ids, (n,))
+            rollout = make_rollout(env, args.steps)
+            t0 = time.perf_counter()
+            compiled = rollout.lower(jax.random.key(0), task_ids).compile()
+            compile_s = time.perf_counter() - t0
+            jax.block_until_ready(compiled(jax.random.key(1), task_ids))
+            med, _ = common.time_fn(compiled, jax.random.key(2), task_ids, warmup=0, repeats=3)
+            _, diverged = compiled(jax.random.key(3), task_ids)
+            rows.append([scene, env.model.nv, n, args.steps, f"{compile_s:.1f}",
+                         f"{med:.2f}", f"{n * args.steps / med:,.0f}", f"{float(diverged):.3f}"])
+            print(rows[-1], flush=True)
+    common.print_table(
+        f"MJX env, stand-in linear policy, {physics.SUBSTEPS} substeps of {physics.TIMESTEP} s, "
+        f"{common.device_name()}",
+        ["scene", "nv", "envs", "steps", "compile s", "rollout s", "control steps/s",
+         "diverged"], rows)
+
+
+if __name__ == "__main__":
+    main()
