@@ -3,9 +3,9 @@
     python train.py --config configs/libero.py[:VARIANT[,BACKBONE]] [--config.FIELD=VALUE ...]
 
 Fields are documented in freqfm_jax/config.py. The run writes workdir/{checkpoints, assets,
-metrics.jsonl, export}; --config.train.resume=True continues it where it stopped.
+metrics.jsonl, export}; --config.resume=True continues it where it stopped.
 """
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/libero.py", "experiment config",
@@ -14,6 +14,8 @@ _CONFIG = config_flags.DEFINE_config_file("config", "configs/libero.py", "experi
 
 def main(argv):
     del argv
+    if not flags.FLAGS["verbosity"].present:  # orbax / tfds log every file at INFO
+        logging.set_verbosity(logging.WARNING)
     from freqfm_jax.train import loop  # after flag parsing: JAX starts only for a valid run
 
     result = loop.train(_CONFIG.value)

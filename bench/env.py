@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from bench import common
 from freqfm_jax import embodiment
 from freqfm_jax.sim import env as env_lib
-from freqfm_jax.sim import physics, tasks
+from freqfm_jax.sim import physics
 
 
 def make_rollout(env, num_steps):

@@ -16,6 +16,7 @@ def default_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0  # one seed drives init, data order, dropout and evaluation keys (folded per use)
     c.variant = "freqfm"  # a name from VARIANTS; sets flow.* and sampling.guidance (see flow.py)
+    c.resume = False  # continue the identical run from the latest checkpoint in train.workdir
 
     c.data = ml_collections.ConfigDict()
     c.data.dir = "data_cache"  # TFDS data_dir holding the RLDS dataset and its cached statistics
@@ -70,7 +71,6 @@ def default_config() -> ml_collections.ConfigDict:
     c.train = ml_collections.ConfigDict()
     c.train.steps = 10_000
     c.train.workdir = "runs/libero"  # checkpoints, metrics.jsonl, export/
-    c.train.resume = False  # continue the identical run from the latest checkpoint in workdir
     c.train.log_every = 50
     c.train.ckpt_every = 1000
     c.train.keep_checkpoints = 2

@@ -81,7 +81,7 @@ def test_exported_policy_samples(trained):
 def test_resume_refuses_a_different_model(trained):
     cfg, _ = trained
     cfg = cfg.copy_and_resolve_references()
-    cfg.train.resume = True
+    cfg.resume = True
     cfg.model.width = 96
     with pytest.raises(ValueError, match=r"does not match the model config.*model.width"):
         loop.train(cfg)
@@ -89,7 +89,7 @@ def test_resume_refuses_a_different_model(trained):
 
 def test_existing_workdir_needs_resume(trained):
     cfg, _ = trained
-    with pytest.raises(ValueError, match="train.resume"):
+    with pytest.raises(ValueError, match="resume"):
         loop.train(cfg)
 
 
@@ -119,7 +119,7 @@ def test_kill_then_resume_gives_the_same_losses(trained, tmp_path):
     proc.wait()
     logged = log_lib.read_metrics(cfg.train.workdir)
     assert logged[-1]["step"] < STEPS, "the run finished before it was killed"
-    resumed = subprocess.run(cmd + ["--config.train.resume=True"], cwd=ROOT, env=env,
+    resumed = subprocess.run(cmd + ["--config.resume=True"], cwd=ROOT, env=env,
                              capture_output=True, text=True, timeout=600)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     got = log_lib.read_metrics(cfg.train.workdir)

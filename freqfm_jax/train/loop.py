@@ -5,8 +5,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-from absl import logging
 from flax import nnx
 from tqdm import tqdm
 
@@ -60,18 +58,18 @@ def train(cfg) -> dict:
     checkpointer = ckpt_lib.Checkpointer(workdir, cfg.train.keep_checkpoints)
     state, sampler, stats = run["state"], run["data"].sampler, run["data"].stats
     latest = checkpointer.latest_step()
-    if latest is not None and not cfg.train.resume:
+    if latest is not None and not cfg.resume:
         raise ValueError(
-            f"config field 'train.resume': {workdir} already holds checkpoints (latest step "
-            f"{latest}); pass --config.train.resume=True to continue, or choose another "
+            f"config field 'resume': {workdir} already holds checkpoints (latest step "
+            f"{latest}); pass --config.resume=True to continue, or choose another "
             "train.workdir")
-    if cfg.train.resume and latest is not None:
+    if cfg.resume and latest is not None:
         ckpt_lib.check_model_config(checkpointer.read_config(latest), cfg_dict,
                                     checkpointer.directory)
         restored, data_state = checkpointer.restore(latest, ckpt_lib.abstract_like(state))
         state = jax.device_put(restored, step_lib.state_shardings(run["mesh"], state))
         sampler.load_state_dict(data_state)
-        logging.info("resumed from step %d", latest)
+        print(f"resumed from step {latest} of {checkpointer.directory}")
     start = int(state.step)
 
     assets = os.path.join(workdir, "assets")
@@ -82,7 +80,7 @@ def train(cfg) -> dict:
     spectrum.plot_spectrum(stats, os.path.join(assets, "spectrum.png"),
                            title=f"{cfg.data.name}: action spectrum")
 
-    logger = log_lib.MetricsLogger(workdir, resume_from=start if cfg.train.resume else None)
+    logger = log_lib.MetricsLogger(workdir, resume_from=start if cfg.resume else None)
     batch_sharding = sharding_lib.batch_sharding(run["mesh"])
     last = {}
     progress = tqdm(range(start, cfg.train.steps), initial=start, total=cfg.train.steps,
