@@ -78,7 +78,7 @@ def train(cfg) -> dict:
     with open(os.path.join(assets, "config.json"), "w") as f:
         json.dump(cfg_dict, f, indent=2)
     spectrum.plot_spectrum(stats, os.path.join(assets, "spectrum.png"),
-                           title=f"{cfg.data.name}: action spectrum")
+                           title=cfg.data.name)
 
     logger = log_lib.MetricsLogger(workdir, resume_from=start if cfg.resume else None)
     batch_sharding = sharding_lib.batch_sharding(run["mesh"])
