@@ -1,0 +1,442 @@
+"""Scripted experts for the LIBERO-Spatial and LIBERO-Goal tasks, as a phase machine in JAX.
+
+A task's expert is DATA: a row of at most MAX_PHASES phases, each a reusable skill
+
+  REACH    move the TCP to a point (free motion or a precise approach)
+  GRASP    hold the point and close the gripper; records the grasp offset (TCP - object)
+  CARRY    move the HELD object (its body origin) to a point: the TCP target is the point plus
+           the live grasp offset (clipped to +-CARRY_SLIP of the recorded one); lift, carry, lower
+  RELEASE  hold the previous phase's target and open the gripper
+  PUSH     slow straight motion with a fixed gripper command: pull a drawer handle, push a plate,
+           push the stove knob's fin
+  DONE     hold still
+
+and a point is  where(mask_b, P[b], P[a]) + offset  over the scene's reference points P (live
+body / site / geom positions from mjx.Data, plus WORLD = 0 and ENTRY = the TCP when the phase
+began), so layout noise is handled. Each phase also holds a gripper command, a hand orientation
+(pitch about world y, then yaw about world z, applied to the home orientation), a speed limit, a
+tolerance, a minimum and a maximum duration and a noise group. Per episode: random offsets per
+noise group (a few mm), a speed scale, and per-step Gaussian action noise.
+
+    expert = Expert(env)                                   # tables for env.scene's tasks
+    es = expert.init(task_id, rng)                         # ExpertState
+    action, es = expert.action(env_state, es, task_id, rng)   # LIBERO action [7], in [-1, 1]
+
+`rollout_demos(env, task_ids, seeds, max_steps)` runs reset + lax.scan(expert, env.step) for a
+batch of episodes in one jitted program (vmapped), recording observations, actions and success.
+"""
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from freqfm_jax.sim import controller as controller_lib
+from freqfm_jax.sim import objects, robot, scenes, tasks
+
+REACH, GRASP, CARRY, RELEASE, PUSH, DONE = range(6)
+KINDS = ("reach", "grasp", "carry", "release", "push", "done")
+MAX_PHASES = 20
+NOISE_GROUPS = 4  # group 0 never moves (zero offset)
+WORLD, ENTRY = 0, 1  # special reference points
+POS_GAIN = 0.8  # fraction of the position error asked for in one control step
+ROT_GAIN = 0.8
+ROT_TOL = 0.12  # rad, orientation error under which a phase may end
+CARRY_SLIP = 0.02  # m, how far the live grasp offset may drift from the recorded one
+ACTION_NOISE = 0.03  # std of the per-step Gaussian action noise (action units)
+WAYPOINT_NOISE = 0.003  # m, default +- uniform xy offset of a noise group
+SPEED_RANGE = (0.85, 1.15)  # per-episode speed scale
+
+
+@dataclasses.dataclass(frozen=True)
+class Phase:
+    kind: int
+    a: str = "world"  # reference names: "world", "entry", "body:NAME", "site:NAME", "geom:NAME"
+    b: str = "world"
+    mask_b: tuple = (False, False, False)  # per axis: take the point from b instead of a
+    offset: tuple = (0.0, 0.0, 0.0)
+    grip: float = -1.0
+    pitch: float = 0.0  # rad about world y (negative: fingertips toward +x)
+    yaw: float = 0.0  # rad about world z
+    speed: float = 0.7  # max |position action| (action units; 1 = 5 cm per step)
+    tol: float = 0.01  # m
+    hold: int = 1  # min steps in the phase
+    timeout: int = 60  # max steps in the phase
+    group: int = 0  # noise group
+    held: str = "world"  # the held object (GRASP records, CARRY uses)
+
+
+# --- skills (phase lists) ---------------------------------------------------------------------
+def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None):
+    """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z)."""
+    gx, gy, gz = grasp_offset
+    out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), speed=0.8, tol=0.015, group=group),
+           Phase(REACH, obj, offset=(gx, gy, gz), speed=0.35, tol=0.005, timeout=40,
+                 group=group),
+           Phase(GRASP, obj, offset=(gx, gy, gz), grip=1.0, speed=0.2, tol=1.0, hold=7,
+                 group=group, held=obj)]
+    if lift_z is not None:
+        out.append(Phase(CARRY, obj, "world", (False, False, True), (0.0, 0.0, lift_z), grip=1.0,
+                         speed=0.5, tol=0.015, held=obj))
+    return out
+
+
+def place(obj, dest, offset, carry_z, group=2, release_hold=5):
+    """Carry the held `obj` above dest + offset (origin at carry_z), lower it there, release."""
+    dx, dy, dz = offset
+    return [Phase(CARRY, dest, "world", (False, False, True), (dx, dy, carry_z), grip=1.0,
+                  speed=0.6, tol=0.012, group=group, held=obj),
+            Phase(CARRY, dest, offset=(dx, dy, dz), grip=1.0, speed=0.3, tol=0.006, timeout=40,
+                  group=group, held=obj),
+            Phase(RELEASE, grip=-1.0, tol=1.0, hold=release_hold),
+            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), speed=0.5, tol=0.02)]
+
+
+def pick_place(obj, grasp_offset, dest, offset, carry_z):
+    return pick(obj, grasp_offset, lift_z=carry_z) + place(obj, dest, offset, carry_z)
+
+
+def hook_pull(handle, cabinet, pull_x, hook_dx, pitch=0.0, dz=0.0):
+    """Closed gripper behind a drawer handle (on its +x side), pull toward -x to cabinet + pull_x."""
+    return [Phase(REACH, handle, offset=(hook_dx, 0.0, dz + 0.09), grip=1.0, pitch=pitch,
+                  speed=0.7, tol=0.012, timeout=70, group=1),
+            Phase(REACH, handle, offset=(hook_dx, 0.0, dz), grip=1.0, pitch=pitch, speed=0.3,
+                  tol=0.005, timeout=40, group=1),
+            Phase(PUSH, handle, cabinet, (True, False, False), (pull_x, 0.0, dz), grip=1.0,
+                  pitch=pitch, speed=0.35, tol=0.01, timeout=60),
+            Phase(REACH, "entry", offset=(-0.03, 0.0, 0.08), grip=-1.0, speed=0.5, tol=0.02,
+                  timeout=30)]
+
+
+def push(obj, start_offset, dest, mask, end_offset, grip=1.0, height=0.013, speed=0.3):
+    """Lower the gripper beside `obj`, then push it: TCP to where(mask, dest, obj) + end_offset."""
+    sx, sy = start_offset
+    ex, ey = end_offset
+    return [Phase(REACH, obj, offset=(sx, sy, height + 0.09), grip=grip, speed=0.7, tol=0.015,
+                  group=1),
+            Phase(REACH, obj, offset=(sx, sy, height), grip=grip, speed=0.3, tol=0.006,
+                  timeout=40, group=1),
+            Phase(PUSH, obj, dest, tuple(mask) + (False,), (ex, ey, height), grip=grip,
+                  speed=speed, tol=0.008, timeout=60),
+            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), grip=grip, speed=0.5, tol=0.02,
+                  timeout=30)]
+
+
+# --- the 20 tasks ----------------------------------------------------------------------------
+_CAB = scenes.CABINET
+BOWL_GRASP = (0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03)  # pinch the +y wall
+CHEESE_GRASP = (0.0, 0.0, objects.CREAM_CHEESE_HALF[2])
+BOTTLE_GRASP = (0.0, 0.0, 0.195)  # the neck: the palm must clear the bottle's top
+PLATE_TOP = 2 * objects.PLATE_HALF_Z
+# Handle bar centre relative to the cabinet origin in x (drawer closed).
+HANDLE_X = -objects.CABINET_HALF[0] - objects.HANDLE_OFFSET - objects.HANDLE_HALF[0]
+PULL = 0.155  # m of drawer travel asked for (Open: q > 0.14; the slide ends at 0.16)
+MIDDLE_PITCH = -np.deg2rad(72)  # fingertips toward the cabinet: the palm clears the top handle
+TOP_HOOK_DX = objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.003
+MID_HOOK_DX = 0.031
+
+
+def _spatial_phases(task):
+    start = dict(task.layout)["akita_black_bowl_1"]
+    carry = {"fixture": 1.17, "on": 1.03}.get(start[0], 1.0)
+    if start[0] == "fixture" and "top_region" in start[1]:
+        carry = 1.14
+    return pick_place("body:akita_black_bowl_1", BOWL_GRASP, "body:plate_1",
+                      (0.0, 0.0, PLATE_TOP + 0.008), carry)
+
+
+def _goal_phases(task):
+    bowl, cab = "body:akita_black_bowl_1", f"body:{_CAB}"
+    name = task.name
+    if name == "open_the_middle_drawer_of_the_cabinet":
+        return hook_pull(f"geom:{_CAB}_middle_handle", cab, HANDLE_X + MID_HOOK_DX - PULL,
+                         MID_HOOK_DX, pitch=MIDDLE_PITCH, dz=-0.001)
+    if name == "put_the_bowl_on_the_stove":
+        return pick_place(bowl, BOWL_GRASP, f"site:{scenes.STOVE}_cook_region",
+                          (0.0, 0.0, objects.BURNER_HALF[2] + 0.008),
+                          1.0)
+    if name == "put_the_wine_bottle_on_top_of_the_cabinet":
+        return pick_place("body:wine_bottle_1", BOTTLE_GRASP, f"site:{_CAB}_top_side",
+                          (-0.05, 0.07, 0.01), 1.14)
+    if name == "open_the_top_drawer_and_put_the_bowl_inside":
+        return (hook_pull(f"geom:{_CAB}_top_handle", cab, HANDLE_X + TOP_HOOK_DX - PULL,
+                          TOP_HOOK_DX)
+                + pick_place(bowl, BOWL_GRASP, f"site:{_CAB}_top_region", (-0.01, 0.0, -0.022),
+                             1.14))
+    if name == "put_the_bowl_on_top_of_the_cabinet":
+        return pick_place(bowl, BOWL_GRASP, f"site:{_CAB}_top_side", (-0.03, 0.05, 0.008), 1.17)
+    if name == "push_the_plate_to_the_front_of_the_stove":
+        region = "site:main_table_stove_front_region"
+        reach = objects.PLATE_HALF + 0.008  # pusher TCP to plate centre at contact
+        return (push("body:plate_1", (0.0, -reach - 0.025), region, (False, True),
+                     (0.0, -reach + 0.004))
+                + push("body:plate_1", (reach + 0.025, 0.0), region, (True, False),
+                       (reach - 0.004, 0.0)))
+    if name == "put_the_cream_cheese_in_the_bowl":
+        return pick_place("body:cream_cheese_1", CHEESE_GRASP, bowl, (0.0, 0.0, 0.022), 0.975)
+    if name == "turn_on_the_stove":
+        knob = f"body:{scenes.STOVE}_knob"
+        fin_dx = objects.KNOB_FIN_HALF[0] + robot.PAD_HALF[0] + 0.006
+        return [Phase(REACH, knob, offset=(fin_dx, 0.017, 0.1), grip=1.0, speed=0.7, tol=0.012,
+                      group=1),
+                Phase(REACH, knob, offset=(fin_dx, 0.017, 0.015), grip=1.0, speed=0.3,
+                      tol=0.005, timeout=40, group=1),
+                Phase(PUSH, knob, offset=(-0.025, 0.017, 0.015), grip=1.0, speed=0.2, tol=0.006,
+                      timeout=50),
+                Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), grip=1.0, speed=0.5, tol=0.02)]
+    if name == "put_the_bowl_on_the_plate":
+        return pick_place(bowl, BOWL_GRASP, "body:plate_1", (0.0, 0.0, PLATE_TOP + 0.008), 1.0)
+    if name == "put_the_wine_bottle_on_the_rack":
+        return pick_place("body:wine_bottle_1", BOTTLE_GRASP, f"site:{scenes.RACK}_top_region",
+                          (0.0, 0.0, 0.008), 1.0)
+    raise ValueError(f"no scripted expert for task {name!r}")
+
+
+def task_phases(task_id: int) -> list:
+    """The phase list of registry task `task_id`."""
+    task = tasks.get(task_id)
+    phases = _spatial_phases(task) if task.suite == "spatial" else _goal_phases(task)
+    if len(phases) >= MAX_PHASES:
+        raise ValueError(f"task {task.name!r}: {len(phases)} phases > {MAX_PHASES - 1}")
+    return phases + [Phase(DONE, "entry", grip=phases[-1].grip, tol=1.0, timeout=10**6)]
+
+
+# --- compiled tables --------------------------------------------------------------------------
+class Table(NamedTuple):
+    """Phase tables over registry task ids: [len(TASKS), MAX_PHASES(, 3)]."""
+    kind: jnp.ndarray
+    a: jnp.ndarray
+    b: jnp.ndarray
+    mask_b: jnp.ndarray
+    offset: jnp.ndarray
+    grip: jnp.ndarray
+    rot: jnp.ndarray  # [T, P, 3, 3] target hand orientation
+    speed: jnp.ndarray
+    tol: jnp.ndarray
+    hold: jnp.ndarray
+    timeout: jnp.ndarray
+    group: jnp.ndarray
+    held: jnp.ndarray
+
+
+class ExpertState(NamedTuple):
+    phase: jnp.ndarray  # [] int32
+    t: jnp.ndarray  # [] int32, steps spent in the phase
+    entry_tcp: jnp.ndarray  # [3] TCP when the phase began
+    last_target: jnp.ndarray  # [3]
+    grasp_offset: jnp.ndarray  # [3] TCP - held object at the last GRASP step
+    noise: jnp.ndarray  # [NOISE_GROUPS, 3] per-episode waypoint offsets
+    speed_scale: jnp.ndarray  # []
+
+
+def _rot_y(t):
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rot_z(t):
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def _home_rotation():
+    _, rot, _, _ = controller_lib.forward_kinematics(jnp.asarray(robot.HOME_QPOS, jnp.float32))
+    return np.asarray(rot, np.float64)
+
+
+class Expert:
+    """The scripted experts of one scene's tasks (tables built host-side from env.model)."""
+
+    def __init__(self, env):
+        if env.registry is None:
+            raise ValueError("Expert needs a registry scene (kitchen_table / kitchen_goal)")
+        self.env = env
+        model = env.model
+        self.scene = env.scene
+        refs = {"world": WORLD, "entry": ENTRY}
+        bodies, sites, geoms = [], [], []
+        kinds = {"body": (mujoco.mjtObj.mjOBJ_BODY, bodies),
+                 "site": (mujoco.mjtObj.mjOBJ_SITE, sites),
+                 "geom": (mujoco.mjtObj.mjOBJ_GEOM, geoms)}
+        phase_lists = {t.id: task_phases(t.id) for t in tasks.TASKS if t.scene == self.scene}
+        names = sorted({n for ps in phase_lists.values() for p in ps for n in (p.a, p.b, p.held)}
+                       - set(refs))
+        for order in ("body", "site", "geom"):
+            for n in names:
+                kind, name = n.split(":", 1)
+                if kind not in kinds:
+                    raise ValueError(f"reference {n!r}: kind must be body, site or geom")
+                if kind != order:
+                    continue
+                obj, lst = kinds[kind]
+                i = mujoco.mj_name2id(model, obj, name)
+                if i < 0:
+                    raise ValueError(f"reference {n!r} not in scene {self.scene!r}")
+                lst.append(i)
+        for order, lst in (("body", bodies), ("site", sites), ("geom", geoms)):
+            kind_names = [n for n in names if n.startswith(order + ":")]
+            for n in kind_names:
+                refs[n] = len(refs)
+        self.body_ids = np.array(bodies, np.int32)
+        self.site_ids = np.array(sites, np.int32)
+        self.geom_ids = np.array(geoms, np.int32)
+        self.refs = refs
+        home = _home_rotation()
+        nt, npn = len(tasks.TASKS), MAX_PHASES
+        cols = dict(kind=np.full((nt, npn), DONE, np.int32), a=np.full((nt, npn), ENTRY, np.int32),
+                    b=np.zeros((nt, npn), np.int32), mask_b=np.zeros((nt, npn, 3), bool),
+                    offset=np.zeros((nt, npn, 3), np.float32), grip=-np.ones((nt, npn), np.float32),
+                    rot=np.broadcast_to(home, (nt, npn, 3, 3)).astype(np.float32).copy(),
+                    speed=np.full((nt, npn), 0.5, np.float32), tol=np.ones((nt, npn), np.float32),
+                    hold=np.ones((nt, npn), np.int32), timeout=np.full((nt, npn), 10**6, np.int32),
+                    group=np.zeros((nt, npn), np.int32), held=np.zeros((nt, npn), np.int32))
+        for tid, ps in phase_lists.items():
+            for j, p in enumerate(ps):
+                cols["kind"][tid, j] = p.kind
+                cols["a"][tid, j] = refs[p.a]
+                cols["b"][tid, j] = refs[p.b]
+                cols["mask_b"][tid, j] = p.mask_b
+                cols["offset"][tid, j] = p.offset
+                cols["grip"][tid, j] = p.grip
+                cols["rot"][tid, j] = _rot_z(p.yaw) @ _rot_y(p.pitch) @ home
+                cols["speed"][tid, j] = p.speed
+                cols["tol"][tid, j] = p.tol
+                cols["hold"][tid, j] = p.hold
+                cols["timeout"][tid, j] = p.timeout
+                cols["group"][tid, j] = p.group
+                cols["held"][tid, j] = refs[p.held]
+        self.phase_lists = phase_lists
+        self.table = Table(**{k: jnp.asarray(v) for k, v in cols.items()})
+
+    # --- per-step ------------------------------------------------------------------------------
+    def points(self, data, entry_tcp):
+        """[R, 3] reference points: WORLD, ENTRY, bodies, sites, geoms (live)."""
+        return jnp.concatenate([jnp.zeros((1, 3)), entry_tcp[None],
+                                data.xpos[self.body_ids], data.site_xpos[self.site_ids],
+                                data.geom_xpos[self.geom_ids]], axis=0)
+
+    def init(self, task_id, rng, data=None) -> ExpertState:
+        """ExpertState at an episode's start (rng [2] key). `data`: the reset mjx.Data."""
+        k_noise, k_speed = jax.random.split(rng)
+        noise = jax.random.uniform(k_noise, (NOISE_GROUPS, 3), minval=-1.0, maxval=1.0)
+        noise = noise * jnp.array([WAYPOINT_NOISE, WAYPOINT_NOISE, 0.3 * WAYPOINT_NOISE])
+        noise = noise.at[0].set(0.0)
+        speed = jax.random.uniform(k_speed, (), minval=SPEED_RANGE[0], maxval=SPEED_RANGE[1])
+        tcp = jnp.zeros(3) if data is None else self._tcp(data)[0]
+        zero = jnp.zeros((), jnp.int32)
+        return ExpertState(zero, zero, tcp, tcp, jnp.zeros(3), noise, speed)
+
+    def _tcp(self, data):
+        q = data.qpos[np.array(self.env.controller.arm_qpos)]
+        tcp, rot, _, _ = controller_lib.forward_kinematics(q)
+        return tcp, rot
+
+    def action(self, env_state, es: ExpertState, task_id, rng):
+        """(env State, ExpertState, task_id [], rng key) -> (action [7] in [-1, 1], ExpertState)."""
+        tb = self.table
+        tid = jnp.clip(jnp.asarray(task_id, jnp.int32), 0, tb.kind.shape[0] - 1)
+        ph = es.phase
+        row = jax.tree_util.tree_map(lambda x: x[tid, ph], tb)
+        data = env_state.data
+        tcp, rot = self._tcp(data)
+        pts = self.points(data, es.entry_tcp)
+        point = jnp.where(row.mask_b, pts[row.b], pts[row.a]) + row.offset + es.noise[row.group]
+        live = tcp - pts[row.held]
+        carry_offset = es.grasp_offset + jnp.clip(live - es.grasp_offset, -CARRY_SLIP, CARRY_SLIP)
+        target = jnp.where(row.kind == CARRY, point + carry_offset, point)
+        target = jnp.where((row.kind == RELEASE) | (row.kind == DONE), es.last_target, target)
+        err = target - tcp
+        a_pos = POS_GAIN * err / controller_lib.POS_SCALE
+        limit = row.speed * es.speed_scale
+        a_pos = a_pos * jnp.minimum(1.0, limit / (jnp.linalg.norm(a_pos) + 1e-9))
+        rot_err = controller_lib.mat_to_axis_angle(row.rot @ rot.T)
+        a_rot = jnp.clip(ROT_GAIN * rot_err / controller_lib.ROT_SCALE, -1.0, 1.0)
+        noise = ACTION_NOISE * jax.random.normal(rng, (6,))
+        action = jnp.concatenate([a_pos, a_rot]) + noise
+        action = jnp.clip(jnp.concatenate([action, row.grip[None]]), -1.0, 1.0)
+        t = es.t + 1
+        reached = (jnp.linalg.norm(err) < row.tol) & (jnp.linalg.norm(rot_err) < ROT_TOL)
+        advance = ((reached & (t >= row.hold)) | (t >= row.timeout)) & (row.kind != DONE)
+        grasp_offset = jnp.where(row.kind == GRASP, live, es.grasp_offset)
+        keep_target = (row.kind == RELEASE) | (row.kind == DONE)
+        last_target = jnp.where(keep_target, es.last_target, target)
+        new = ExpertState(
+            phase=jnp.where(advance, jnp.minimum(ph + 1, MAX_PHASES - 1), ph),
+            t=jnp.where(advance, 0, t),
+            entry_tcp=jnp.where(advance, tcp, es.entry_tcp),
+            last_target=last_target, grasp_offset=grasp_offset, noise=es.noise,
+            speed_scale=es.speed_scale)
+        return action, new
+
+
+# --- batched demonstration rollout ---------------------------------------------------------
+class Demos(NamedTuple):
+    """Batched rollout record. obs leaves [B, T, ...], action [B, T, 7] (the action taken at
+    step t from observation t), success/done [B, T] (after the step), length [B] = number of
+    steps up to and including the first success (max_steps when never successful)."""
+    obs: dict
+    action: jnp.ndarray
+    success: jnp.ndarray
+    done: jnp.ndarray
+    length: jnp.ndarray
+    phase: jnp.ndarray  # [B, T] expert phase at each step (diagnostics)
+
+
+@functools.lru_cache(maxsize=None)
+def _expert_for(env):
+    return Expert(env)
+
+
+def make_rollout(env, max_steps: int):
+    """A jitted fn(task_ids [B] int32, keys [B] key data) -> Demos for `env` (cached per env)."""
+    expert = _expert_for(env)
+    max_steps = int(max_steps)
+
+    def one(task_id, key):
+        # The reset key is the seed's key itself: the same initial state as an evaluation with it.
+        state = env.reset(key, task_id)
+        k_expert, k_steps = jax.random.split(jax.random.fold_in(key, 1))
+        es = expert.init(task_id, k_expert, state.data)
+
+        def body(carry, k):
+            state, es = carry
+            action, es2 = expert.action(state, es, task_id, k)
+            obs = state.obs
+            nxt = env.step(state, action)
+            return (nxt, es2), (obs, action, nxt.success, nxt.done, es.phase)
+
+        keys = jax.random.split(k_steps, max_steps)
+        _, (obs, action, success, done, phase) = jax.lax.scan(body, (state, es), keys)
+        first = jnp.argmax(success)
+        length = jnp.where(jnp.any(success), first + 1, max_steps).astype(jnp.int32)
+        return Demos(obs, action, success, done, length, phase)
+
+    def batch(task_ids, keys):
+        return jax.vmap(one)(task_ids, jax.random.wrap_key_data(keys))
+
+    return jax.jit(batch)
+
+
+_ROLLOUTS = {}
+
+
+def rollout_demos(env, task_ids, seeds, max_steps: int) -> Demos:
+    """Run the scripted experts: task_ids [B], seeds [B] (from tasks.seeds(..., "demo", ...));
+    episode b starts at tasks.initial_qpos(model, task_ids[b], key(seeds[b])) - the same initial
+    state an evaluation with that seed sees - and the expert's noise comes from that key too."""
+    task_ids = np.asarray(task_ids, np.int32)
+    seeds = np.asarray(seeds)
+    if task_ids.shape != seeds.shape or task_ids.ndim != 1:
+        raise ValueError(f"task_ids {task_ids.shape} and seeds {seeds.shape} must be equal [B]")
+    wrong = sorted(set(task_ids.tolist()) - set(env.task_ids))
+    if wrong:
+        raise ValueError(f"tasks {wrong} are not tasks of env scene {env.scene!r}")
+    key = (id(env), int(max_steps))
+    if key not in _ROLLOUTS:
+        _ROLLOUTS[key] = (env, make_rollout(env, max_steps))
+    fn = _ROLLOUTS[key][1]
+    keys = jax.vmap(lambda s: jax.random.key_data(jax.random.key(s)))(jnp.asarray(seeds))
+    return fn(jnp.asarray(task_ids), keys)
