@@ -1,0 +1,185 @@
+"""Generate the demonstration dataset: scripted experts in MJX, success-filtered (DESIGN.md 4).
+
+    python -m freqfm_jax.data.generate --data_dir data --demos_per_task 50 --suites spatial,goal
+
+Per scene, batches of (task, demo seed) run through one compiled rollout
+(`freqfm_jax.sim.experts.rollout_demos`); successful episodes are trimmed at their first success,
+no-op steps are dropped as OpenVLA did for LIBERO (|translation, rotation| ~ 0 and the same
+gripper command as the previous kept step), and failed seeds are replaced by fresh demo seeds
+until every task has `demos_per_task` demonstrations. The expert's success rate per task before
+filtering is printed and written to <data_dir>/<name>/expert_success.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+from freqfm_jax.data import builder, schema
+
+NOOP_EPS = 1e-3  # |a[:6]| below this (action units) is a no-op (OpenVLA's LIBERO filter)
+
+
+def noop_mask(actions: np.ndarray) -> np.ndarray:
+    """actions [T, 7] -> keep [T] bool: drop steps whose motion is ~0 and whose gripper command
+    equals the previous step's (the first step is compared with an open gripper, -1)."""
+    actions = np.asarray(actions)
+    still = np.linalg.norm(actions[:, :6], axis=-1) < NOOP_EPS
+    prev_grip = np.concatenate([[-1.0], actions[:-1, 6]])
+    same_grip = np.isclose(actions[:, 6], prev_grip)
+    return ~(still & same_grip)
+
+
+def episode_dict(demos, b: int, task, seed: int) -> dict:
+    """The writer's episode dict of episode b of a Demos batch (numpy), trimmed and filtered."""
+    n = int(demos.length[b])
+    actions = np.asarray(demos.action[b, :n])
+    keep = noop_mask(actions)
+    keep[-1] = True  # the step that reached success stays
+    obs = {k: np.asarray(v[b, :n])[keep] for k, v in demos.obs.items()}
+    return {"steps": {"observation": obs, "action": actions[keep],
+                      "language_instruction": task.instruction},
+            "episode_metadata": {"suite": task.suite, "task_id": int(task.id),
+                                 "task_name": task.name, "seed": int(seed)}}
+
+
+def _batches(items, size):
+    for i in range(0, len(items), size):
+        yield items[i:i + size]
+
+
+def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
+                     suites=("spatial", "goal"), demos_per_task: int = 50, seed: int = 0,
+                     batch_size: int | None = None, max_attempts: int | None = None,
+                     task_ids=None, overwrite: bool = False, progress: bool = True) -> str:
+    """Generate and write the dataset; returns its path (builder.dataset_path).
+
+    suites: registry suites to include; task_ids: optional subset of their task ids (tests);
+    seed: offsets which demo seeds are used (seed k starts each task's block at k *
+    demos_per_task, wrapping inside the task's SEEDS_PER_TASK); batch_size: episodes per
+    compiled rollout (default: 10 per task of the scene on CPU, 256 on an accelerator);
+    max_attempts: episodes tried per task before giving up (default 4 * demos_per_task, at most
+    the task's SEEDS_PER_TASK demo seeds).
+    """
+    import jax
+
+    from freqfm_jax.sim import env as env_lib
+    from freqfm_jax.sim import experts, tasks
+
+    builder.check_name(name)
+    if not isinstance(demos_per_task, int) or demos_per_task < 1:
+        raise ValueError(f"demos_per_task must be a positive int, got {demos_per_task!r}")
+    suites = tuple(suites)
+    for s in suites:
+        if s not in tasks.SUITES:
+            raise ValueError(f"unknown suite {s!r}; known suites: {tasks.SUITES}")
+    chosen = [t for s in suites for t in tasks.tasks_of_suite(s)]
+    if task_ids is not None:
+        wanted = {int(i) for i in task_ids}
+        unknown = wanted - {t.id for t in chosen}
+        if unknown:
+            raise ValueError(f"task_ids {sorted(unknown)} are not tasks of suites {suites}")
+        chosen = [t for t in chosen if t.id in wanted]
+    if max_attempts is None:
+        max_attempts = min(4 * demos_per_task, tasks.SEEDS_PER_TASK)
+    if not 1 <= max_attempts <= tasks.SEEDS_PER_TASK:
+        raise ValueError(f"max_attempts must be in [1, {tasks.SEEDS_PER_TASK}], "
+                         f"got {max_attempts}")
+    if max_attempts < demos_per_task:
+        raise ValueError(f"max_attempts ({max_attempts}) < demos_per_task ({demos_per_task})")
+    on_cpu = jax.default_backend() == "cpu"
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+
+    kept: dict[int, list] = {t.id: [] for t in chosen}
+    tried = {t.id: 0 for t in chosen}
+    succeeded = {t.id: 0 for t in chosen}
+    bar = (tqdm(total=demos_per_task * len(chosen), desc="demos", unit="ep")
+           if (progress and tqdm is not None) else None)
+    start = time.time()
+    for scene in dict.fromkeys(t.scene for t in chosen):
+        scene_tasks = [t for t in chosen if t.scene == scene]
+        env = env_lib.Env(scene)
+        max_steps = max(t.max_steps for t in scene_tasks)
+        size = batch_size or (10 * len(scene_tasks) if on_cpu else 256)
+        all_seeds = {t.id: np.roll(tasks.seeds(t.id, "demo", tasks.SEEDS_PER_TASK),
+                                   -(seed * demos_per_task) % tasks.SEEDS_PER_TASK)
+                     for t in scene_tasks}
+        while True:
+            need = [t for t in scene_tasks if len(kept[t.id]) < demos_per_task]
+            if not need:
+                break
+            for t in need:
+                if tried[t.id] >= max_attempts:
+                    raise RuntimeError(
+                        f"task {t.id} {t.name!r}: only {len(kept[t.id])}/{demos_per_task} "
+                        f"successful demonstrations after {tried[t.id]} attempts "
+                        f"(expert success {succeeded[t.id] / max(tried[t.id], 1):.0%})")
+            # Fill a batch with the tasks still short, each asking for what it misses (x1.5 for
+            # the expected failures), round-robin; the batch is padded to its fixed size so the
+            # one compiled rollout is reused.
+            jobs = []
+            for t in need:
+                want = int(np.ceil(1.5 * (demos_per_task - len(kept[t.id])))) + 1
+                n = min(want, max_attempts - tried[t.id])
+                jobs += [(t, int(all_seeds[t.id][tried[t.id] + i])) for i in range(n)]
+                tried[t.id] += n
+            for chunk in _batches(jobs, size):
+                pad = size - len(chunk)
+                ids = [t.id for t, _ in chunk] + [chunk[0][0].id] * pad
+                sds = [s for _, s in chunk] + [chunk[0][1]] * pad
+                demos = experts.rollout_demos(env, ids, sds, max_steps)
+                demos = jax.tree_util.tree_map(np.asarray, demos)
+                ok = demos.success.any(axis=1)
+                for b, (t, s) in enumerate(chunk):
+                    # an episode counts only within its own task's horizon
+                    ok_b = bool(ok[b]) and int(demos.length[b]) <= t.max_steps
+                    succeeded[t.id] += ok_b
+                    if ok_b and len(kept[t.id]) < demos_per_task:
+                        kept[t.id].append(episode_dict(demos, b, t, s))
+                        if bar is not None:
+                            bar.update(1)
+    if bar is not None:
+        bar.close()
+    table = {t.id: {"task": t.name, "suite": t.suite, "attempts": tried[t.id],
+                    "successes": succeeded[t.id],
+                    "success_rate": succeeded[t.id] / max(tried[t.id], 1)} for t in chosen}
+    print(f"expert success before filtering ({time.time() - start:.0f} s):")
+    print(f"{'id':>3} {'suite':8} {'rate':>6} {'succ/tries':>10}  task")
+    for tid, row in table.items():
+        print(f"{tid:>3} {row['suite']:8} {row['success_rate']:6.0%} "
+              f"{row['successes']:>4}/{row['attempts']:<5}  {row['task']}")
+    episodes = [e for t in chosen for e in kept[t.id]]
+    path = builder.write_dataset(episodes, data_dir, name, overwrite=overwrite)
+    with open(os.path.join(os.fspath(data_dir), name, "expert_success.json"), "w") as f:
+        json.dump({str(k): v for k, v in table.items()}, f, indent=1)
+    return path
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data_dir", required=True)
+    p.add_argument("--name", default=schema.DATASET_NAME)
+    p.add_argument("--suites", default="spatial,goal")
+    p.add_argument("--demos_per_task", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch_size", type=int, default=None)
+    p.add_argument("--max_attempts", type=int, default=None)
+    p.add_argument("--task_ids", default=None, help="comma-separated subset of task ids")
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    task_ids = None if not args.task_ids else [int(x) for x in args.task_ids.split(",")]
+    path = generate_dataset(args.data_dir, args.name, suites=tuple(args.suites.split(",")),
+                            demos_per_task=args.demos_per_task, seed=args.seed,
+                            batch_size=args.batch_size, max_attempts=args.max_attempts,
+                            task_ids=task_ids, overwrite=args.overwrite)
+    print(path)
+
+
+if __name__ == "__main__":
+    main()
