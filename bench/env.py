@@ -19,7 +19,7 @@ import jax.numpy as jnp
 
 from bench import common
 from freqfm_jax import embodiment
-from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import batching, env as env_lib
 from freqfm_jax.sim import physics
 
 
@@ -29,12 +29,12 @@ def make_rollout(env, num_steps):
 
     def rollout(rng, task_ids):
         n = task_ids.shape[0]
-        state = jax.vmap(env.reset)(jax.random.split(rng, n), task_ids)
+        state = batching.map_envs(env.reset)(jax.random.split(rng, n), task_ids)
 
         def body(state, key):
             noise = 0.3 * jax.random.normal(key, (n, embodiment.ACTION_DIM))
             action = jnp.tanh(state.obs["state"] @ weights + noise)
-            return jax.vmap(env.step)(state, action), None
+            return batching.map_envs(env.step)(state, action), None
 
         state, _ = jax.lax.scan(body, state, jax.random.split(rng, num_steps))
         return state.success.mean(), state.info["diverged"].mean()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from freqfm_jax import embodiment
-from freqfm_jax.sim import controller, env as env_lib, robot
+from freqfm_jax.sim import batching, controller, env as env_lib, robot
 
 pytestmark = pytest.mark.slow  # one ~60-90 s MJX compile on a 2-core CPU, shared below
 
@@ -28,8 +28,8 @@ def _actions(t):
 @pytest.fixture(scope="session")
 def rollout():
     env = env_lib.Env("empty")
-    reset = jax.jit(jax.vmap(env.reset))
-    step = jax.jit(jax.vmap(env.step))
+    reset = jax.jit(batching.map_envs(env.reset))
+    step = jax.jit(batching.map_envs(env.step))
     states = [reset(jax.random.split(jax.random.PRNGKey(0), B), jnp.zeros(B, jnp.int32))]
     for t in range(NUM_STEPS):
         states.append(step(states[-1], _actions(t)))

@@ -23,7 +23,7 @@ noise group (a few mm), a speed scale, and per-step Gaussian action noise.
     action, es = expert.action(env_state, es, task_id, rng)   # LIBERO action [7], in [-1, 1]
 
 `rollout_demos(env, task_ids, seeds, max_steps)` runs reset + lax.scan(expert, env.step) for a
-batch of episodes in one jitted program (vmapped), recording observations, actions and success.
+batch of episodes in one jitted program (vmapped; lax.map on CPU, see batching.py), recording observations, actions and success.
 """
 import dataclasses
 import functools
@@ -35,7 +35,7 @@ import mujoco
 import numpy as np
 
 from freqfm_jax.sim import controller as controller_lib
-from freqfm_jax.sim import objects, robot, scenes, tasks
+from freqfm_jax.sim import batching, objects, robot, scenes, tasks
 
 REACH, GRASP, CARRY, RELEASE, PUSH, DONE = range(6)
 KINDS = ("reach", "grasp", "carry", "release", "push", "done")
@@ -415,7 +415,7 @@ def make_rollout(env, max_steps: int):
         return Demos(obs, action, success, done, length, phase)
 
     def batch(task_ids, keys):
-        return jax.vmap(one)(task_ids, jax.random.wrap_key_data(keys))
+        return batching.map_envs(one)(task_ids, jax.random.wrap_key_data(keys))
 
     return jax.jit(batch)
 
