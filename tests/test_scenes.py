@@ -85,3 +85,83 @@ def test_object_state_rows(scene):
     assert closed
     cab = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, scenes.CABINET)
     assert s[row, 0] == pytest.approx(d.xpos[cab][0] - 0.12, abs=1e-6)
+
+
+def _slots(model):
+    return len(collision_driver.make_condim(model))
+
+
+@pytest.mark.parametrize("scene", scenes.SCENES)
+def test_contact_budget(scene):
+    """MJX's static contact slots stay small (DESIGN.md section 9: contacts dominate the cost)."""
+    world = pytest.importorskip("freqfm_jax.sim.world")
+    m = world.build_model(scene)
+    pairs_k, points_k = scenes.CONTACT_BUDGET[scene]
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs") >= 0
+    assert _slots(m) <= 3 * points_k
+    # every contact is an explicit pair: nothing collides through contype / conaffinity
+    assert all(ip >= 0 for _, _, ip in collision_driver.geom_pairs(m))
+    names = {tuple(sorted(p)) for p in world.collision_pairs(m)}
+    for pad in scenes.PAD_GEOMS:
+        for wall in scenes.fragments(scene)["akita_black_bowl_1"].roles["walls"]:
+            assert tuple(sorted((pad, wall))) in names
+        assert tuple(sorted((pad, f"{scenes.TABLE}_top"))) in names
+    if scene == "kitchen_goal":  # the pads operate the drawers and the knob
+        for level in scenes.DRAWERS:
+            assert tuple(sorted((scenes.PAD_GEOMS[0], f"{scenes.CABINET}_{level}_handle"))) in names
+        assert tuple(sorted((scenes.PAD_GEOMS[1], f"{scenes.STOVE}_knob_fin"))) in names
+
+
+def _culled_touching_pairs(m, d):
+    """Touching pairs (dist < 0) that MJX's max_geom_pairs broad phase would not collide."""
+    k = int(m.numeric_data[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs")])
+    touching = {tuple(sorted(g)) for g, dist in zip(d.contact.geom[:d.ncon],
+                                                     d.contact.dist[:d.ncon]) if dist < 0}
+    lost = []
+    for key, group in collision_driver._geom_groups(m).items():
+        if mujoco.mjtGeom.mjGEOM_PLANE in key.types or len(group) <= k:
+            continue
+        g = np.array(group)[:, :2]
+        # MJX's cull (collision_driver.collision): bounding-sphere distance, k smallest kept
+        sphere = (np.linalg.norm(d.geom_xpos[g[:, 0]] - d.geom_xpos[g[:, 1]], axis=1)
+                  - m.geom_rbound[g].sum(axis=1))
+        for j in np.argsort(sphere)[k:]:
+            if tuple(sorted(g[j])) in touching:
+                lost.append(tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) for i in g[j]))
+    return lost
+
+
+@pytest.mark.parametrize("scene", scenes.SCENES)
+def test_pair_budget_keeps_touching_pairs(scene):
+    """In every task's initial state, and with the pads pinching bowl_1's grasp wall, the
+    broad phase keeps every touching pair (plain MuJoCo collides all pairs, as reference)."""
+    world = pytest.importorskip("freqfm_jax.sim.world")
+    robot = pytest.importorskip("freqfm_jax.sim.robot")
+    m = world.build_model(scene)
+    d = mujoco.MjData(m)
+    for task in tasks.tasks_of_scene(scene):
+        d.qpos[:] = np.asarray(tasks.initial_qpos(m, task.id, jax.random.key(0), scene))
+        mujoco.mj_forward(m, d)
+        for _ in range(50):
+            mujoco.mj_step(m, d)
+        assert d.ncon > 0
+        assert not _culled_touching_pairs(m, d), task.name
+    # the pads pinching the +y wall of bowl_1 (what the scripted expert grasps), mocked by moving
+    # the bowl onto the closed pads: its wall centred between them
+    d.qpos[:] = world.home_qpos(m)
+    pads = robot.gripper_targets(np.float32(0.9))  # pads 2 mm inside the 8 mm wall
+    idx = world.robot_indices(scene)
+    d.qpos[idx.finger_qpos] = np.asarray(pads)
+    mujoco.mj_forward(m, d)
+    pl, pr = (d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g)]
+              for g in scenes.PAD_GEOMS)
+    mid = (pl + pr) / 2
+    bowl = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "akita_black_bowl_1_free")
+    a = m.jnt_qposadr[bowl]
+    d.qpos[a:a + 3] = mid - np.array([0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03])
+    mujoco.mj_forward(m, d)
+    touching = {tuple(sorted(g)) for g, dist in zip(d.contact.geom[:d.ncon],
+                                                     d.contact.dist[:d.ncon]) if dist < 0}
+    wall = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "akita_black_bowl_1_wall_py")
+    assert any(wall in t for t in touching)
+    assert not _culled_touching_pairs(m, d)

@@ -10,25 +10,32 @@ Frames: every free object's body origin is the centre of its BOTTOM face (so `xp
 height it rests at, which is what LIBERO's On / under tests compare); fixtures' origins are on the
 table surface. A fixture's front faces -x (towards the robot) at yaw 0.
 
-Collision convention (matches freqfm_jax.sim.world: bit value 1 is "ordinary contact", which the
-robot's hand_palm / pad_left / pad_right carry as contype = conaffinity = 1; bit value 2 is the
-floor). Geoms built here NEVER initiate contacts by bits:
-  * ROBOT_TOUCHABLE geoms (contype 0, conaffinity ROBOT_BIT = 1): every free object's collision
-    geoms, the table top, the three drawer handles and the stove knob fin. They collide with the
-    robot's colliding geoms (contype 1) and with nothing else through the bit filter.
-  * everything else (cabinet carcass, drawer boxes, burner, rack, plate rims, visuals):
-    contype = conaffinity = 0.
-  * object <-> table / fixture / object contacts exist ONLY as explicit <pair> elements that a scene
-    lists (scenes.py): an object's support geom against the surfaces it can rest on, and the
-    stacking / insertion pairs a task needs. This keeps MJX's static contact count small
-    (DESIGN.md section 9: contacts dominate cost).
+Collision convention (matches freqfm_jax.sim.world): scene geoms built here never collide through
+contype / conaffinity (all are 0); EVERY contact a scene has is an explicit <pair> that scenes.py
+lists, so MJX's static contact count is exactly what the tasks need (DESIGN.md section 9: contacts
+dominate cost):
+  * roles["touch"]: the geoms the robot's finger pads may touch (every free object's collision
+    geoms, the table top, the three drawer handles and the stove knob fin); a scene pairs the pads
+    with the touch geoms of the fragments its tasks manipulate or push (scenes.ROBOT_TOUCH).
+  * object <-> table / fixture / object: an object's support geom against the surfaces it can rest
+    on, and the stacking / insertion pairs a task needs.
+  * roles["catch"]: a tiny sphere at every free object's origin, paired (condim 1) with the floor
+    so that an object pushed off the table comes to rest instead of falling forever (the env
+    would mark it diverged once |z| > 1e3 m, i.e. after ~14 s of free fall).
+  * everything else (cabinet carcass, drawer boxes, burner, rack, plate rims, visuals) only meets
+    the objects it is paired with and never the robot (the hand passes through fixtures).
+The table's collision box is TABLE_COLLISION_HALF_Z deep (its top surface is the visual one): an
+object the hand presses into the table is pushed back up, never through it (a thin slab flips the
+box-box normal once the object's centre passes its mid-plane, and the object then falls through).
 """
 import dataclasses
 
 import numpy as np
 
 ROBOT_BIT = 1  # the robot's colliding geoms have contype = conaffinity = ROBOT_BIT (world.py)
-FLOOR_BIT = 2  # world.py's floor: contype 2, conaffinity 0 (unused by objects: nothing rests there)
+FLOOR_BIT = 2  # world.py's floor: contype 2, conaffinity 0 (objects meet it only via catch pairs)
+FLOOR_GEOM = "floor"  # world.py's floor plane
+CATCH_RADIUS = 0.01  # m, the floor-catch sphere of each free object
 
 # Object categories: the one-hot index in the object-state row (embodiment.NUM_OBJECT_CATEGORIES).
 CATEGORIES = (
@@ -85,6 +92,7 @@ COOK_REGION_HALF = (0.075, 0.075, 0.0025)  # LIBERO's cook_region site size
 KNOB_RANGE = (-0.005, 2.1)  # rad, LIBERO's knob joint range
 KNOB_FIN_HALF = (0.005, 0.025, 0.012)
 KNOB_FIN_Z = 0.032  # fin centre height above the table (grasp point)
+TABLE_COLLISION_HALF_Z = 0.15  # m, half depth of the table's collision box (see module doc)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,24 +114,30 @@ def yaw_quat(yaw):
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
-def _box(name, pos, half, rgba, touch=False, mass=None, condim=3, group=0):
-    """A box geom. touch=True: the robot collides with it (conaffinity ROBOT_BIT)."""
-    aff = ROBOT_BIT if touch else 0
+def _box(name, pos, half, rgba, mass=None, condim=3, group=0):
+    """A box geom (contype = conaffinity = 0: it collides only through explicit pairs)."""
     m = f' mass="{mass:g}"' if mass is not None else ' density="0"'
     return (f'<geom name="{name}" type="box" pos="{_v(pos)}" size="{_v(half)}" rgba="{rgba}" '
-            f'contype="0" conaffinity="{aff}" condim="{condim}" friction="{OBJECT_FRICTION}" '
+            f'contype="0" conaffinity="0" condim="{condim}" friction="{OBJECT_FRICTION}" '
             f'solref="{SOLREF}" solimp="{SOLIMP}"{m} group="{group}"/>')
 
 
+def _catch(name):
+    """The floor-catch sphere of free object `name` (massless, invisible, pair-only)."""
+    return (f'<geom name="{name}_catch" type="sphere" pos="0 0 {CATCH_RADIUS:g}" '
+            f'size="{CATCH_RADIUS:g}" contype="0" conaffinity="0" density="0" group="3" '
+            f'rgba="0 0 0 0"/>')
+
+
 def _open_body(name, pos, yaw, free):
-    joint = f'\n  <freejoint name="{name}_free"/>' if free else ""
+    joint = f'\n  <freejoint name="{name}_free"/>\n  {_catch(name)}' if free else ""
     return f'<body name="{name}" pos="{_v(pos)}" quat="{_v(yaw_quat(yaw))}">{joint}'
 
 
-def _square_container(name, half, height, wall, base_half_z, rgba, mass, touch_walls, walls=True):
+def _square_container(name, half, height, wall, base_half_z, rgba, mass, walls=True):
     """Geoms of a square container (base + 4 walls) whose body origin is its bottom centre."""
     geoms = [_box(f"{name}_base", (0, 0, base_half_z), (half - 0.001, half - 0.001, base_half_z),
-                  rgba, touch=True, mass=0.4 * mass, condim=4)]
+                  rgba, mass=0.4 * mass, condim=4)]
     if walls:
         wz = base_half_z * 2
         wh = (height - wz) / 2
@@ -135,26 +149,28 @@ def _square_container(name, half, height, wall, base_half_z, rgba, mass, touch_w
             ("py", (0, c, wz + wh), (half - 2 * wall, wall, wh)),
             ("ny", (0, -c, wz + wh), (half - 2 * wall, wall, wh)),
         ):
-            geoms.append(_box(f"{name}_wall_{tag}", pos, hs, rgba, touch=touch_walls, mass=wm,
+            geoms.append(_box(f"{name}_wall_{tag}", pos, hs, rgba, mass=wm,
                               condim=4))
     return geoms
 
 
 def bowl(name, pos, yaw=0.0):
-    """LIBERO's akita black bowl: base + 4 walls, all robot-touchable (the rim is the grasp)."""
+    """LIBERO's akita black bowl: base + 4 walls; the pads touch the walls (the rim is the grasp;
+    a pad pressing the 1 cm base meets the table just below it)."""
     geoms = _square_container(name, BOWL_HALF, BOWL_HEIGHT, BOWL_WALL, BOWL_BASE_HALF_Z,
-                              "0.08 0.08 0.08 1", mass=0.15, touch_walls=True)
+                              "0.08 0.08 0.08 1", mass=0.15)
     walls = tuple(f"{name}_wall_{t}" for t in ("px", "nx", "py", "ny"))
     body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
     return ObjectFragment(name, "bowl", body, dict(support=f"{name}_base", walls=walls,
-                                                   top=f"{name}_base"))
+                                                   top=f"{name}_base", catch=f"{name}_catch",
+                                                   touch=walls))
 
 
 def plate(name, pos, yaw=0.0):
     """A plate: one 16 mm slab (support, pushing and robot contact) plus visual rims."""
     rgba = "0.95 0.95 0.93 1"
     geoms = [_box(f"{name}_base", (0, 0, PLATE_HALF_Z), (PLATE_HALF, PLATE_HALF, PLATE_HALF_Z),
-                  rgba, touch=True, mass=0.2, condim=4)]
+                  rgba, mass=0.2, condim=4)]
     rz = 2 * PLATE_HALF_Z + 0.004
     c = PLATE_HALF - 0.004
     for tag, p, hs in (("px", (c, 0, rz), (0.004, PLATE_HALF, 0.004)),
@@ -163,29 +179,34 @@ def plate(name, pos, yaw=0.0):
                        ("ny", (0, -c, rz), (PLATE_HALF, 0.004, 0.004))):
         geoms.append(_box(f"{name}_rim_{tag}", p, hs, rgba, group=1))
     body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
-    return ObjectFragment(name, "plate", body, dict(support=f"{name}_base", top=f"{name}_base"))
+    return ObjectFragment(name, "plate", body, dict(support=f"{name}_base", top=f"{name}_base",
+                                                    catch=f"{name}_catch",
+                                                    touch=(f"{name}_base",)))
 
 
 def ramekin(name, pos, yaw=0.0):
     """LIBERO's glazed-rim porcelain ramekin: visual base + walls, one collision hull box."""
     rgba = "0.93 0.9 0.82 1"
-    geoms = _square_container(name, RAMEKIN_HALF, RAMEKIN_HEIGHT, 0.004, 0.004, rgba, mass=0.0,
-                              touch_walls=False)
+    geoms = _square_container(name, RAMEKIN_HALF, RAMEKIN_HEIGHT, 0.004, 0.004, rgba, mass=0.0)
     geoms[0] = _box(f"{name}_base", (0, 0, 0.004), (RAMEKIN_HALF - 0.001,) * 2 + (0.004,), rgba,
                     group=1)
     # Why a hull: nothing goes inside the ramekin in these suites, so a single box is its exact
     # collision shape for the table, the robot and a bowl resting on its rim (4 contacts, not 16).
     hull = _box(f"{name}_hull", (0, 0, RAMEKIN_HEIGHT / 2),
-                (RAMEKIN_HALF, RAMEKIN_HALF, RAMEKIN_HEIGHT / 2), "0 0 0 0", touch=True, mass=0.1,
+                (RAMEKIN_HALF, RAMEKIN_HALF, RAMEKIN_HEIGHT / 2), "0 0 0 0", mass=0.1,
                 group=3)
     body = (_open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms + [hull]) + "\n</body>")
-    return ObjectFragment(name, "ramekin", body, dict(support=f"{name}_hull", top=f"{name}_hull"))
+    return ObjectFragment(name, "ramekin", body, dict(support=f"{name}_hull", top=f"{name}_hull",
+                                                      catch=f"{name}_catch",
+                                                      touch=(f"{name}_hull",)))
 
 
 def _solid_box(name, category, pos, yaw, half, rgba, mass):
-    g = _box(f"{name}_box", (0, 0, half[2]), half, rgba, touch=True, mass=mass, condim=4)
+    g = _box(f"{name}_box", (0, 0, half[2]), half, rgba, mass=mass, condim=4)
     body = _open_body(name, pos, yaw, True) + "\n  " + g + "\n</body>"
-    return ObjectFragment(name, category, body, dict(support=f"{name}_box", top=f"{name}_box"))
+    return ObjectFragment(name, category, body, dict(support=f"{name}_box", top=f"{name}_box",
+                                                     catch=f"{name}_catch",
+                                                     touch=(f"{name}_box",)))
 
 
 def cookie_box(name, pos, yaw=0.0):
@@ -201,12 +222,12 @@ def cream_cheese(name, pos, yaw=0.0):
 def wine_bottle(name, pos, yaw=0.0):
     """A wine bottle standing upright: base box (support) + body capsule + neck capsule."""
     rgba = "0.2 0.05 0.08 1"
-    base = _box(f"{name}_base", (0, 0, BOTTLE_BASE_HALF[2]), BOTTLE_BASE_HALF, rgba, touch=True,
+    base = _box(f"{name}_base", (0, 0, BOTTLE_BASE_HALF[2]), BOTTLE_BASE_HALF, rgba,
                 mass=0.1, condim=4)
 
     def cap(tag, z0, z1, r, mass):
         return (f'<geom name="{name}_{tag}" type="capsule" fromto="0 0 {z0:g} 0 0 {z1:g}" '
-                f'size="{r:g}" rgba="{rgba}" contype="0" conaffinity="{ROBOT_BIT}" condim="4" '
+                f'size="{r:g}" rgba="{rgba}" contype="0" conaffinity="0" condim="4" '
                 f'friction="{OBJECT_FRICTION}" solref="{SOLREF}" solimp="{SOLIMP}" '
                 f'mass="{mass:g}"/>')
 
@@ -214,7 +235,9 @@ def wine_bottle(name, pos, yaw=0.0):
              cap("neck", BOTTLE_NECK[0], BOTTLE_NECK[1], BOTTLE_NECK[2], 0.03)]
     body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
     return ObjectFragment(name, "wine_bottle", body,
-                          dict(support=f"{name}_base", body=f"{name}_body", neck=f"{name}_neck"))
+                          dict(support=f"{name}_base", body=f"{name}_body", neck=f"{name}_neck",
+                               catch=f"{name}_catch",
+                               touch=(f"{name}_base", f"{name}_body", f"{name}_neck")))
 
 
 def wine_rack(name, pos, yaw=0.0):
@@ -264,7 +287,8 @@ def wooden_cabinet(name, pos, yaw=0.0):
     ]
     top_site = (f'<site name="{name}_top_side" type="box" pos="0 0 {CABINET_HEIGHT:g}" '
                 f'size="{hx - 0.005:g} {hy - 0.005:g} 0.0015" rgba="1 1 0 0"/>')
-    roles = dict(top=f"{name}_top", top_side=f"{name}_top_side", drawers={})
+    roles = dict(top=f"{name}_top", top_side=f"{name}_top_side", drawers={},
+                 touch=tuple(f"{name}_{level}_handle" for level in DRAWER_LEVELS))
     drawers = []
     ix, iy = DRAWER_INNER
     w = 0.004
@@ -283,7 +307,7 @@ def wooden_cabinet(name, pos, yaw=0.0):
         ]
         hxp = -hx - HANDLE_OFFSET - HANDLE_HALF[0]
         hz = z0 + 0.032
-        dg.append(_box(f"{d}_handle", (hxp, 0, hz), HANDLE_HALF, "0.75 0.75 0.78 1", touch=True,
+        dg.append(_box(f"{d}_handle", (hxp, 0, hz), HANDLE_HALF, "0.75 0.75 0.78 1",
                        mass=0.05, condim=4))
         for s in (-1, 1):  # visual standoffs
             dg.append(_box(f"{d}_standoff{'lr'[s > 0]}", (-hx - HANDLE_OFFSET / 2, s * 0.032, hz),
@@ -327,33 +351,36 @@ def flat_stove(name, pos, yaw=0.0):
                    mass=0.03, group=1)
             + "\n    "
             + _box(f"{name}_knob_fin", (0, 0, KNOB_FIN_Z - 0.01), KNOB_FIN_HALF, "0.1 0.1 0.1 1",
-                   touch=True, mass=0.02, condim=4)
+                   mass=0.02, condim=4)
             + "\n  </body>")
     body = (_open_body(name, pos, yaw, False) + "\n  " + "\n  ".join(geoms) + "\n  " + site
             + "\n  " + knob + "\n</body>")
     return ObjectFragment(name, "flat_stove", body,
                           dict(burner=f"{name}_burner", cook_region=f"{name}_cook_region",
                                knob_body=f"{name}_knob", knob_joint=f"{name}_knob",
-                               knob_fin=f"{name}_knob_fin"))
+                               knob_fin=f"{name}_knob_fin", touch=(f"{name}_knob_fin",)))
 
 
 def table(name, center_xy, top_z, half):
-    """The scene table: a box top whose surface is at top_z (robot-touchable) + visual legs."""
+    """The scene table: a visual top whose surface is at top_z, a collision box `{name}_top` with
+    the same surface but TABLE_COLLISION_HALF_Z deep (module doc), and visual legs."""
     hx, hy, hz = half
     rgba = "0.62 0.5 0.38 1"
     leg_h = (top_z - 2 * hz) / 2
-    geoms = [_box(f"{name}_top", (0, 0, -hz), (hx, hy, hz), rgba, touch=True)]
+    cz = TABLE_COLLISION_HALF_Z
+    geoms = [_box(f"{name}_top", (0, 0, -cz), (hx, hy, cz), "0 0 0 0", group=3),
+             _box(f"{name}_top_visual", (0, 0, -hz), (hx, hy, hz), rgba, group=1)]
     for i, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
         geoms.append(_box(f"{name}_leg{i}", (sx * (hx - 0.05), sy * (hy - 0.05), -2 * hz - leg_h),
                           (0.025, 0.025, leg_h), rgba, group=1))
     body = (f'<body name="{name}" pos="{_v((center_xy[0], center_xy[1], top_z))}">\n  '
             + "\n  ".join(geoms) + "\n</body>")
-    return ObjectFragment(name, "other", body, dict(top=f"{name}_top"))
+    return ObjectFragment(name, "other", body, dict(top=f"{name}_top", touch=(f"{name}_top",)))
 
 
-def pair(geom1, geom2, condim=3):
+def pair(geom1, geom2, condim=3, friction=PAIR_FRICTION):
     """An explicit contact pair (MJX honours <pair> regardless of contype/conaffinity)."""
-    return (f'<pair geom1="{geom1}" geom2="{geom2}" condim="{condim}" friction="{PAIR_FRICTION}" '
+    return (f'<pair geom1="{geom1}" geom2="{geom2}" condim="{condim}" friction="{friction}" '
             f'solref="{SOLREF}" solimp="{SOLIMP}"/>')
 
 

@@ -11,7 +11,18 @@ World frame (physics.py): table top at TABLE_HEIGHT, LIBERO's table-region coord
 from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBERO samples them in
 2 cm boxes; we keep their region centres), free objects get their pose per episode (tasks.py).
 
-`world_parts(scene)` -> dict(asset, worldbody, contact, default) for world.build_model.
+`world_parts(scene)` -> dict(asset, worldbody, contact, default, custom) for world.build_model.
+
+Contacts (objects.py's module doc): every contact is an explicit <pair>, in three groups that MJX
+collides separately (its collision groups are keyed by geom types and condim):
+  `pairs(scene)`        object supports and task insertions (condim 3);
+  `robot_pairs(scene)`  finger pads x the touch geoms of ROBOT_TOUCH[scene] and the palm x the table
+                        top (condim 4: torsional friction keeps a pinched rim or bottle from spinning);
+  `catch_pairs(scene)`  the floor x each free object's catch sphere (condim 1).
+MJX computes every pair's contacts every substep whether or not the geoms are close, so each scene
+also sets MJX's `max_geom_pairs` (CONTACT_BUDGET): per collision group, only the pairs whose
+bounding spheres overlap most are collided (a conservative broad phase; tests/test_scenes.py checks
+that it never drops a touching pair in the tasks' initial states and grasps).
 `object_slots(scene)` -> [(body, joint or None, category)] filling the MAX_OBJECTS state rows.
 `object_state(model, data, scene)` -> [MAX_OBJECTS, OBJECT_FEATURES] (JAX, mjx.Data or batched
     under vmap).
@@ -26,7 +37,7 @@ import mujoco
 import numpy as np
 
 from freqfm_jax import embodiment
-from freqfm_jax.sim import objects, physics
+from freqfm_jax.sim import objects, physics, robot
 
 SCENES = ("kitchen_table", "kitchen_goal")
 TABLE = "main_table"
@@ -59,6 +70,27 @@ TABLE_REGIONS = {
     "kitchen_goal": {"stove_front_region": (-0.05, 0.21, 0.04, 0.04)},
 }
 TABLE_REGION_HALF_Z = 0.001
+# Fragments whose touch geoms the finger pads collide with (objects.py: roles["touch"]). LIBERO-
+# Spatial never operates the cabinet or the stove, so its pads pass through their handles and knob
+# as the hand already passes through every fixture's body.
+ROBOT_TOUCH = {
+    "kitchen_table": (TABLE,) + tuple(n for _, n in FREE_OBJECTS["kitchen_table"]),
+    "kitchen_goal": (TABLE, CABINET, STOVE) + tuple(n for _, n in FREE_OBJECTS["kitchen_goal"]),
+}
+PAD_GEOMS = (f"{robot.PREFIX}pad_left", f"{robot.PREFIX}pad_right")
+PALM_GEOM = f"{robot.PREFIX}hand_palm"
+ROBOT_CONDIM = 4
+# The hand only needs the table as a floor it cannot pass (no task rubs the table), so these contacts
+# are frictionless: 1 constraint row each instead of 6, and a collision group of their own (the
+# table's bounding sphere is huge, so in a shared group they would always take budget slots).
+ROBOT_TABLE_CONDIM = 1
+# Pair friction = the element-wise max of the two geoms' (what contype/conaffinity contacts use):
+# pads (robot.PAD_FRICTION) / palm (robot_collision default) against objects.OBJECT_FRICTION.
+PAD_PAIR_FRICTION = "1.5 1.5 0.01 0.001 0.001"
+PALM_PAIR_FRICTION = "1 1 0.01 0.001 0.001"
+# MJX `max_geom_pairs`: the most pairs collided per collision group and substep, and
+# `max_contact_points`: the most contacts (deepest first) kept per condim group (module doc).
+CONTACT_BUDGET = {"kitchen_table": (10, 24), "kitchen_goal": (10, 24)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,8 +160,28 @@ def _pairs(scene):
     return tuple(pairs)
 
 
-def world_parts(scene: str) -> dict:
-    """MJCF fragments of `scene`: dict(asset, worldbody, contact, default)."""
+def robot_pairs(scene: str) -> tuple:
+    """The explicit (robot geom, scene geom) contact pairs of `scene` (condim ROBOT_CONDIM)."""
+    f = fragments(scene)
+    touch = [g for name in ROBOT_TOUCH[scene] if name != TABLE for g in f[name].roles["touch"]]
+    return tuple((pad, g) for pad in PAD_GEOMS for g in touch)
+
+
+def robot_table_pairs(scene: str) -> tuple:
+    """(robot geom, table top) pairs: pads and palm (condim 1, see ROBOT_TABLE_CONDIM)."""
+    top = fragments(scene)[TABLE].roles["top"]
+    return tuple((g, top) for g in PAD_GEOMS + (PALM_GEOM,))
+
+
+def catch_pairs(scene: str) -> tuple:
+    """(floor, catch sphere) pairs of `scene`'s free objects (condim 1)."""
+    f = fragments(scene)
+    return tuple((objects.FLOOR_GEOM, f[n].roles["catch"]) for _, n in FREE_OBJECTS[scene])
+
+
+def world_parts(scene: str, with_robot: bool = True) -> dict:
+    """MJCF fragments of `scene`: dict(asset, worldbody, contact, default, custom). with_robot=False
+    leaves out the pairs that name the robot or the floor (for standalone_xml)."""
     f = fragments(scene)
     bodies = [fr.body for fr in f.values()]
     sites = []
@@ -138,12 +190,22 @@ def world_parts(scene: str) -> dict:
         sites.append(f'<site name="{TABLE}_{rname}" type="box" pos="{x:g} {y:g} '
                      f'{physics.TABLE_HEIGHT:g}" size="{hx:g} {hy:g} {TABLE_REGION_HALF_Z:g}" '
                      f'rgba="0 1 0 0"/>')
-    contact = "\n".join(objects.pair(a, b) for a, b in _pairs(scene))
-    return dict(asset="", worldbody="\n".join(bodies + sites), contact=contact, default="")
+    contact = [objects.pair(a, b) for a, b in _pairs(scene)]
+    if with_robot:
+        contact += [objects.pair(a, b, ROBOT_CONDIM, PAD_PAIR_FRICTION)
+                    for a, b in robot_pairs(scene)]
+        contact += [objects.pair(a, b, ROBOT_TABLE_CONDIM, PAD_PAIR_FRICTION if a in PAD_GEOMS
+                                 else PALM_PAIR_FRICTION) for a, b in robot_table_pairs(scene)]
+        contact += [objects.pair(a, b, 1) for a, b in catch_pairs(scene)]
+    pairs_k, points_k = CONTACT_BUDGET[scene]
+    custom = (f'<numeric name="max_geom_pairs" data="{pairs_k:d}"/>\n'
+              f'<numeric name="max_contact_points" data="{points_k:d}"/>')
+    return dict(asset="", worldbody="\n".join(bodies + sites), contact="\n".join(contact),
+                default="", custom=custom)
 
 
 def pairs(scene: str) -> tuple:
-    """The explicit (geom1, geom2) contact pairs `scene` declares."""
+    """The explicit object (geom1, geom2) contact pairs `scene` declares (no robot, no floor)."""
     return _pairs(scene)
 
 
@@ -226,7 +288,7 @@ def object_state(model: mujoco.MjModel, data, scene: str):
 
 def standalone_xml(scene: str) -> str:
     """MJCF of `scene` alone (no robot, no floor): for tests and object-only checks."""
-    p = world_parts(scene)
+    p = world_parts(scene, with_robot=False)
     return f"""<mujoco model="{scene}_standalone">
 <compiler angle="radian" autolimits="true"/>
 {physics.option_xml()}
@@ -238,6 +300,7 @@ def standalone_xml(scene: str) -> str:
 <contact>
 {p["contact"]}
 </contact>
+<custom>{p["custom"]}</custom>
 </mujoco>"""
 
 

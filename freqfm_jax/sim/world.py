@@ -2,14 +2,17 @@
 
 `build_model(scene)` returns a cached `mujoco.MjModel`. Scene "empty" (a bare table) is defined
 here; any other name is taken from `freqfm_jax.sim.scenes.world_parts(scene)`, which returns XML
-fragments dict(asset, worldbody, contact, default): `default` is inserted inside the root
+fragments dict(asset, worldbody, contact, default, custom): `default` is inserted inside the root
 <default> (so it holds <default class="..."> elements), the others inside their sections.
 
-Collision-bit convention (contype / conaffinity): bit 1 (value 1) is ordinary contact - robot
-hand and pads, the table, fixtures and objects; bit 2 (value 2) is the floor, which only collides
-with geoms whose conaffinity has bit 2 set (opt in per object: each enabled pair costs every
-substep, DESIGN.md section 9). Every enabled pair must be implemented by MJX; `build_model`
-checks it with `mjx.put_model` and raises ValueError naming the pair otherwise.
+Collision convention: the robot's hand_palm / pad_left / pad_right have contype = conaffinity = 1
+(bit 1, "ordinary contact"); the built-in "empty" scene's table carries bit 1 too; the floor has
+contype 2 and conaffinity 0, so nothing meets it through bits. Registry scenes (scenes.py) give all
+their geoms contype = conaffinity = 0 and list every contact as an explicit <pair>: robot x touch
+geoms, object supports, floor x catch spheres (objects.py), plus MJX's `max_geom_pairs` /
+`max_contact_points` numerics in `custom` (each enabled pair costs every substep, DESIGN.md
+section 9). Every enabled pair must be implemented by MJX; `build_model` checks it with
+`mjx.put_model` and raises ValueError naming the pair otherwise.
 """
 import dataclasses
 import functools
@@ -39,7 +42,7 @@ def _table_parts() -> dict:
                  f'contype="1" conaffinity="1" friction="1 0.005 0.0001" material="table/wood"/>\n'
                  + "\n".join("  " + g for g in legs) + "\n</body>")
     asset = '<material name="table/wood" rgba="0.62 0.5 0.38 1"/>'
-    return dict(asset=asset, worldbody=worldbody, contact="", default="")
+    return dict(asset=asset, worldbody=worldbody, contact="", default="", custom="")
 
 
 def scene_parts(scene: str) -> dict:
@@ -52,7 +55,7 @@ def scene_parts(scene: str) -> dict:
         raise ValueError(f"unknown scene {scene!r}: built-ins are {BUILTIN_SCENES} and "
                          f"freqfm_jax.sim.scenes is not importable ({e})") from e
     parts = scenes.world_parts(scene)
-    return {k: parts.get(k, "") for k in ("asset", "worldbody", "contact", "default")}
+    return {k: parts.get(k, "") for k in ("asset", "worldbody", "contact", "default", "custom")}
 
 
 def _cameras() -> str:
@@ -105,6 +108,7 @@ def model_xml(scene: str) -> str:
 <actuator>
 {r["actuator"]}
 </actuator>
+<custom>{s["custom"]}</custom>
 </mujoco>"""
 
 
