@@ -166,3 +166,14 @@ def test_sharded_step_matches_one_device(trained):
     losses = json.loads(proc.stdout.strip().splitlines()[-1])
     np.testing.assert_allclose(losses["8"], losses["1"], rtol=1e-5)
     assert losses["1"][0] != losses["1"][1]
+
+
+def test_empty_dataset_fails_fast(tmp_path):
+    episode = data_lib.synthetic_episodes(1, seed=0)[0]
+    episode["episode_metadata"]["suite"] = "spatial"
+    data_lib.write_dataset([episode], str(tmp_path / "data"), "libero_mjx")
+    cfg = small_config(str(tmp_path))
+    cfg.data.name, cfg.data.generator, cfg.data.suites = "libero_mjx", "mjx", ("goal",)
+    cfg.data.generate_if_missing = False
+    with pytest.raises(ValueError, match="no episodes of suites"):
+        loop.prepare_run(cfg)
