@@ -78,6 +78,17 @@ def default_config() -> ml_collections.ConfigDict:
     c.train.mesh_data = -1  # devices on the data axis (-1: all devices / mesh_fsdp)
     c.train.mesh_fsdp = 1  # devices on the fsdp axis (parameters sharded over it)
 
+    c.eval = ml_collections.ConfigDict()
+    # Evaluation during training (freqfm_jax/evaluation): MJX rollouts of the current EMA weights
+    # on fixed initial states, logged to metrics.jsonl as eval/* next to the training metrics.
+    c.eval.every = 0  # evaluate every this many steps (0: off); also after the last step if on
+    c.eval.suites = ("spatial", "goal")  # suites evaluated (their ten tasks each)
+    c.eval.tasks = ()  # task ids to evaluate instead of whole suites (empty: all of eval.suites)
+    c.eval.episodes_per_task = 5  # fixed initial states per task (<= 250)
+    c.eval.split = "validation"  # "validation" or "test" initial states (keep test for the end)
+    c.eval.guidance = ""  # "" (sampling.guidance), "none", "cfg" or "stb"; sampling.* scales
+    c.eval.max_steps = 0  # control steps per episode (0: the registry's, 220 / 300)
+
     return c
 
 
@@ -145,5 +156,26 @@ def validate(cfg) -> None:
     for suite in cfg.data.suites:
         if suite not in ("spatial", "goal"):
             _fail("data.suites", f"unknown suite {suite!r} (built: spatial, goal)")
+    _validate_eval(cfg)
     if embodiment.ACTION_DIM != len(embodiment.SMOOTH_DIMS):
         _fail("embodiment.SMOOTH_DIMS", "smooth mask length differs from ACTION_DIM")
+
+
+def _validate_eval(cfg) -> None:
+    e = cfg.eval
+    if int(e.every) < 0:
+        _fail("eval.every", f"must be >= 0 (0: off), got {e.every}")
+    for suite in e.suites:
+        if suite not in ("spatial", "goal"):
+            _fail("eval.suites", f"unknown suite {suite!r} (built: spatial, goal)")
+    if not e.suites and not e.tasks:
+        _fail("eval.suites", "select at least one suite (or eval.tasks)")
+    for t in e.tasks:
+        if not isinstance(t, int) or t < 0:  # the registry's range is checked by the evaluator
+            _fail("eval.tasks", f"task ids must be integers >= 0, got {t!r}")
+    if not 1 <= int(e.episodes_per_task) <= 250:
+        _fail("eval.episodes_per_task", f"must be in [1, 250], got {e.episodes_per_task}")
+    _one_of(cfg, "eval.split", ("validation", "test"))
+    _one_of(cfg, "eval.guidance", ("", "none", "cfg", "stb"))
+    if int(e.max_steps) < 0:
+        _fail("eval.max_steps", f"must be >= 0 (0: the registry's), got {e.max_steps}")

@@ -50,6 +50,10 @@ def prepare_run(cfg, devices=None):
                 state=state, power=power, step_fn=step_fn)
 
 
+def progress_write(message: str) -> None:
+    tqdm.write(message)
+
+
 def train(cfg) -> dict:
     """Runs (or resumes) cfg.train.steps updates; returns final metrics and paths."""
     run = prepare_run(cfg)
@@ -80,6 +84,12 @@ def train(cfg) -> dict:
     spectrum.plot_spectrum(stats, os.path.join(assets, "spectrum.png"),
                            title=cfg.data.name)
 
+    evaluator = None
+    if cfg.eval.every:  # built (and its selection checked) before the first step
+        from freqfm_jax.evaluation import pipeline as eval_lib
+
+        evaluator = eval_lib.train_evaluator(cfg, run["graphdef"], stats, run["tokenizer"],
+                                             log=progress_write)
     logger = log_lib.MetricsLogger(workdir, resume_from=start if cfg.resume else None)
     batch_sharding = sharding_lib.batch_sharding(run["mesh"])
     last = {}
@@ -90,10 +100,15 @@ def train(cfg) -> dict:
         batch = jax.device_put(sampler.next_batch(), batch_sharding)
         state, metrics = run["step_fn"](state, batch, run["power"])
         done = step + 1
+        evaluated = {}
+        if evaluator and (done % cfg.eval.every == 0 or done == cfg.train.steps):
+            evaluated = evaluator(state.ema["model"])
         if done % cfg.train.log_every == 0 or done == cfg.train.steps:
             last = jax.device_get(metrics)
             last["steps_per_s"] = (done - start) / (time.perf_counter() - t0)
-            logger.log(done, last, progress)
+            logger.log(done, {**last, **evaluated}, progress)
+        elif evaluated:
+            logger.log(done, evaluated, progress)
         if done % cfg.train.ckpt_every == 0 or done == cfg.train.steps:
             checkpointer.save(done, state, sampler.state_dict(), cfg_dict, stats.to_json())
     checkpointer.close()

@@ -1,0 +1,48 @@
+"""Evaluate an exported action expert on the MJX LIBERO-like suites (one jitted program a scene).
+
+    python eval.py --checkpoint runs/libero_freqfm/export [--suites spatial,goal] [--episodes 50]
+        [--guidance stb --lambda0 1 --beta 1] [--split test] [--sweep] [--videos 2] [--out DIR]
+
+DIR may be an export bundle or a train workdir holding export/. Prints the markdown table and
+writes results.json / results.md (+ videos/*.gif) to --out. Protocol: freqfm_jax/evaluation/rollout.py.
+"""
+from absl import app, flags, logging
+
+_CHECKPOINT = flags.DEFINE_string("checkpoint", None, "export bundle dir or train workdir")
+_SUITES = flags.DEFINE_list("suites", [], "suites to evaluate (default: all built)")
+_TASKS = flags.DEFINE_list("tasks", [], "task ids or bddl names (default: all of --suites)")
+_EPISODES = flags.DEFINE_integer("episodes", 50, "episodes (fixed initial states) per task")
+_GUIDANCE = flags.DEFINE_enum("guidance", None, ["none", "cfg", "stb"],
+                              "guidance (default: the bundle's sampling.guidance)")
+_LAMBDA0 = flags.DEFINE_float("lambda0", None, "CFG lambda0 (default: the bundle's)")
+_BETA = flags.DEFINE_float("beta", None, "STB budget multiplier beta (default: the bundle's)")
+_NUM_STEPS = flags.DEFINE_integer("num_steps", None, "Euler steps (default: the bundle's)")
+_SPLIT = flags.DEFINE_enum("split", "test", ["test", "validation"], "initial-state split")
+_SWEEP = flags.DEFINE_bool("sweep", False, "select lambda0 then beta on the validation split "
+                           "(STB-CFG), then evaluate on --split with them")
+_VIDEOS = flags.DEFINE_integer("videos", 0, "render the first episode of this many tasks to GIF")
+_MAX_STEPS = flags.DEFINE_integer("max_steps", None, "override the registry's max steps")
+_OUT = flags.DEFINE_string("out", None, "directory for results.json / results.md / videos")
+
+
+def main(argv):
+    del argv
+    if not flags.FLAGS["verbosity"].present:
+        logging.set_verbosity(logging.WARNING)
+    if not _CHECKPOINT.value:
+        raise app.UsageError("--checkpoint is required")
+    from freqfm_jax.evaluation import pipeline, report
+
+    result = pipeline.run(
+        _CHECKPOINT.value, suites=_SUITES.value or None, tasks=_TASKS.value or None,
+        episodes=_EPISODES.value, guidance=_GUIDANCE.value, lambda0=_LAMBDA0.value,
+        beta=_BETA.value, num_steps=_NUM_STEPS.value, split=_SPLIT.value, do_sweep=_SWEEP.value,
+        videos=_VIDEOS.value, out=_OUT.value, max_steps=_MAX_STEPS.value,
+        log=lambda m: print(m, flush=True))
+    print(report.markdown(result["summary"], result["title"]))
+    if "paths" in result:
+        print(f"wrote {result['paths']}")
+
+
+if __name__ == "__main__":
+    app.run(main)

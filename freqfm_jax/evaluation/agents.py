@@ -1,0 +1,152 @@
+"""Per-step agents: a trained policy, the scripted expert and a random baseline, one interface.
+
+An `Agent` is pure functions plus the traced pytree `params` they read, so every agent goes
+through the SAME rollout program (freqfm_jax.evaluation.rollout) and sweeping `params` (lambda0,
+beta, new EMA weights) never recompiles:
+
+    init(params, task_id [], rng, env_state) -> carry                    (one episode)
+    act(params, carry, env_state, task_id [], rng) -> (action [7], carry)  (one episode)
+    act_batch(params, carry [B], env_state [B], task_id [B], rng [B]) -> (action [B, 7], carry [B])
+
+`act_batch` defaults to `map_envs(act)`; the policy agent supplies its own so that the action
+expert samples every episode's chunk in one batched call (what makes evaluation fast on a GPU).
+`key` is a hashable that identifies the agent's static code: rollouts are compiled once per key.
+"""
+from typing import Any, Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from freqfm_jax import embodiment
+from freqfm_jax.sim import batching
+from freqfm_jax.sim import experts as experts_lib
+from freqfm_jax.sim import tasks as tasks_lib
+
+
+class Agent(NamedTuple):
+    init: Callable
+    act: Callable
+    params: Any = ()
+    act_batch: Optional[Callable] = None
+    key: Any = None  # hashable identity of the static code (None: never cached)
+
+    def batched_act(self):
+        if self.act_batch is not None:
+            return self.act_batch
+        act = self.act
+        return lambda params, carry, env_state, task_id, rng: batching.map_envs(
+            lambda c, s, t, r: act(params, c, s, t, r))(carry, env_state, task_id, rng)
+
+    def with_params(self, params) -> "Agent":
+        return self._replace(params=params)
+
+
+def random_agent() -> Agent:
+    """Uniform actions in [-1, 1]^7 (a floor: it should score about 0)."""
+    def init(params, task_id, rng, env_state):
+        return ()
+
+    def act(params, carry, env_state, task_id, rng):
+        return jax.random.uniform(rng, (embodiment.ACTION_DIM,), minval=-1.0, maxval=1.0), carry
+
+    return Agent(init, act, (), None, ("random",))
+
+
+def expert_agent(env) -> Agent:
+    """freqfm_jax.sim.experts.Expert of env's scene, per episode (its noise from the agent rng)."""
+    expert = experts_lib.Expert(env)
+
+    def init(params, task_id, rng, env_state):
+        return expert.init(task_id, rng, env_state.data)
+
+    def act(params, carry, env_state, task_id, rng):
+        return expert.action(env_state, carry, task_id, rng)
+
+    return Agent(init, act, (), None, ("expert", id(env)))
+
+
+def task_tokens(tokenizer, max_tokens: int):
+    """The instruction of every registry task, tokenised: ids int32 [T, L], mask bool [T, L]."""
+    return tokenizer.encode_batch([t.instruction for t in tasks_lib.TASKS], int(max_tokens))
+
+
+def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_every: int = 5,
+                key=None) -> Agent:
+    """Replans every `replan_every` steps and executes the first `replan_every` actions of each
+    chunk (openpi's LIBERO protocol). sample_fn(params, obs{tokens [B,L], token_mask [B,L],
+    state [B,8], object_state [B,N,F]}, rngs [B] keys) -> actions [B, H, 7].
+
+    Carry: chunk [H, 7] (the current chunk) and t [] (steps this agent has acted). Replanning is
+    decided per episode, but all episodes of a rollout start together, so in practice they replan
+    on the same steps; `act_batch` samples only when some episode needs it (lax.cond on any)."""
+    horizon, replan_every = int(horizon), int(replan_every)
+    if not 1 <= replan_every <= horizon:
+        raise ValueError(f"replan_every must be in [1, H={horizon}], got {replan_every}")
+    tokens, token_mask = jnp.asarray(tokens, jnp.int32), jnp.asarray(token_mask, bool)
+
+    def init(params, task_id, rng, env_state):
+        return {"chunk": jnp.zeros((horizon, embodiment.ACTION_DIM), jnp.float32),
+                "t": jnp.zeros((), jnp.int32)}
+
+    def observe(env_state, task_id):
+        return {"tokens": tokens[task_id], "token_mask": token_mask[task_id],
+                "state": env_state.obs["state"], "object_state": env_state.obs["object_state"]}
+
+    def act_batch(params, carry, env_state, task_id, rng):
+        need = carry["t"] % replan_every == 0  # [B]
+        chunk = jax.lax.cond(
+            jnp.any(need),
+            lambda: jnp.where(need[:, None, None],
+                              sample_fn(params, observe(env_state, task_id), rng).astype(
+                                  jnp.float32), carry["chunk"]),
+            lambda: carry["chunk"])
+        action = jnp.take_along_axis(
+            chunk, (carry["t"] % replan_every)[:, None, None], axis=1)[:, 0]
+        return action, {"chunk": chunk, "t": carry["t"] + 1}
+
+    def act(params, carry, env_state, task_id, rng):
+        add = lambda x: x[None]  # noqa: E731
+        action, new = act_batch(params, jax.tree_util.tree_map(add, carry),
+                                jax.tree_util.tree_map(add, env_state), add(task_id), add(rng))
+        return action[0], jax.tree_util.tree_map(lambda x: x[0], new)
+
+    return Agent(init, act, params, act_batch, key)
+
+
+def policy_agent(policy, guidance=None, lambda0=None, beta=None, num_steps=None,
+                 replan_every: int = 5, model_state=None) -> Agent:
+    """A trained freqfm_jax.policy.Policy as an Agent. params = {model_state, lambda0, beta} are
+    traced (a sweep or a new EMA reuses the program); guidance / num_steps are static. Each
+    episode's chunk is sampled with its own key (batch 1 under vmap): results do not depend on
+    which episodes share a batch, and the vmapped model runs as one batched call."""
+    cfg = policy.config.sampling
+    guidance = guidance or cfg.guidance
+    if guidance not in ("none", "cfg", "stb"):
+        raise ValueError(f"guidance must be 'none', 'cfg' or 'stb', got {guidance!r}")
+    num_steps = int(num_steps or cfg.num_steps)
+    lam = float(cfg.lambda0 if lambda0 is None else lambda0)
+    b = float(cfg.beta if beta is None else beta)
+    check_guidance_scales(lam, b)
+    sampler = policy.sample_fn(guidance, num_steps)
+
+    def sample(params, obs, rngs):
+        def one(o, r):
+            o = jax.tree_util.tree_map(lambda x: x[None], o)
+            return sampler(params["model_state"], o, r, params["lambda0"], params["beta"])[0]
+        return jax.vmap(one)(obs, rngs)
+
+    tokens, mask = task_tokens(policy.tokenizer, policy.config.data.max_tokens)
+    params = {"model_state": policy.model_state if model_state is None else model_state,
+              "lambda0": jnp.float32(lam), "beta": jnp.float32(b)}
+    horizon = int(policy.config.data.horizon)
+    return chunk_agent(sample, params, tokens, mask, horizon, replan_every,
+                       key=("policy", id(policy.graphdef), guidance, num_steps, replan_every,
+                            horizon))
+
+
+def check_guidance_scales(lambda0, beta) -> None:
+    if not np.isfinite(lambda0) or lambda0 < 0:
+        raise ValueError(f"lambda0 must be a finite number >= 0, got {lambda0}")
+    if np.isnan(beta) or beta < 0:
+        raise ValueError(f"beta must be >= 0 (inf is standard CFG), got {beta}")

@@ -1,0 +1,89 @@
+"""Evaluation metrics: success rates with 95% Wilson intervals, mean absolute jerk, lengths.
+
+Jerk (DESIGN.md section 5): per episode, the time average of ||Δ³q_t||_2 / dt³ over the
+commanded arm joint targets q_t [7] of the steps the agent executed (the wait steps, which only
+hold the home pose, are left out), in rad/s³; then averaged over episodes. Δ³q_t = q_{t+3} -
+3 q_{t+2} + 3 q_{t+1} - q_t, so constant, linear and quadratic trajectories have zero jerk and
+q_t = c t³ (t in steps) has jerk 6 |c| / dt³.
+"""
+import math
+
+import numpy as np
+
+from freqfm_jax.sim import physics
+from freqfm_jax.sim import tasks as tasks_lib
+
+Z95 = 1.959963984540054  # standard normal quantile at 0.975
+
+
+def wilson_interval(successes: int, trials: int, z: float = Z95):
+    """(low, high) Wilson score interval of a binomial proportion; (0, 1) for 0 trials."""
+    if trials <= 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= trials:
+        raise ValueError(f"successes must be in [0, trials={trials}], got {successes}")
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def third_difference(q):
+    """q [..., T, D] -> [..., T - 3, D]."""
+    q = np.asarray(q, np.float64)
+    return q[..., 3:, :] - 3 * q[..., 2:-1, :] + 3 * q[..., 1:-2, :] - q[..., :-3, :]
+
+
+def trajectory_jerk(q, dt: float) -> float:
+    """Time-averaged ||Δ³q|| / dt³ of one trajectory q [T, D]; nan when T < 4."""
+    q = np.asarray(q, np.float64)
+    if q.shape[0] < 4:
+        return float("nan")
+    return float(np.mean(np.linalg.norm(third_difference(q), axis=-1)) / dt ** 3)
+
+
+def episode_jerks(rollouts, dt: float = physics.CONTROL_DT) -> np.ndarray:
+    """[B] jerk of each episode over its executed agent steps (nan if fewer than 4)."""
+    out = np.full(len(rollouts.task_id), np.nan)
+    for b in range(len(out)):
+        steps = np.flatnonzero(rollouts.executed[b])
+        steps = steps[steps >= rollouts.num_wait]
+        out[b] = trajectory_jerk(rollouts.joint_target[b, steps], dt)
+    return out
+
+
+def _summary(success, jerk, length):
+    n, k = int(len(success)), int(np.sum(success))
+    low, high = wilson_interval(k, n)
+    finite = jerk[np.isfinite(jerk)]
+    return {"episodes": n, "successes": k, "success_rate": k / n if n else float("nan"),
+            "ci95": [low, high],
+            "mean_jerk": float(np.mean(finite)) if finite.size else float("nan"),
+            "mean_length": float(np.mean(length)) if n else float("nan"),
+            "mean_success_length": (float(np.mean(length[success])) if k
+                                    else float("nan"))}
+
+
+def summarize(rollouts, dt: float = physics.CONTROL_DT) -> dict:
+    """{"tasks": [per-task rows], "suites": {suite: row}, "overall": row}. A row has episodes,
+    successes, success_rate, ci95 [low, high], mean_jerk (rad/s^3), mean_length (env steps,
+    wait steps included), mean_success_length; task rows add task_id, suite, name,
+    instruction. Suite and overall rates pool their episodes."""
+    success = np.asarray(rollouts.success, bool)
+    length = np.asarray(rollouts.length)
+    jerk = episode_jerks(rollouts, dt)
+    ids = np.asarray(rollouts.task_id)
+    rows = []
+    for t in dict.fromkeys(ids.tolist()):
+        task = tasks_lib.get(t)
+        sel = ids == t
+        rows.append({"task_id": int(t), "suite": task.suite, "name": task.name,
+                     "instruction": task.instruction,
+                     **_summary(success[sel], jerk[sel], length[sel])})
+    suites = {}
+    suite_of = np.array([tasks_lib.get(t).suite for t in ids.tolist()])
+    for s in dict.fromkeys(suite_of.tolist()):
+        sel = suite_of == s
+        suites[s] = _summary(success[sel], jerk[sel], length[sel])
+    return {"tasks": rows, "suites": suites, "overall": _summary(success, jerk, length)}

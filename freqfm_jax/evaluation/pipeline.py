@@ -1,0 +1,131 @@
+"""Evaluate an exported policy end to end: check settings, (sweep,) roll out, report, videos.
+
+`run(...)` is eval.py's body; `evaluate_policy` is what training calls every `eval.every` steps.
+"""
+import os
+import time
+
+from freqfm_jax.evaluation import agents as agents_lib
+from freqfm_jax.evaluation import metrics
+from freqfm_jax.evaluation import report
+from freqfm_jax.evaluation import rollout as rollout_lib
+from freqfm_jax.evaluation import sweep as sweep_lib
+
+GUIDANCES = ("none", "cfg", "stb")
+
+
+def resolve_bundle(checkpoint: str) -> str:
+    """An export bundle dir, or a train workdir holding export/ -> the bundle dir."""
+    from freqfm_jax.train import export as export_lib
+
+    checkpoint = os.path.abspath(checkpoint)
+    for d in (checkpoint, os.path.join(checkpoint, "export")):
+        if os.path.exists(os.path.join(d, export_lib.CONFIG_FILE)):
+            return d
+    raise ValueError(f"--checkpoint {checkpoint}: neither an export bundle nor a train workdir "
+                     f"with export/ (no {export_lib.CONFIG_FILE} found); export one with train.py")
+
+
+def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every):
+    if guidance is not None and guidance not in GUIDANCES:
+        raise ValueError(f"guidance must be one of {GUIDANCES}, got {guidance!r}")
+    if lambda0 is not None:
+        agents_lib.check_guidance_scales(lambda0, 0.0)
+    if beta is not None:
+        agents_lib.check_guidance_scales(0.0, beta)
+    for name, v in (("num_steps", num_steps), ("max_steps", max_steps)):
+        if v is not None and int(v) < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v}")
+    if int(videos) < 0:
+        raise ValueError(f"videos must be >= 0, got {videos}")
+    if int(replan_every) < 1:
+        raise ValueError(f"replan_every must be >= 1, got {replan_every}")
+
+
+def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lambda0=None,
+                    beta=None, num_steps=None, max_steps=None, videos=0, model_state=None,
+                    replan_every=rollout_lib.REPLAN_EVERY, envs=None, log=None):
+    """-> (summary (metrics.summarize), Rollouts). model_state: weights other than the bundle's
+    (training's current EMA), traced, so repeated calls reuse the compiled rollout."""
+    agent = agents_lib.policy_agent(policy, guidance, lambda0, beta, num_steps, replan_every,
+                                    model_state=model_state)
+    rollouts = rollout_lib.evaluate(lambda env: agent, task_ids, episodes, split, max_steps,
+                                    videos=videos, envs=envs, log=log)
+    return metrics.summarize(rollouts), rollouts
+
+
+def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0=None, beta=None,
+        num_steps=None, split="test", do_sweep=False, videos=0, out=None, max_steps=None,
+        replan_every=rollout_lib.REPLAN_EVERY, lambda0s=sweep_lib.DEFAULT_LAMBDA0S,
+        betas=sweep_lib.DEFAULT_BETAS, log=print) -> dict:
+    """Everything is checked before JAX compiles anything. Returns the result dict (summary,
+    settings, optional sweep, paths) and writes it to `out` as JSON + markdown (+ GIFs)."""
+    task_ids = rollout_lib.select_tasks(suites, tasks)
+    rollout_lib.check_selection(task_ids, episodes, split)
+    check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every)
+    if do_sweep and guidance not in (None, "stb"):
+        raise ValueError(f"--sweep selects STB-CFG's lambda0 then beta; guidance must be 'stb', "
+                         f"got {guidance!r}")
+    bundle = resolve_bundle(checkpoint)
+    from freqfm_jax import policy as policy_lib
+
+    t0 = time.perf_counter()
+    policy = policy_lib.load(bundle)
+    log(f"[eval] loaded {bundle} (variant {policy.config.variant})")
+    envs = rollout_lib.EnvCache()
+    result = {}
+    if do_sweep:
+        guidance = "stb"
+        result["sweep"] = sweep_lib.sweep(policy, task_ids, episodes, lambda0s, betas,
+                                          num_steps, max_steps, envs, log)
+        lambda0 = result["sweep"]["selected"]["lambda0"]
+        beta = result["sweep"]["selected"]["beta"]
+    sampling = policy.config.sampling
+    guidance = guidance or sampling.guidance
+    settings = {"checkpoint": bundle, "variant": policy.config.variant, "split": split,
+                "episodes_per_task": int(episodes), "task_ids": task_ids, "guidance": guidance,
+                "lambda0": float(sampling.lambda0 if lambda0 is None else lambda0),
+                "beta": float(sampling.beta if beta is None else beta),
+                "num_steps": int(num_steps or sampling.num_steps),
+                "max_steps": max_steps, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
+                "replan_every": int(replan_every)}
+    summary, rollouts = evaluate_policy(
+        policy, task_ids, episodes, split, guidance, settings["lambda0"], settings["beta"],
+        settings["num_steps"], max_steps, videos, replan_every=replan_every, envs=envs, log=log)
+    settings["wall_s"] = time.perf_counter() - t0
+    result.update(summary=summary, settings=settings,
+                  title=f"{policy.config.variant} ({guidance}, lambda0={settings['lambda0']:g}, "
+                        f"beta={settings['beta']:g}), {split}, {episodes} episodes per task")
+    if out:
+        result["paths"] = report.write(out, result)
+        if videos:
+            result["paths"]["videos"] = report.write_videos(os.path.join(out, "videos"),
+                                                            rollouts.videos, envs)
+    return result
+
+
+def train_evaluator(cfg, graphdef, stats, tokenizer, log=None):
+    """For train/loop.py: fn(ema_model_state) -> flat {"eval/success", "eval/success/<suite>",
+    "eval/jerk", "eval/length"} on cfg.eval's selection, with cfg.sampling's scales. Checks the
+    selection now (before any compilation); the rollout compiles on the first call and is
+    reused afterwards (the weights are traced)."""
+    from freqfm_jax import policy as policy_lib
+
+    e = cfg.eval
+    task_ids = rollout_lib.select_tasks(tuple(e.suites), tuple(e.tasks))
+    rollout_lib.check_selection(task_ids, int(e.episodes_per_task), e.split)
+    policy = policy_lib.Policy(cfg, stats, graphdef, None, tokenizer)
+    envs = rollout_lib.EnvCache()
+
+    def evaluate(model_state):
+        summary, _ = evaluate_policy(
+            policy, task_ids, int(e.episodes_per_task), e.split, e.guidance or None,
+            max_steps=int(e.max_steps) or None, model_state=model_state, envs=envs, log=log)
+        out = {"eval/success": summary["overall"]["success_rate"],
+               "eval/jerk": summary["overall"]["mean_jerk"],
+               "eval/length": summary["overall"]["mean_length"]}
+        for suite, row in summary["suites"].items():
+            out[f"eval/success/{suite}"] = row["success_rate"]
+        return out
+
+    return evaluate

@@ -1,0 +1,262 @@
+"""Batched on-device evaluation rollouts: every task x episode of a scene in one jitted program.
+
+    envs = rollout.EnvCache()
+    result = rollout.evaluate(lambda env: agents.random_agent(), [0, 1], episodes=50, envs=envs)
+
+Protocol (openpi's LIBERO example, examples/libero/main.py):
+  - episode b of task k starts at the fixed evaluation initial state of seed s = tasks.seeds(k,
+    split, n)[b], reset with `jax.random.key(s)` exactly as sim/experts.rollout_demos does; the
+    agent's keys come from that key too (fold_in(key, 1)), so a run is reproducible;
+  - the first NUM_WAIT_STEPS control steps apply the no-op action with the gripper open
+    (NOOP_ACTION) while objects settle; the agent is not consulted and its carry does not advance;
+  - the horizon counts the wait steps, as openpi's `while t < max_steps + num_steps_wait`: an
+    episode runs at most max_steps + NUM_WAIT_STEPS env steps (max_steps per task from the
+    registry: 220 Spatial, 300 Goal), i.e. max_steps steps of the agent;
+  - an episode stops at its first success (or divergence): from then on its env state, agent carry
+    and commanded joint targets are frozen and it no longer counts steps. The env's own `done`
+    latch is not used to stop, because its timeout counts wait steps against the registry's
+    max_steps; the horizon above is applied here instead.
+
+Reset is its own jitted program (one per scene and batch size, shared by every agent); the
+rollout (agent init + lax.scan over control steps of (agent act, env step)) is one program per
+scene and agent key, with the agent's params traced, so sweeps and new weights reuse it.
+"""
+import time
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from freqfm_jax import embodiment
+from freqfm_jax.sim import batching
+from freqfm_jax.sim import tasks as tasks_lib
+
+NUM_WAIT_STEPS = 10  # openpi's num_steps_wait
+NOOP_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # zero delta pose, gripper open
+REPLAN_EVERY = 5  # openpi's replan_steps
+
+
+class Rollouts(NamedTuple):
+    """Host-side record of a batch of episodes (numpy).
+
+    task_id, seed [B]; success, diverged [B] bool; length [B] int = env steps executed, wait steps
+    included (the step of the first success, or the horizon); joint_target [B, T, 7] commanded arm
+    joint targets after each step (frozen after the episode stops); executed [B, T] bool (step t
+    was executed); qpos [V, T + 1, nq] for the episodes `video` [V] (indices into B), per scene."""
+    task_id: np.ndarray
+    seed: np.ndarray
+    success: np.ndarray
+    diverged: np.ndarray
+    length: np.ndarray
+    joint_target: np.ndarray
+    executed: np.ndarray
+    num_wait: int
+    videos: tuple = ()  # ((scene, task_id, seed, qpos [T + 1, nq]), ...)
+
+
+class EnvCache:
+    """One Env per scene (building one costs seconds), kept for the rollout programs' caches."""
+
+    def __init__(self):
+        self._envs = {}
+
+    def get(self, scene):
+        if scene not in self._envs:
+            from freqfm_jax.sim import env as env_lib
+
+            self._envs[scene] = env_lib.Env(scene)
+        return self._envs[scene]
+
+
+def check_selection(task_ids, episodes: int, split: str) -> list:
+    """Validates a selection before anything compiles; returns the task ids as ints."""
+    if split not in ("validation", "test"):
+        raise ValueError(f"split must be 'validation' or 'test', got {split!r}")
+    if not isinstance(episodes, (int, np.integer)) or not 1 <= episodes <= tasks_lib.SEEDS_PER_TASK:
+        raise ValueError(f"episodes per task must be an integer in [1, "
+                         f"{tasks_lib.SEEDS_PER_TASK}], got {episodes!r}")
+    ids = [int(t) for t in task_ids]
+    if not ids:
+        raise ValueError("no tasks selected")
+    for t in ids:
+        tasks_lib.get(t)  # raises naming the bad id
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"task ids repeat: {ids}")
+    return ids
+
+
+def select_tasks(suites=None, tasks=None) -> list:
+    """Task ids from suite names and/or task ids or bddl names (None: all built suites)."""
+    if tasks:
+        by_name = {t.name: t.id for t in tasks_lib.TASKS}
+        out = []
+        for t in tasks:
+            if isinstance(t, str) and not t.strip().lstrip("-").isdigit():
+                if t not in by_name:
+                    raise ValueError(f"unknown task {t!r}; give a task id in [0, "
+                                     f"{len(tasks_lib.TASKS)}) or a bddl name")
+                out.append(by_name[t])
+            else:
+                out.append(tasks_lib.get(int(t)).id)
+        if suites:
+            for s in suites:
+                tasks_lib.tasks_of_suite(s)
+            out = [t for t in out if tasks_lib.get(t).suite in suites]
+        return out
+    suites = tasks_lib.SUITES if not suites else tuple(suites)
+    return [t.id for s in suites for t in tasks_lib.tasks_of_suite(s)]
+
+
+_RESETS = {}
+_PROGRAMS = {}
+_COMPILED = {}  # (id(program), B) -> (program, compiled): sweeps reuse one executable
+
+
+def _reset_fn(env):
+    if id(env) not in _RESETS:
+        _RESETS[id(env)] = (env, jax.jit(batching.map_envs(env.reset)))
+    return _RESETS[id(env)][1]
+
+
+def make_program(env, agent, horizon: int, num_wait: int, video: tuple):
+    """jitted fn(params, states [B], task_ids [B], keys [B], limits [B]) -> outputs (see body)."""
+    noop = jnp.asarray(NOOP_ACTION, jnp.float32)
+    act_batch = agent.batched_act()
+
+    def program(params, states, task_ids, keys, limits):
+        split_keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1)))(keys)
+        k_init, k_steps = split_keys[:, 0], split_keys[:, 1]
+        carry0 = batching.map_envs(lambda t, r, s: agent.init(params, t, r, s))(
+            task_ids, k_init, states)
+        batch = task_ids.shape[0]
+
+        def body(carry, t):
+            state, agent_carry, stopped, length = carry
+            rngs = jax.vmap(lambda k: jax.random.fold_in(k, t))(k_steps)
+            action, new_carry = jax.lax.cond(
+                t < num_wait,
+                lambda: (jnp.broadcast_to(noop, (batch, embodiment.ACTION_DIM)), agent_carry),
+                lambda: act_batch(params, agent_carry, state, task_ids, rngs))
+            stepped = batching.map_envs(env.step)(state, action)
+            executed = ~stopped & (t < limits)  # [B]
+
+            def keep(new, old):
+                return jax.tree_util.tree_map(
+                    lambda a, b: jnp.where(executed.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+                    new, old)
+            state = keep(stepped, state)
+            agent_carry = keep(new_carry, agent_carry)
+            length = length + executed.astype(jnp.int32)
+            stopped = stopped | state.success | state.info["diverged"]
+            out = {"joint_target": state.info["joint_target"], "executed": executed}
+            if video:
+                out["qpos"] = state.data.qpos[jnp.asarray(video)]
+            return (state, agent_carry, stopped, length), out
+
+        init = (states, carry0, jnp.zeros((batch,), bool), jnp.zeros((batch,), jnp.int32))
+        (state, _, _, length), out = jax.lax.scan(body, init, jnp.arange(horizon))
+        result = {"success": state.success, "diverged": state.info["diverged"],
+                  "length": length,
+                  "joint_target": jnp.swapaxes(out["joint_target"], 0, 1),
+                  "executed": jnp.swapaxes(out["executed"], 0, 1)}
+        if video:
+            q0 = states.data.qpos[jnp.asarray(video)][None]
+            result["qpos"] = jnp.swapaxes(jnp.concatenate([q0, out["qpos"]], 0), 0, 1)
+        return result
+
+    return jax.jit(program)
+
+
+def _program(env, agent, horizon, num_wait, video):
+    key = (id(env), agent.key, horizon, num_wait, video)
+    if agent.key is None:
+        return make_program(env, agent, horizon, num_wait, video)
+    if key not in _PROGRAMS:
+        _PROGRAMS[key] = (env, make_program(env, agent, horizon, num_wait, video))
+    return _PROGRAMS[key][1]
+
+
+def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
+                  video: tuple = (), log=None) -> Rollouts:
+    """task_ids, seeds [B] (tasks of env's scene) -> Rollouts. max_steps: override the registry's
+    per-task max steps (short CPU tests); video: indices into B whose qpos is recorded."""
+    log = log or (lambda *_: None)
+    task_ids = np.asarray(task_ids, np.int32)
+    seeds = np.asarray(seeds)
+    wrong = sorted(set(task_ids.tolist()) - set(env.task_ids))
+    if wrong:
+        raise ValueError(f"tasks {wrong} are not tasks of env scene {env.scene!r}")
+    if max_steps is not None and int(max_steps) < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
+    steps = np.array([int(max_steps) if max_steps else tasks_lib.get(t).max_steps
+                      for t in task_ids], np.int32)
+    limits = steps + num_wait
+    horizon = int(limits.max())
+    video = tuple(int(v) for v in video)
+    keys = jax.vmap(lambda s: jax.random.key_data(jax.random.key(s)))(jnp.asarray(seeds))
+    ids = jnp.asarray(task_ids)
+    t0 = time.perf_counter()
+    log(f"[eval] {env.scene}: reset {len(task_ids)} episodes")
+    states = _reset_fn(env)(jax.random.wrap_key_data(keys), ids)
+    fn = _program(env, agent, horizon, num_wait, video)
+    args = (agent.params, states, ids, jax.random.wrap_key_data(keys), jnp.asarray(limits))
+    compiled_key = (id(fn), len(task_ids))
+    if compiled_key not in _COMPILED:
+        log(f"[eval] {env.scene}: compiling rollout ({len(task_ids)} episodes x {horizon} steps)")
+        _COMPILED[compiled_key] = (fn, fn.lower(*args).compile())
+    compiled = _COMPILED[compiled_key][1]
+    t1 = time.perf_counter()
+    log(f"[eval] {env.scene}: running (reset + compile {t1 - t0:.1f} s)")
+    out = jax.device_get(compiled(*args))
+    log(f"[eval] {env.scene}: done in {time.perf_counter() - t1:.1f} s; "
+        f"{int(np.sum(out['success']))}/{len(task_ids)} succeeded")
+    videos = tuple((env.scene, int(task_ids[v]), int(seeds[v]), np.asarray(out["qpos"][i]))
+                   for i, v in enumerate(video))
+    return Rollouts(task_ids, seeds, np.asarray(out["success"], bool),
+                    np.asarray(out["diverged"], bool), np.asarray(out["length"], np.int32),
+                    np.asarray(out["joint_target"], np.float32),
+                    np.asarray(out["executed"], bool), num_wait, videos)
+
+
+def concatenate(parts) -> Rollouts:
+    """Rollouts of several scenes -> one (time axes padded with nan / not executed)."""
+    parts = list(parts)
+    horizon = max(p.joint_target.shape[1] for p in parts)
+
+    def pad(x, value):
+        width = [(0, 0), (0, horizon - x.shape[1])] + [(0, 0)] * (x.ndim - 2)
+        return np.pad(x, width, constant_values=value)
+    return Rollouts(
+        np.concatenate([p.task_id for p in parts]), np.concatenate([p.seed for p in parts]),
+        np.concatenate([p.success for p in parts]), np.concatenate([p.diverged for p in parts]),
+        np.concatenate([p.length for p in parts]),
+        np.concatenate([pad(p.joint_target, np.nan) for p in parts]),
+        np.concatenate([pad(p.executed, False) for p in parts]), parts[0].num_wait,
+        sum((p.videos for p in parts), ()))
+
+
+def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps=None,
+             num_wait: int = NUM_WAIT_STEPS, videos: int = 0, envs: Optional[EnvCache] = None,
+             log=None) -> Rollouts:
+    """Evaluate `make_agent(env) -> Agent` on `episodes` fixed initial states of each task in
+    `task_ids` (split "test" or "validation"), one program per scene. videos: record qpos of the
+    first episode of the first `videos` tasks."""
+    ids = check_selection(task_ids, episodes, split)
+    if int(videos) < 0:
+        raise ValueError(f"videos must be >= 0, got {videos}")
+    envs = envs or EnvCache()
+    by_scene = {}
+    for t in ids:
+        by_scene.setdefault(tasks_lib.get(t).scene, []).append(t)
+    parts, videos_left = [], int(videos)
+    for scene, scene_ids in by_scene.items():
+        env = envs.get(scene)
+        tids = np.repeat(np.asarray(scene_ids, np.int32), episodes)
+        seeds = np.concatenate([tasks_lib.seeds(t, split, episodes) for t in scene_ids])
+        n_video = min(videos_left, len(scene_ids))
+        videos_left -= n_video
+        video = tuple(i * episodes for i in range(n_video))
+        parts.append(rollout_scene(env, make_agent(env), tids, seeds, max_steps, num_wait,
+                                   video, log))
+    return concatenate(parts)

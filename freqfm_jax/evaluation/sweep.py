@@ -1,0 +1,50 @@
+"""The paper's guidance selection on the validation initial states, then the test evaluation.
+
+Stage 1 picks lambda0 with STB-CFG at beta = inf (standard CFG on every dim, so lambda0 is chosen
+without the budget); stage 2 freezes it and picks beta. Both stages and the test run use the one
+"stb" program: lambda0 and beta are traced params of the agent, so nothing recompiles.
+Ties go to the smaller value (less guidance).
+"""
+import numpy as np
+
+from freqfm_jax.evaluation import agents as agents_lib
+from freqfm_jax.evaluation import metrics
+from freqfm_jax.evaluation import rollout as rollout_lib
+
+DEFAULT_LAMBDA0S = (0.0, 0.5, 1.0, 2.0, 3.0)
+DEFAULT_BETAS = (0.25, 0.5, 1.0, 2.0, 4.0)
+
+
+def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFAULT_BETAS,
+          num_steps=None, max_steps=None, envs=None, log=None):
+    """-> {"lambda0": [rows], "beta": [rows], "selected": {lambda0, beta}} on the validation
+    split (rows: lambda0, beta, success_rate, summary)."""
+    lambda0s = [float(x) for x in lambda0s]
+    betas = [float(x) for x in betas]
+    if not lambda0s or not betas:
+        raise ValueError("sweep needs at least one lambda0 and one beta")
+    for lam in lambda0s:
+        agents_lib.check_guidance_scales(lam, 0.0)
+    for b in betas:
+        agents_lib.check_guidance_scales(0.0, b)
+    rollout_lib.check_selection(task_ids, episodes, "validation")
+    envs = envs or rollout_lib.EnvCache()
+    agent = agents_lib.policy_agent(policy, "stb", num_steps=num_steps)
+
+    def score(lam, beta):
+        params = {**agent.params, "lambda0": np.float32(lam), "beta": np.float32(beta)}
+        r = rollout_lib.evaluate(lambda env: agent.with_params(params), task_ids, episodes,
+                                 "validation", max_steps=max_steps, envs=envs, log=log)
+        summary = metrics.summarize(r)
+        rate = summary["overall"]["success_rate"]
+        if log:
+            log(f"[sweep] lambda0={lam:g} beta={beta:g}: validation success {100 * rate:.1f}%")
+        return {"lambda0": lam, "beta": beta, "success_rate": rate, "summary": summary}
+
+    stage1 = [score(lam, float("inf")) for lam in lambda0s]
+    best_lam = stage1[int(np.argmax([r["success_rate"] for r in stage1]))]["lambda0"]
+    stage2 = [score(best_lam, b) for b in betas]
+    best_beta = stage2[int(np.argmax([r["success_rate"] for r in stage2]))]["beta"]
+    return {"lambda0": stage1, "beta": stage2,
+            "selected": {"lambda0": best_lam, "beta": best_beta}}
+

@@ -1,0 +1,224 @@
+"""Evaluation: metric identities, the LIBERO protocol on fake envs / samplers, and (slow) real MJX
+rollouts of a random agent, the scripted expert and a trained debug policy through one code path."""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import struct
+
+from configs import debug
+from freqfm_jax.evaluation import agents, metrics, pipeline, report
+from freqfm_jax.evaluation import rollout as rollout_lib
+from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import tasks
+from freqfm_jax.train import logging as log_lib
+from freqfm_jax.train import loop
+
+SHORT = 100  # agent steps per episode on the CPU (the spatial experts finish within it)
+
+
+# --- metrics ----------------------------------------------------------------------------------
+def test_wilson_interval_known_counts():
+    np.testing.assert_allclose(metrics.wilson_interval(5, 10), (0.2366, 0.7634), atol=1e-4)
+    np.testing.assert_allclose(metrics.wilson_interval(0, 10), (0.0, 0.2775), atol=1e-4)
+    np.testing.assert_allclose(metrics.wilson_interval(10, 10), (0.7225, 1.0), atol=1e-4)
+    assert metrics.wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValueError, match="successes"):
+        metrics.wilson_interval(3, 2)
+
+
+def test_jerk_identities():
+    t = np.arange(20.0)[:, None]
+    direction = np.array([[1.0, -2.0, 0.5, 0, 0, 0, 3.0]])
+    for poly in (np.ones_like(t), t, t ** 2 - 3 * t):
+        assert metrics.trajectory_jerk(poly * direction, dt=0.05) == pytest.approx(0, abs=1e-6)
+    # q = c t^3 (t in steps): third difference 6 c, in rad/s^3 divided by dt^3.
+    cubic = 0.01 * t ** 3 * direction
+    expected = 6 * 0.01 * np.linalg.norm(direction) / 0.05 ** 3
+    assert metrics.trajectory_jerk(cubic, dt=0.05) == pytest.approx(expected, rel=1e-9)
+    assert np.isnan(metrics.trajectory_jerk(cubic[:3], dt=0.05))
+
+
+# --- protocol on a fake env (no physics) -----------------------------------------------------
+@struct.dataclass
+class CounterData:
+    qpos: jax.Array
+
+
+class CounterEnv:
+    """x += action[0] each step; success when x >= 5 (task 0) or never (task 1)."""
+    scene = "counter"
+    task_ids = (0, 1)
+
+    def reset(self, rng, task_id):
+        z = jnp.zeros((), jnp.float32)
+        return env_lib.State(
+            data=CounterData(jnp.zeros((1,))), obs={"state": jnp.zeros(8)}, reward=z,
+            done=jnp.zeros((), bool), success=jnp.zeros((), bool), metrics={},
+            info={"task_id": jnp.asarray(task_id, jnp.int32), "joint_target": jnp.zeros(7),
+                  "diverged": jnp.zeros((), bool), "step": jnp.zeros((), jnp.int32)})
+
+    def step(self, state, action):
+        x = state.data.qpos + action[0]
+        success = state.success | ((x[0] >= 5) & (state.info["task_id"] == 0))
+        return state.replace(data=CounterData(x), success=success,
+                             info={**state.info, "joint_target": jnp.broadcast_to(x, (7,)),
+                                   "step": state.info["step"] + 1})
+
+
+def constant_agent():
+    def act(params, carry, env_state, task_id, rng):
+        return jnp.ones(7), carry
+    return agents.Agent(lambda *a: (), act, (), None, ("constant",))
+
+
+@pytest.fixture(scope="module")
+def counter_rollouts():
+    return rollout_lib.rollout_scene(CounterEnv(), constant_agent(), [0, 1], [1, 2], max_steps=20,
+                                     video=(0,))
+
+
+def test_wait_steps_then_stop_at_first_success(counter_rollouts):
+    r = counter_rollouts
+    # 10 no-op wait steps (x stays 0), then +1 a step: x = 5 after env step 15 -> stop there.
+    assert r.success.tolist() == [True, False]
+    assert r.length.tolist() == [15, 20 + rollout_lib.NUM_WAIT_STEPS]
+    x = r.joint_target[:, :, 0]
+    np.testing.assert_array_equal(x[0, :10], 0)
+    np.testing.assert_array_equal(x[0, 10:15], np.arange(1, 6))
+    np.testing.assert_array_equal(x[0, 15:], 5)  # frozen after the first success
+    assert r.executed[0].sum() == 15 and r.executed[1].sum() == 30
+    assert r.videos[0][3].shape == (31, 1)  # qpos of the initial state + 30 steps
+    np.testing.assert_array_equal(r.videos[0][3][-1], [5])
+
+
+def test_summary_rows(counter_rollouts):
+    s = metrics.summarize(counter_rollouts)
+    assert [row["task_id"] for row in s["tasks"]] == [0, 1]
+    assert s["tasks"][0]["success_rate"] == 1.0 and s["tasks"][1]["success_rate"] == 0.0
+    assert s["overall"]["successes"] == 1 and s["overall"]["episodes"] == 2
+    assert s["overall"]["mean_jerk"] == pytest.approx(0.0)  # linear ramps, then holds
+    text = report.markdown(s)
+    assert tasks.instruction(0) in text and "**overall**" in text
+
+
+def test_replan_every_5_executes_the_first_5_actions():
+    horizon = 8
+
+    def fake_sampler(params, obs, rngs):
+        # chunk[h] = 100 * (the step it was sampled at, read from obs state[0]) + h
+        h = jnp.arange(horizon, dtype=jnp.float32)[None, :, None]
+        return jnp.broadcast_to(100 * obs["state"][:, :1, None] + h, (obs["state"].shape[0],
+                                                                      horizon, 7))
+
+    tokens, mask = np.zeros((len(tasks.TASKS), 4), np.int32), np.ones((len(tasks.TASKS), 4), bool)
+    agent = agents.chunk_agent(fake_sampler, (), tokens, mask, horizon, replan_every=5)
+    batch = 2
+    carry = jax.vmap(lambda t: agent.init((), t, None, None))(jnp.zeros(batch, jnp.int32))
+    actions = []
+    for t in range(12):
+        state = env_lib.State(data=None, obs={"state": jnp.full((batch, 8), float(t)),
+                                              "object_state": jnp.zeros((batch, 1, 1))},
+                              reward=None, done=None, success=None, metrics=None, info=None)
+        a, carry = agent.act_batch((), carry, state, jnp.zeros(batch, jnp.int32),
+                                   jax.random.split(jax.random.key(0), batch))
+        actions.append(np.asarray(a[:, 0]))
+    actions = np.stack(actions, 1)
+    expected = [100 * (5 * (t // 5)) + t % 5 for t in range(12)]
+    np.testing.assert_array_equal(actions, [expected] * batch)
+    with pytest.raises(ValueError, match="replan_every"):
+        agents.chunk_agent(fake_sampler, (), tokens, mask, horizon, replan_every=9)
+
+
+def test_bad_selections_fail_before_compiling(tmp_path):
+    missing = str(tmp_path / "nothing")
+    with pytest.raises(ValueError, match="unknown suite"):
+        pipeline.run(missing, suites=["long"])
+    with pytest.raises(ValueError, match="unknown task"):
+        pipeline.run(missing, tasks=["pick_up_the_moon"])
+    with pytest.raises(ValueError, match="task_id"):
+        pipeline.run(missing, tasks=["99"])
+    with pytest.raises(ValueError, match="beta"):
+        pipeline.run(missing, beta=-1.0)
+    with pytest.raises(ValueError, match="lambda0"):
+        pipeline.run(missing, lambda0=-0.5)
+    with pytest.raises(ValueError, match="episodes"):
+        pipeline.run(missing, episodes=0)
+    with pytest.raises(ValueError, match="split"):
+        pipeline.run(missing, split="demo")
+    with pytest.raises(ValueError, match="export bundle"):
+        pipeline.run(missing, tasks=["0"], episodes=1)
+    cfg = debug.get_config()
+    cfg.eval.suites = ("long",)
+    from freqfm_jax import config as config_lib
+    with pytest.raises(ValueError, match="eval.suites"):
+        config_lib.validate(cfg)
+
+
+# --- real MJX rollouts (one env per scene, shared) -------------------------------------------
+@pytest.fixture(scope="module")
+def envs():
+    return rollout_lib.EnvCache()
+
+
+@pytest.mark.slow
+def test_random_agent_scores_zero(envs):
+    r = rollout_lib.evaluate(lambda env: agents.random_agent(), [0, 4], episodes=2,
+                             split="test", max_steps=SHORT, envs=envs)
+    assert r.success.sum() == 0
+    assert np.all(r.length == SHORT + rollout_lib.NUM_WAIT_STEPS)
+    s = metrics.summarize(r)
+    assert s["overall"]["success_rate"] == 0.0 and s["overall"]["mean_jerk"] > 0
+
+
+@pytest.mark.slow
+def test_expert_succeeds_through_the_same_path(envs):
+    # The spatial experts solve tasks 0 and 4 within 100 steps (tests/test_experts.py).
+    r = rollout_lib.evaluate(agents.expert_agent, [0, 4], episodes=2, split="test",
+                             max_steps=SHORT, envs=envs)
+    assert r.success.mean() >= 0.5, r.success
+    assert np.all(r.length[r.success] < SHORT + rollout_lib.NUM_WAIT_STEPS)
+    s = metrics.summarize(r)
+    assert np.isfinite(s["overall"]["mean_jerk"])
+
+
+@pytest.fixture(scope="module")
+def trained_with_eval(tmp_path_factory):
+    tmp = str(tmp_path_factory.mktemp("eval_train"))
+    cfg = debug.get_config()
+    cfg.data.dir = os.path.join(tmp, "data")
+    cfg.train.workdir = os.path.join(tmp, "run")
+    cfg.train.steps, cfg.train.log_every, cfg.train.ckpt_every = 30, 10, 30
+    cfg.eval.every = 30
+    cfg.eval.tasks = (0,)
+    cfg.eval.episodes_per_task = 2
+    cfg.eval.max_steps = 10
+    return cfg, loop.train(cfg)
+
+
+@pytest.mark.slow
+def test_training_logs_evaluation(trained_with_eval):
+    cfg, _ = trained_with_eval
+    records = log_lib.read_metrics(cfg.train.workdir)
+    assert [r["step"] for r in records] == [10, 20, 30]
+    assert "eval/success" not in records[0]
+    assert 0.0 <= records[-1]["eval/success"] <= 1.0
+    assert "eval/success/spatial" in records[-1] and "loss" in records[-1]
+
+
+@pytest.mark.slow
+def test_trained_policy_end_to_end(trained_with_eval, tmp_path):
+    cfg, result = trained_with_eval
+    out = str(tmp_path / "eval")
+    res = pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, split="validation",
+                       max_steps=10, out=out, log=lambda m: None)
+    assert res["summary"]["overall"]["episodes"] == 2
+    with open(os.path.join(out, "results.json")) as f:
+        saved = json.load(f)
+    assert saved["settings"]["task_ids"] == [0]
+    assert saved["summary"]["tasks"][0]["instruction"] == tasks.instruction(0)
+    with open(os.path.join(out, "results.md")) as f:
+        assert "**overall**" in f.read()
