@@ -40,6 +40,11 @@ def test_variant_switches():
     ("model.backbone", "pi1", "model.backbone"),
     ("data.batch_size", 0, "data.batch_size"),
     ("flow.p_drop", 1.0, "flow.p_drop"),
+    ("eval.every", -1, "eval.every"),
+    ("eval.episodes_per_task", 0, "eval.episodes_per_task"),
+    ("eval.split", "demo", "eval.split"),
+    ("eval.guidance", "pid", "eval.guidance"),
+    ("eval.max_steps", -5, "eval.max_steps"),
 ])
 def test_invalid_values_name_the_field(field, value, needle):
     cfg = libero.get_config("freqfm")
