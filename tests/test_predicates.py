@@ -60,6 +60,55 @@ def test_on_object():
     assert not P.on_object(s, m.geom_bodyid, _bid(m, "plate_1"), _bid(m, "akita_black_bowl_1"))
 
 
+def _tilted_bowl_on_plate(hover):
+    """The bowl rolled about x until its base's lowest edge sinks SINK into the plate with its
+    origin (bottom centre) `hover` m above the plate top (hover = half width: tipped on its side)."""
+    plate_top = TOP + 2 * objects.PLATE_HALF_Z
+    half = objects.BOWL_HALF - 0.001  # the base box's half width
+    theta = np.arcsin(min(hover / half, 1.0))
+    quat = (np.cos(theta / 2), np.sin(theta / 2), 0.0, 0.0)
+    return {"plate_1": ((0.0, 0.1, TOP - SINK), (1, 0, 0, 0)),
+            "akita_black_bowl_1": ((0.0, 0.1, plate_top + half * np.sin(theta) - 2 * SINK), quat)}
+
+
+def _state_posed(scene, poses):
+    m = scenes.standalone_model(scene)
+    d = mujoco.MjData(m)
+    for i, (_, n) in enumerate(scenes.FREE_OBJECTS[scene]):
+        _place(m, d, n, (0.35, -0.5 + 0.2 * i, TOP - SINK))
+    for n, (pos, quat) in poses.items():
+        a = _qadr(m, f"{n}_free")
+        d.qpos[a:a + 3] = pos
+        d.qpos[a + 3:a + 7] = quat
+    mujoco.mj_forward(m, d)
+    return m, d
+
+
+@pytest.mark.parametrize("hover", [0.01, 0.02, 0.03, 0.04, objects.BOWL_HALF - 0.001])
+def test_bowl_touching_the_plate_with_an_edge_is_not_on(hover, mjx_goal_scene):
+    """A bowl hovering 1-4 cm above the plate (still pinched at a tilt, or dropped and tipped on
+    its side) touches the plate only with its base's edge: not On (LIBERO: resting on it)."""
+    m, d = _state_posed("kitchen_goal", _tilted_bowl_on_plate(hover))
+    bowl, plate = _bid(m, "akita_black_bowl_1"), _bid(m, "plate_1")
+    assert d.xpos[bowl][2] - d.xpos[plate][2] > 2 * objects.PLATE_HALF_Z + hover - 0.001
+    s = P.from_mujoco(d)
+    assert P.in_contact(s, m.geom_bodyid, bowl, plate)  # the edge does touch the plate
+    assert not P.on_object(s, m.geom_bodyid, bowl, plate)
+    # the same state through MJX's collision (what the env's success check sees)
+    _, mx, forward = mjx_goal_scene
+    sx = P.from_mjx(forward(mx, mjx.put_data(m, d)))
+    assert P.in_contact(sx, m.geom_bodyid, bowl, plate)
+    assert not P.on_object(sx, m.geom_bodyid, bowl, plate)
+
+
+def test_bowl_resting_flat_on_the_plate_is_on_through_mjx(mjx_goal_scene):
+    m, d = _state_posed("kitchen_goal", {n: (p, (1, 0, 0, 0))
+                                         for n, p in _bowl_on_plate().items()})
+    _, mx, forward = mjx_goal_scene
+    sx = P.from_mjx(forward(mx, mjx.put_data(m, d)))
+    assert P.on_object(sx, m.geom_bodyid, _bid(m, "akita_black_bowl_1"), _bid(m, "plate_1"))
+
+
 def _region_term(m, scene, spec):
     kind, a, b, site, size, parent, qadr, thr = tasks.compile_term(m, scene, spec)
     return kind, a, site, size, parent

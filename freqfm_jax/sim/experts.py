@@ -383,6 +383,7 @@ class Demos(NamedTuple):
     done: jnp.ndarray
     length: jnp.ndarray
     phase: jnp.ndarray  # [B, T] expert phase at each step (diagnostics)
+    qpos: jnp.ndarray  # [B, T, nq] qpos after each step (diagnostics, rendering)
 
 
 @functools.lru_cache(maxsize=None)
@@ -406,13 +407,13 @@ def make_rollout(env, max_steps: int):
             action, es2 = expert.action(state, es, task_id, k)
             obs = state.obs
             nxt = env.step(state, action)
-            return (nxt, es2), (obs, action, nxt.success, nxt.done, es.phase)
+            return (nxt, es2), (obs, action, nxt.success, nxt.done, es.phase, nxt.data.qpos)
 
         keys = jax.random.split(k_steps, max_steps)
-        _, (obs, action, success, done, phase) = jax.lax.scan(body, (state, es), keys)
+        _, (obs, action, success, done, phase, qpos) = jax.lax.scan(body, (state, es), keys)
         first = jnp.argmax(success)
         length = jnp.where(jnp.any(success), first + 1, max_steps).astype(jnp.int32)
-        return Demos(obs, action, success, done, length, phase)
+        return Demos(obs, action, success, done, length, phase, qpos)
 
     def batch(task_ids, keys):
         return batching.map_envs(one)(task_ids, jax.random.wrap_key_data(keys))

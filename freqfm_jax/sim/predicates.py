@@ -4,11 +4,12 @@ Semantics follow LIBERO (libero/envs/predicates/base_predicates.py, object_state
 base_object_states.py, objects/site_object.py, objects/articulated_objects.py):
 
   On(a, b), b an object:  z_a >= z_b  and  contact(a, b)  and  |xy_a - xy_b| < ON_XY_TOL (0.03 m)
-      (ObjectState.check_ontop, body origins; ours are the objects' bottom centres).
+      (ObjectState.check_ontop, body origins; ours are the objects' bottom centres), where the
+      contact must be a RESTING one (below).
   On(a, region):  size_z - 0.005 < dz < size_z + 0.10  and  |dxy| < size_xy  (SiteObject.under:
       d = R_site^T (p_a - p_site); LIBERO multiplies by R_site, identical for our yaw-0 sites), and
-      contact(a, region's parent body) when the region belongs to an object (cabinet top_side, the
-      stove's cook_region, the rack's top_region, the table's regions).
+      a resting contact(a, region's parent body) when the region belongs to an object (cabinet
+      top_side, the stove's cook_region, the rack's top_region, the table's regions).
   In(a, region):  p_a inside the site's box |R size| with the lower z bound 0.01 m lower
       (SiteObject.in_box; a site "contacts" everything, SiteObjectState.check_contact).
   Open(drawer) / Close(drawer):  WoodenCabinet.is_open: q_libero < -0.14, is_close: q_libero > 0
@@ -20,7 +21,15 @@ base_object_states.py, objects/site_object.py, objects/articulated_objects.py):
 
 contact(a, b): some contact between a geom of body a and a geom of body b with distance below
 CONTACT_TOL (MuJoCo keeps contacts with dist < margin = 0; MJX also reports far-apart candidate
-pairs with large positive dist, hence the tolerance).
+pairs with large positive dist, hence the tolerance; its box-box manifold reports dist = 1 for
+every non-penetrating point, so a box-box contact below the tolerance is a real penetration).
+
+resting contact(a, b): such a contact whose point lies within ON_CONTACT_DZ of the height of a's
+origin, i.e. of a's bottom face: a stands on b. Why: LIBERO's meshes (a round-bottomed bowl) touch
+a support only where they rest, but our boxes also touch it with an EDGE - a bowl still pinched at
+a 10-40 deg tilt, or dropped and tipped onto its side (origin 4 cm above the plate), touches the
+plate with its base's edge 1-4 cm below its origin, and was counted as On. A bottom-face contact
+allows a tilt of at most asin(ON_CONTACT_DZ / half width), ~6 deg for the 9 cm bowl.
 """
 from typing import NamedTuple
 
@@ -36,6 +45,7 @@ DRAWER_CLOSE_Q = 0.005  # m, WoodenCabinet default_close_ranges [0.0, 0.005]
 KNOB_ON_Q = 0.5  # rad, FlatStove default_turnon_ranges [0.5, 2.1]
 KNOB_OFF_Q = 0.005  # rad, FlatStove default_turnoff_ranges [-0.005, 0.0] (see module doc)
 CONTACT_TOL = 0.002  # m
+ON_CONTACT_DZ = 0.005  # m, a resting contact lies this close to the height of a's bottom face
 
 # Predicate kinds (index into the stacked results in `evaluate`).
 KINDS = ("on_object", "on_region", "in_region", "open", "close", "turn_on", "turn_off")
@@ -44,7 +54,8 @@ KIND_INDEX = {k: i for i, k in enumerate(KINDS)}
 
 class SimState(NamedTuple):
     """What the predicates read. xpos [nbody, 3], xmat [nbody, 3, 3], site_xpos [nsite, 3],
-    site_xmat [nsite, 3, 3], qpos [nq], contact_geom [ncon, 2] int, contact_dist [ncon]."""
+    site_xmat [nsite, 3, 3], qpos [nq], contact_geom [ncon, 2] int, contact_dist [ncon],
+    contact_pos [ncon, 3]."""
     xpos: jnp.ndarray
     xmat: jnp.ndarray
     site_xpos: jnp.ndarray
@@ -52,13 +63,14 @@ class SimState(NamedTuple):
     qpos: jnp.ndarray
     contact_geom: jnp.ndarray
     contact_dist: jnp.ndarray
+    contact_pos: jnp.ndarray
 
 
 def from_mjx(data) -> SimState:
     """SimState of an mjx.Data (after mjx.forward / step)."""
     c = data._impl.contact
     return SimState(data.xpos, data.xmat.reshape(-1, 3, 3), data.site_xpos,
-                    data.site_xmat.reshape(-1, 3, 3), data.qpos, c.geom, c.dist)
+                    data.site_xmat.reshape(-1, 3, 3), data.qpos, c.geom, c.dist, c.pos)
 
 
 def from_mujoco(data) -> SimState:
@@ -66,39 +78,55 @@ def from_mujoco(data) -> SimState:
     n = data.ncon
     geom = np.full((max(n, 1), 2), -1, np.int32)
     dist = np.full((max(n, 1),), 1.0, np.float32)
+    pos = np.zeros((max(n, 1), 3), np.float32)
     if n:
         geom[:n] = data.contact.geom[:n]
         dist[:n] = data.contact.dist[:n]
+        pos[:n] = data.contact.pos[:n]
     return SimState(jnp.asarray(data.xpos), jnp.asarray(data.xmat).reshape(-1, 3, 3),
                     jnp.asarray(data.site_xpos), jnp.asarray(data.site_xmat).reshape(-1, 3, 3),
-                    jnp.asarray(data.qpos), jnp.asarray(geom), jnp.asarray(dist))
+                    jnp.asarray(data.qpos), jnp.asarray(geom), jnp.asarray(dist),
+                    jnp.asarray(pos))
 
 
-def in_contact(state: SimState, geom_body, body_a, body_b):
-    """bool: a contact between bodies a and b closer than CONTACT_TOL. geom_body [ngeom] int."""
+def _contacts(state: SimState, geom_body, body_a, body_b):
+    """[ncon] bool: the contacts between bodies a and b closer than CONTACT_TOL."""
     g = state.contact_geom
     valid = g[:, 0] >= 0
     b1 = jnp.where(valid, jnp.asarray(geom_body)[jnp.maximum(g[:, 0], 0)], -1)
     b2 = jnp.where(valid, jnp.asarray(geom_body)[jnp.maximum(g[:, 1], 0)], -1)
     hit = ((b1 == body_a) & (b2 == body_b)) | ((b1 == body_b) & (b2 == body_a))
-    return jnp.any(hit & valid & (state.contact_dist < CONTACT_TOL))
+    return hit & valid & (state.contact_dist < CONTACT_TOL)
+
+
+def in_contact(state: SimState, geom_body, body_a, body_b):
+    """bool: a contact between bodies a and b closer than CONTACT_TOL. geom_body [ngeom] int."""
+    return jnp.any(_contacts(state, geom_body, body_a, body_b))
+
+
+def resting_contact(state: SimState, geom_body, a, b):
+    """bool: a touches b at its bottom face (a contact within ON_CONTACT_DZ of a's origin height),
+    not with the edge of a tilted or tipped-over body (module doc)."""
+    level = jnp.abs(state.contact_pos[:, 2] - state.xpos[a][2]) < ON_CONTACT_DZ
+    return jnp.any(_contacts(state, geom_body, a, b) & level)
 
 
 def on_object(state, geom_body, a, b):
     """LIBERO On(a, b) for two objects (a rests on b)."""
     pa, pb = state.xpos[a], state.xpos[b]
     near = jnp.linalg.norm(pa[:2] - pb[:2]) < ON_XY_TOL
-    return (pb[2] <= pa[2]) & near & in_contact(state, geom_body, a, b)
+    return (pb[2] <= pa[2]) & near & resting_contact(state, geom_body, a, b)
 
 
 def on_region(state, geom_body, a, site, site_size, parent):
     """LIBERO On(a, region): a's origin just above the region box, inside its footprint, and in
-    contact with the region's parent body (parent < 0: no contact needed)."""
+    resting contact with the region's parent body (parent < 0: no contact needed)."""
     d = state.site_xmat[site].T @ (state.xpos[a] - state.site_xpos[site])
     size = jnp.asarray(site_size)
     above = (d[2] > size[2] - UNDER_BELOW) & (d[2] < size[2] + UNDER_HEIGHT)
     inside = jnp.all(jnp.abs(d[:2]) < size[:2])
-    touch = jnp.where(parent >= 0, in_contact(state, geom_body, a, jnp.maximum(parent, 0)), True)
+    touch = jnp.where(parent >= 0, resting_contact(state, geom_body, a, jnp.maximum(parent, 0)),
+                      True)
     return above & inside & touch
 
 
