@@ -16,8 +16,9 @@ from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBE
 Contacts (objects.py's module doc): every contact is an explicit <pair>, in three groups that MJX
 collides separately (its collision groups are keyed by geom types and condim):
   `pairs(scene)`        object supports and task insertions (condim 3);
-  `robot_pairs(scene)`  finger pads x the touch geoms of ROBOT_TOUCH[scene] and the palm x the table
-                        top (condim 4: torsional friction keeps a pinched rim or bottle from spinning);
+  `robot_pairs(scene)`  finger pads x the touch geoms of ROBOT_TOUCH[scene] (condim 4: torsional
+                        friction keeps a pinched rim or bottle from spinning); `robot_table_pairs`
+                        pads and palm x the table top;
   `catch_pairs(scene)`  the floor x each free object's catch sphere (condim 1).
 MJX computes every pair's contacts every substep whether or not the geoms are close, so each scene
 also sets MJX's `max_geom_pairs` (CONTACT_BUDGET): per collision group, only the pairs whose
@@ -80,17 +81,17 @@ ROBOT_TOUCH = {
 PAD_GEOMS = (f"{robot.PREFIX}pad_left", f"{robot.PREFIX}pad_right")
 PALM_GEOM = f"{robot.PREFIX}hand_palm"
 ROBOT_CONDIM = 4
-# The hand only needs the table as a floor it cannot pass (no task rubs the table), so these contacts
-# are frictionless: 1 constraint row each instead of 6, and a collision group of their own (the
-# table's bounding sphere is huge, so in a shared group they would always take budget slots).
-ROBOT_TABLE_CONDIM = 1
+# The pads / palm x table pairs share the robot's collision group (condim 4): MJX compiles one
+# collision function per (geom types, condim) group, so a group of their own costs compile time;
+# the table's huge bounding sphere makes them always take 3 of that group's max_geom_pairs slots.
+ROBOT_TABLE_CONDIM = ROBOT_CONDIM
 # Pair friction = the element-wise max of the two geoms' (what contype/conaffinity contacts use):
 # pads (robot.PAD_FRICTION) / palm (robot_collision default) against objects.OBJECT_FRICTION.
 PAD_PAIR_FRICTION = "1.5 1.5 0.01 0.001 0.001"
 PALM_PAIR_FRICTION = "1 1 0.01 0.001 0.001"
 # MJX `max_geom_pairs`: the most pairs collided per collision group and substep, and
 # `max_contact_points`: the most contacts (deepest first) kept per condim group (module doc).
-CONTACT_BUDGET = {"kitchen_table": (10, 24), "kitchen_goal": (10, 24)}
+CONTACT_BUDGET = {"kitchen_table": (12, 24), "kitchen_goal": (12, 24)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,7 +169,7 @@ def robot_pairs(scene: str) -> tuple:
 
 
 def robot_table_pairs(scene: str) -> tuple:
-    """(robot geom, table top) pairs: pads and palm (condim 1, see ROBOT_TABLE_CONDIM)."""
+    """(robot geom, table top) pairs: pads and palm (condim ROBOT_TABLE_CONDIM)."""
     top = fragments(scene)[TABLE].roles["top"]
     return tuple((g, top) for g in PAD_GEOMS + (PALM_GEOM,))
 
