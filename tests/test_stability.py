@@ -5,8 +5,10 @@ steps), with the env's divergence test (freqfm_jax.sim.env: non-finite or |qpos|
 The policy is bench/env.py's stand-in (a fixed random linear map of the proprio state plus noise,
 through tanh): it saturates, slams the hand into the table and the objects and squeezes them, which
 is what diverged MJX envs before the table became a deep collision box and the objects got floor
-catches (objects.py). Beyond "finite", the rollouts must stay physical: no object is pushed through
-the table top, and no free body spins or flies off at the speeds that precede a blow-up.
+catches, and the arm's force limits were halved (robot.py). Beyond "finite", the rollouts must
+stay physical: no object is pushed through the table top, and no free body spins or flies off at
+the speeds that precede a blow-up (in MJX a free box spun past ~300 rad/s blows up with no
+contact at all: objects.py's free-joint armature).
 """
 import jax
 import jax.numpy as jnp
@@ -45,7 +47,7 @@ def _policy(arm_q, finger_q, key):
 def random_rollout(scene, envs_per_task=ENVS_PER_TASK, num_steps=NUM_STEPS, seed=0):
     """Roll out every task of `scene` `envs_per_task` times. Returns dict of [N] arrays:
     diverged (bool), max_free_speed (max |qvel| over free-joint dofs), max_sink (m, how far the
-    lowest free-object origin over the table got below the table top)."""
+    lowest free-object origin over the table got below the table top), task_ids."""
     m = world.build_model(scene)
     idx = world.robot_indices(scene)
     ids = np.repeat([t.id for t in tasks.tasks_of_scene(scene)], envs_per_task)
@@ -87,8 +89,11 @@ def random_rollout(scene, envs_per_task=ENVS_PER_TASK, num_steps=NUM_STEPS, seed
             diverged[i] = not ok
             speed[i] = max(speed[i], np.abs(np.nan_to_num(d.qvel[free_dof])).max())
             xyz = d.qpos[free_qpos[:, None] + np.arange(3)]
+            # inside the table's footprint and above the floor (an object pushed off the edge
+            # lies on the floor, maybe with its origin just inside the footprint)
             over = ((np.abs(xyz[:, 0] - physics.TABLE_CENTER[0]) < hx)
-                    & (np.abs(xyz[:, 1] - physics.TABLE_CENTER[1]) < hy))
+                    & (np.abs(xyz[:, 1] - physics.TABLE_CENTER[1]) < hy)
+                    & (xyz[:, 2] > physics.TABLE_HEIGHT / 2))
             if over.any():
                 sink[i] = max(sink[i], physics.TABLE_HEIGHT - xyz[over, 2].min())
     return dict(diverged=diverged, max_free_speed=speed, max_sink=sink, task_ids=ids)

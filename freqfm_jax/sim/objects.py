@@ -92,6 +92,8 @@ COOK_REGION_HALF = (0.075, 0.075, 0.0025)  # LIBERO's cook_region site size
 KNOB_RANGE = (-0.005, 2.1)  # rad, LIBERO's knob joint range
 KNOB_FIN_HALF = (0.005, 0.025, 0.012)
 KNOB_FIN_Z = 0.032  # fin centre height above the table (grasp point)
+FREE_ARMATURE_SCALE = 2.0  # free objects' rotational armature / (mass reach^2) (_free_joint)
+FREE_DAMPING_RATE = 1.0  # 1 / s, free-joint damping / armature
 TABLE_COLLISION_HALF_Z = 0.15  # m, half depth of the table's collision box (see module doc)
 
 
@@ -129,8 +131,23 @@ def _catch(name):
             f'rgba="0 0 0 0"/>')
 
 
-def _open_body(name, pos, yaw, free):
-    joint = f'\n  <freejoint name="{name}_free"/>\n  {_catch(name)}' if free else ""
+def _free_joint(name, mass, reach):
+    """The free joint of a free object of `mass` (kg) and largest half extent `reach` (m).
+
+    Why armature: MuJoCo's implicitfast integrator (the one MJX has) treats the gyroscopic torque
+    w x (I w) explicitly, so a small box spun past ~300 rad/s (a pad squeezing it against the
+    table shoots it out) gains angular speed exponentially with no contact at all, to NaN within a
+    control step (MJX, float32). Armature a = FREE_ARMATURE_SCALE * mass * reach^2 (~2x the
+    largest principal inertia) damps that growth by I / (I + a) and the spin a squeeze can give;
+    on the translational dofs it is < 1 % of the mass. The damping (FREE_DAMPING_RATE * a) lets a
+    spinning object settle over ~1 s; translationally it is negligible (< 0.01 / s)."""
+    a = FREE_ARMATURE_SCALE * mass * reach ** 2
+    return (f'<joint name="{name}_free" type="free" armature="{a:.3g}" '
+            f'damping="{FREE_DAMPING_RATE * a:.3g}"/>')
+
+
+def _open_body(name, pos, yaw, free, mass=0.0, reach=0.0):
+    joint = f'\n  {_free_joint(name, mass, reach)}\n  {_catch(name)}' if free else ""
     return f'<body name="{name}" pos="{_v(pos)}" quat="{_v(yaw_quat(yaw))}">{joint}'
 
 
@@ -160,7 +177,8 @@ def bowl(name, pos, yaw=0.0):
     geoms = _square_container(name, BOWL_HALF, BOWL_HEIGHT, BOWL_WALL, BOWL_BASE_HALF_Z,
                               "0.08 0.08 0.08 1", mass=0.15)
     walls = tuple(f"{name}_wall_{t}" for t in ("px", "nx", "py", "ny"))
-    body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
+    body = (_open_body(name, pos, yaw, True, 0.15, BOWL_HALF) + "\n  " + "\n  ".join(geoms)
+            + "\n</body>")
     return ObjectFragment(name, "bowl", body, dict(support=f"{name}_base", walls=walls,
                                                    top=f"{name}_base", catch=f"{name}_catch",
                                                    touch=walls))
@@ -178,7 +196,8 @@ def plate(name, pos, yaw=0.0):
                        ("py", (0, c, rz), (PLATE_HALF, 0.004, 0.004)),
                        ("ny", (0, -c, rz), (PLATE_HALF, 0.004, 0.004))):
         geoms.append(_box(f"{name}_rim_{tag}", p, hs, rgba, group=1))
-    body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
+    body = (_open_body(name, pos, yaw, True, 0.2, PLATE_HALF) + "\n  " + "\n  ".join(geoms)
+            + "\n</body>")
     return ObjectFragment(name, "plate", body, dict(support=f"{name}_base", top=f"{name}_base",
                                                     catch=f"{name}_catch",
                                                     touch=(f"{name}_base",)))
@@ -195,7 +214,8 @@ def ramekin(name, pos, yaw=0.0):
     hull = _box(f"{name}_hull", (0, 0, RAMEKIN_HEIGHT / 2),
                 (RAMEKIN_HALF, RAMEKIN_HALF, RAMEKIN_HEIGHT / 2), "0 0 0 0", mass=0.1,
                 group=3)
-    body = (_open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms + [hull]) + "\n</body>")
+    body = (_open_body(name, pos, yaw, True, 0.1, RAMEKIN_HALF) + "\n  "
+            + "\n  ".join(geoms + [hull]) + "\n</body>")
     return ObjectFragment(name, "ramekin", body, dict(support=f"{name}_hull", top=f"{name}_hull",
                                                       catch=f"{name}_catch",
                                                       touch=(f"{name}_hull",)))
@@ -203,7 +223,7 @@ def ramekin(name, pos, yaw=0.0):
 
 def _solid_box(name, category, pos, yaw, half, rgba, mass):
     g = _box(f"{name}_box", (0, 0, half[2]), half, rgba, mass=mass, condim=4)
-    body = _open_body(name, pos, yaw, True) + "\n  " + g + "\n</body>"
+    body = _open_body(name, pos, yaw, True, mass, max(half)) + "\n  " + g + "\n</body>"
     return ObjectFragment(name, category, body, dict(support=f"{name}_box", top=f"{name}_box",
                                                      catch=f"{name}_catch",
                                                      touch=(f"{name}_box",)))
@@ -233,7 +253,8 @@ def wine_bottle(name, pos, yaw=0.0):
 
     geoms = [base, cap("body", BOTTLE_BODY[0], BOTTLE_BODY[1], BOTTLE_RADIUS, 0.2),
              cap("neck", BOTTLE_NECK[0], BOTTLE_NECK[1], BOTTLE_NECK[2], 0.03)]
-    body = _open_body(name, pos, yaw, True) + "\n  " + "\n  ".join(geoms) + "\n</body>"
+    body = (_open_body(name, pos, yaw, True, 0.33, BOTTLE_BODY[1] / 2) + "\n  "
+            + "\n  ".join(geoms) + "\n</body>")
     return ObjectFragment(name, "wine_bottle", body,
                           dict(support=f"{name}_base", body=f"{name}_body", neck=f"{name}_neck",
                                catch=f"{name}_catch",
