@@ -6,7 +6,11 @@
 DIR may be an export bundle or a train workdir holding export/. Prints the markdown table and
 writes results.json / results.md (+ videos/*.gif) to --out. Protocol: freqfm_jax/evaluation/rollout.py.
 """
-from absl import app, flags, logging
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (sim/viewer.py)
+
+from absl import app, flags, logging  # noqa: E402
 
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "export bundle dir or train workdir")
 _SUITES = flags.DEFINE_list("suites", [], "suites to evaluate (default: all built)")

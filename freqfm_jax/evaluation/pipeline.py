@@ -99,8 +99,11 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
     if out:
         result["paths"] = report.write(out, result)
         if videos:
-            result["paths"]["videos"] = report.write_videos(os.path.join(out, "videos"),
-                                                            rollouts.videos, envs)
+            try:
+                result["paths"]["videos"] = report.write_videos(os.path.join(out, "videos"),
+                                                                rollouts.videos, envs)
+            except RuntimeError as e:  # no GL here: the numbers are written; say why no GIFs
+                log(f"[eval] videos not rendered: {e}")
     return result
 
 
