@@ -222,3 +222,22 @@ def test_trained_policy_end_to_end(trained_with_eval, tmp_path):
     assert saved["summary"]["tasks"][0]["instruction"] == tasks.instruction(0)
     with open(os.path.join(out, "results.md")) as f:
         assert "**overall**" in f.read()
+
+
+@pytest.mark.slow
+def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
+    cfg, _ = trained_with_eval
+    out = str(tmp_path / "sweep")
+    res = pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, split="validation",
+                       max_steps=10, do_sweep=True, lambda0s=(0.0, 1.0), betas=(0.5, 2.0),
+                       out=out, log=lambda m: None)
+    sw = res["sweep"]
+    assert [r["lambda0"] for r in sw["lambda0"]] == [0.0, 1.0]
+    assert all(r["beta"] == float("inf") for r in sw["lambda0"])  # stage 1: plain CFG
+    assert {r["lambda0"] for r in sw["beta"]} == {sw["selected"]["lambda0"]}
+    assert sw["selected"]["beta"] in (0.5, 2.0)
+    assert res["settings"]["lambda0"] == sw["selected"]["lambda0"]
+    with open(os.path.join(out, "results.md")) as f:
+        assert "validation sweep" in f.read()
+    with pytest.raises(ValueError, match="sweep"):
+        pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, guidance="cfg", do_sweep=True)
