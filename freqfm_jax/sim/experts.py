@@ -134,9 +134,11 @@ PLATE_TOP = 2 * objects.PLATE_HALF_Z
 # Handle bar centre relative to the cabinet origin in x (drawer closed).
 HANDLE_X = -objects.CABINET_HALF[0] - objects.HANDLE_OFFSET - objects.HANDLE_HALF[0]
 PULL = 0.155  # m of drawer travel asked for (Open: q > 0.14; the slide ends at 0.16)
-MIDDLE_PITCH = -np.deg2rad(72)  # fingertips toward the cabinet: the palm clears the top handle
 TOP_HOOK_DX = objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.003
-MID_HOOK_DX = 0.031
+# The middle handle is hooked like the top one, hand vertical: only the pads meet the handles (the
+# palm passes through fixtures), and the closed pads descend through the top handle's 3 cm gap.
+# (A -72 deg pitched hand, the earlier approach, sent the IK through wild arm configurations.)
+MID_HOOK_DX = objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.005
 
 
 def _spatial_phases(task):
@@ -153,7 +155,7 @@ def _goal_phases(task):
     name = task.name
     if name == "open_the_middle_drawer_of_the_cabinet":
         return hook_pull(f"geom:{_CAB}_middle_handle", cab, HANDLE_X + MID_HOOK_DX - PULL,
-                         MID_HOOK_DX, pitch=MIDDLE_PITCH, dz=-0.001)
+                         MID_HOOK_DX)
     if name == "put_the_bowl_on_the_stove":
         return pick_place(bowl, BOWL_GRASP, f"site:{scenes.STOVE}_cook_region",
                           (0.0, 0.0, objects.BURNER_HALF[2] + 0.008),
