@@ -45,10 +45,36 @@ def test_action_is_clipped_and_first_phase_reaches_above_the_bowl(spatial_env):
     assert int(es2.t) == 1 and int(es2.phase) == 0
 
 
+# Expert tasks not yet at one success in ROLLOUT_SEEDS (see the commit log / bench/experts.py):
+# pushing the plate needs the TCP beyond the arm's reach on the plate's far side.
+KNOWN_WEAK = {"push_the_plate_to_the_front_of_the_stove"}
+ROLLOUT_SEEDS = 2
+
+
+@pytest.fixture(scope="session")
+def expert_rollouts(spatial_env):
+    """Demos of every task of both scenes, ROLLOUT_SEEDS seeds each: one compiled rollout per scene
+    (the spatial env is shared with the other tests). {scene: (task ids [B], Demos)}."""
+    out = {}
+    for env in (spatial_env, env_lib.Env("kitchen_goal")):
+        ts = [tasks.get(i) for i in env.task_ids]
+        ids = np.repeat([t.id for t in ts], ROLLOUT_SEEDS)
+        seeds = np.concatenate([tasks.seeds(t.id, "demo", ROLLOUT_SEEDS) for t in ts])
+        d = experts.rollout_demos(env, ids, seeds, max(t.max_steps for t in ts))
+        out[env.scene] = (ids, jax.device_get(d))
+    return out
+
+
 @pytest.mark.slow
-def test_spatial_experts_succeed(spatial_env):
-    # CPU MJX here runs ~2.5 s per control step for 2 envs: one seed of two tasks only.
-    d = experts.rollout_demos(spatial_env, [0, 4], tasks.seeds(0, "demo", 1).tolist()
-                              + tasks.seeds(4, "demo", 1).tolist(), 100)
-    assert np.asarray(d.success).any(axis=1).all()
+@pytest.mark.parametrize("scene", ["kitchen_table", "kitchen_goal"])
+def test_every_expert_succeeds(expert_rollouts, scene):
+    ids, d = expert_rollouts[scene]
+    ok = np.asarray(d.success).any(axis=1)
     assert np.all(np.abs(np.asarray(d.action)) <= 1.0)
+    per_task = {tasks.get(int(t)).name: ok[ids == t] for t in np.unique(ids)}
+    failed = [n for n, o in per_task.items() if not o.any() and n not in KNOWN_WEAK]
+    assert not failed, f"experts with no success in {ROLLOUT_SEEDS} seeds: {failed}"
+    assert ok.mean() >= 0.6, {n: float(o.mean()) for n, o in per_task.items()}
+    # length = steps to the first success, and qpos is recorded for rendering
+    assert np.all(d.length[ok] == np.argmax(d.success[ok], axis=1) + 1)
+    assert d.qpos.shape[:2] == d.action.shape[:2]

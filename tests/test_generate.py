@@ -31,23 +31,40 @@ def _fake_rollout(env, task_ids, seeds, max_steps):
            "object_state": np.zeros((b, t, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES),
                                     np.float32)}
     length = np.where(ok, 6, t)
-    return experts.Demos(obs, action, success, success, length, np.zeros((b, t), np.int32))
+    return experts.Demos(obs, action, success, success, length, np.zeros((b, t), np.int32),
+                         np.zeros((b, t, 1), np.float32))
 
 
-def test_round_trip_with_fake_rollouts(tmp_path, monkeypatch):
+def test_filtering_with_fake_rollouts(tmp_path, monkeypatch):
     monkeypatch.setattr(experts, "rollout_demos", _fake_rollout)
-    path = generate.generate_dataset(str(tmp_path), "demo_test", suites=("spatial", "goal"),
-                                     demos_per_task=2, task_ids=[0, 12], progress=False)
+    generate.generate_dataset(str(tmp_path), "demo_test", suites=("spatial", "goal"),
+                              demos_per_task=2, task_ids=[0, 12], progress=False)
     eps = load_episodes(str(tmp_path), "demo_test")
-    assert len(eps) == 4 and os.path.isdir(path)
+    assert len(eps) == 4
+    for e in eps:
+        assert e.length == 4  # trimmed at the first success (6 steps) minus 2 no-op steps
+        assert e.seed % 2 == 0
+    table = json.load(open(tmp_path / "demo_test" / "expert_success.json"))
+    assert all(0.0 < row["success_rate"] < 1.0 for row in table.values())
+
+
+@pytest.mark.slow
+def test_round_trip_with_real_expert_rollouts(tmp_path):
+    """Real scripted experts (one compiled rollout, 2 spatial tasks) -> RLDS -> episodes."""
+    path = generate.generate_dataset(str(tmp_path), "demo_test", suites=("spatial",),
+                                     demos_per_task=1, task_ids=[0, 2], batch_size=6,
+                                     progress=False)
+    eps = load_episodes(str(tmp_path), "demo_test")
+    assert len(eps) == 2 and os.path.isdir(path)
+    assert sorted(e.task_id for e in eps) == [0, 2]
     for e in eps:
         assert e.instruction == tasks.instruction(e.task_id)
-        assert e.length == 4  # trimmed at the first success (6 steps) minus 2 no-op steps
-        assert e.seed % 2 == 0 and e.seed in tasks.seeds(e.task_id, "demo", 250)
+        assert e.seed in tasks.seeds(e.task_id, "demo", tasks.SEEDS_PER_TASK)
+        assert 10 < e.length < tasks.get(e.task_id).max_steps
         assert np.all(np.abs(e.actions) <= 1.0)
     table = json.load(open(tmp_path / "demo_test" / "expert_success.json"))
-    assert set(table) == {"0", "12"}
-    assert all(0.0 < row["success_rate"] < 1.0 for row in table.values())
+    assert set(table) == {"0", "2"}
+    assert all(row["successes"] >= 1 for row in table.values())
 
 
 def test_fails_naming_the_task(tmp_path, monkeypatch):
