@@ -5,10 +5,10 @@ steps), with the env's divergence test (freqfm_jax.sim.env: non-finite or |qpos|
 The policy is bench/env.py's stand-in (a fixed random linear map of the proprio state plus noise,
 through tanh): it saturates, slams the hand into the table and the objects and squeezes them, which
 is what diverged MJX envs before the table became a deep collision box and the objects got floor
-catches, and the arm's force limits were halved (robot.py). Beyond "finite", the rollouts must
-stay physical: no object is pushed through the table top, and no free body spins or flies off at
-the speeds that precede a blow-up (in MJX a free box spun past ~300 rad/s blows up with no
-contact at all: objects.py's free-joint armature).
+catches and rotational armature (objects.py). Beyond "finite", the rollouts must stay physical:
+no object is pushed through the table top, and no free body spins or flies off at the speeds
+that precede a blow-up (in MJX a free box spun past ~300 rad/s blows up with no contact at all:
+objects.py's free-joint armature).
 """
 import jax
 import jax.numpy as jnp
