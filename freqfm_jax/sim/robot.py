@@ -64,7 +64,13 @@ ARM_KP = np.array([15000.0, 15000.0, 12000.0, 12000.0, 2000.0, 2000.0, 1500.0]) 
 ARM_KV = np.array([300.0, 300.0, 250.0, 250.0, 30.0, 30.0, 25.0])  # N m s / rad
 ARM_ARMATURE = 0.1  # kg m^2, reflected rotor inertia (also stabilises the 5 ms step)
 ARM_DAMPING = 1.0
-ARM_FORCE_LIMIT = np.array([300.0, 300.0, 300.0, 300.0, 50.0, 50.0, 50.0])  # ~4x Panda's rating
+# ~1.7x / 4x the Panda's rated 87 / 12 N m. Free-space tracking barely uses more (a 2.5 cm step:
+# 22.3 mm in one control step vs 23.6 mm at 300 N m), but a hand that presses an object into the
+# table squeezes it with the full limit of the big joints: at 300 N m light objects were shot out
+# at up to 600 rad/s (tests/test_stability.py) and the scripted pick-and-place experts failed
+# (Spatial 30% on 2 seeds vs 85% here). The wrist keeps 50 N m: at 25 it turned only 0.16 of a
+# commanded 0.25 rad per control step.
+ARM_FORCE_LIMIT = np.array([150.0, 150.0, 150.0, 150.0, 50.0, 50.0, 50.0])
 FINGER_KP = 800.0  # N / m
 FINGER_KV = 20.0
 FINGER_FORCE_LIMIT = 40.0  # N per finger (Panda hand: 70 N continuous for both)
