@@ -110,11 +110,14 @@ def test_kill_then_resume_gives_the_same_losses(trained, tmp_path):
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     committed = os.path.join(cfg.train.workdir, "checkpoints", str(CKPT_EVERY))
-    deadline = time.time() + 300
-    while not os.path.exists(os.path.join(committed, "commit_success.txt")):
+    for _ in range(6000):  # a watchdog of ~5 minutes, not a speed check
+        if os.path.exists(os.path.join(committed, "commit_success.txt")):
+            break
         assert proc.poll() is None, proc.stderr.read()
-        assert time.time() < deadline, "no checkpoint appeared"
         time.sleep(0.05)
+    else:
+        proc.kill()
+        pytest.fail("the run wrote no checkpoint")
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     logged = log_lib.read_metrics(cfg.train.workdir)
