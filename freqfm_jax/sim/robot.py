@@ -126,6 +126,20 @@ def _capsule(name, p0, p1, radius, mass, rgba="0.92 0.92 0.95 1"):
             f'size="{radius:g}" mass="{mass:g}" class="robot_visual" rgba="{rgba}"/>')
 
 
+def _finger_xml(index: int) -> str:
+    """One finger of the parallel gripper: index 0 left (+y, range [0, FINGER_RANGE]), 1 right."""
+    sign, side = (1, "left") if index == 0 else (-1, "right")
+    joint_range = f"0 {FINGER_RANGE:g}" if index == 0 else f"{-FINGER_RANGE:g} 0"
+    return f"""  <body name="{FINGER_JOINTS[index]}" pos="0 0 {FINGER_BASE_Z:g}">
+    <joint name="{FINGER_JOINTS[index]}" class="robot_finger" range="{joint_range}"/>
+    <geom name="{PREFIX}finger_{side}_shaft" type="box" pos="0 {sign * (0.008 + 0.003):g} 0.025"
+          size="0.009 0.008 0.022" class="robot_visual" mass="{FINGER_MASS:g}" material="robot/dark"/>
+    <geom name="{PREFIX}pad_{side}" type="box"
+          pos="0 {sign * PAD_HALF[1]:g} {PAD_CENTER_Z - FINGER_BASE_Z:g}" size="{_vec(PAD_HALF)}"
+          class="robot_collision" friction="{PAD_FRICTION}" mass="0.01" rgba="0.3 0.3 0.3 1"/>
+  </body>"""
+
+
 def robot_mjcf_parts() -> dict:
     """XML fragments that embed the robot in a scene: dict(default, asset, worldbody, actuator,
     contact, tendon, equality). `worldbody` holds the pedestal and the whole arm at ROBOT_BASE_POS.
@@ -171,7 +185,6 @@ def robot_mjcf_parts() -> dict:
             f'  <joint name="{ARM_JOINTS[i]}" type="hinge" axis="0 0 1" '
             f'range="{lo:g} {hi:g}" limited="true"/>\n  ' + "\n  ".join(geoms))
 
-    pad_l_y = PAD_HALF[1]
     hand = f"""
 <body name="{HAND_BODY}" pos="0 0 {FLANGE_D:g}" quat="{_quat_str(_rot_z(HAND_YAW))}" gravcomp="1">
   <geom name="{PREFIX}flange" type="capsule" fromto="0 0 -0.01 0 0 0.005" size="0.04"
@@ -179,22 +192,8 @@ def robot_mjcf_parts() -> dict:
   <geom name="{PREFIX}hand_palm" type="box" pos="0 0 {PALM_HALF[2] + 0.008:g}"
         size="{_vec(PALM_HALF)}" class="robot_collision" mass="{HAND_MASS:g}" rgba="0.92 0.92 0.95 1"/>
   <site name="{EEF_SITE}" pos="0 0 {HAND_TCP_OFFSET:g}" size="0.005" rgba="1 0 0 1" group="2"/>
-  <body name="{FINGER_JOINTS[0]}" pos="0 0 {FINGER_BASE_Z:g}">
-    <joint name="{FINGER_JOINTS[0]}" class="robot_finger" range="0 {FINGER_RANGE:g}"/>
-    <geom name="{PREFIX}finger_left_shaft" type="box" pos="0 {0.008 + 0.003:g} 0.025"
-          size="0.009 0.008 0.022" class="robot_visual" mass="{FINGER_MASS:g}" material="robot/dark"/>
-    <geom name="{PREFIX}pad_left" type="box" pos="0 {pad_l_y:g} {PAD_CENTER_Z - FINGER_BASE_Z:g}"
-          size="{_vec(PAD_HALF)}" class="robot_collision" friction="{PAD_FRICTION}" mass="0.01"
-          rgba="0.3 0.3 0.3 1"/>
-  </body>
-  <body name="{FINGER_JOINTS[1]}" pos="0 0 {FINGER_BASE_Z:g}">
-    <joint name="{FINGER_JOINTS[1]}" class="robot_finger" range="{-FINGER_RANGE:g} 0"/>
-    <geom name="{PREFIX}finger_right_shaft" type="box" pos="0 {-0.008 - 0.003:g} 0.025"
-          size="0.009 0.008 0.022" class="robot_visual" mass="{FINGER_MASS:g}" material="robot/dark"/>
-    <geom name="{PREFIX}pad_right" type="box" pos="0 {-pad_l_y:g} {PAD_CENTER_Z - FINGER_BASE_Z:g}"
-          size="{_vec(PAD_HALF)}" class="robot_collision" friction="{PAD_FRICTION}" mass="0.01"
-          rgba="0.3 0.3 0.3 1"/>
-  </body>
+{_finger_xml(0)}
+{_finger_xml(1)}
 </body>"""
 
     base = physics.ROBOT_BASE_POS
