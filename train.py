@@ -22,6 +22,9 @@ def main(argv):
     print(f"trained {result['step']} steps; workdir {result['workdir']}")
     if "export" in result:
         print(f"inference bundle: {result['export']}")
+    if "eval" in result:
+        print(f"test success {result['eval']['success_rate']:.1%}; "
+              f"report: {result['eval_report']['markdown']}")
 
 
 if __name__ == "__main__":

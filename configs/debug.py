@@ -27,4 +27,5 @@ def get_config(arg: str = "freqfm"):
     cfg.train.log_every = 20
     cfg.train.ckpt_every = 100
     cfg.train.workdir = f"runs/debug_{cfg.variant}"
+    cfg.eval.final_episodes = 0  # synthetic data: no MJX evaluation unless asked for
     return cfg

@@ -88,6 +88,9 @@ def default_config() -> ml_collections.ConfigDict:
     c.eval.split = "validation"  # "validation" or "test" initial states (keep test for the end)
     c.eval.guidance = ""  # "" (sampling.guidance), "none", "cfg" or "stb"; sampling.* scales
     c.eval.max_steps = 0  # control steps per episode (0: the registry's, 220 / 300)
+    # After training and export: the test evaluation of the exported bundle on eval.suites /
+    # eval.tasks (as eval.py), written to workdir/eval/results.{md,json}. 0: skip.
+    c.eval.final_episodes = 50  # test initial states per task (<= 250)
 
     return c
 
@@ -175,6 +178,11 @@ def _validate_eval(cfg) -> None:
             _fail("eval.tasks", f"task ids must be integers >= 0, got {t!r}")
     if not 1 <= int(e.episodes_per_task) <= 250:
         _fail("eval.episodes_per_task", f"must be in [1, 250], got {e.episodes_per_task}")
+    if not 0 <= e.final_episodes <= 250:
+        _fail("eval.final_episodes", f"must be in [0, 250] (0: off), got {e.final_episodes}")
+    if e.final_episodes and not cfg.train.export:
+        _fail("eval.final_episodes", "the final evaluation reads the exported bundle; set "
+              "train.export=True or eval.final_episodes=0")
     _one_of(cfg, "eval.split", ("validation", "test"))
     _one_of(cfg, "eval.guidance", ("", "none", "cfg", "stb"))
     if int(e.max_steps) < 0:

@@ -45,6 +45,7 @@ def test_variant_switches():
     ("eval.split", "demo", "eval.split"),
     ("eval.guidance", "pid", "eval.guidance"),
     ("eval.max_steps", -5, "eval.max_steps"),
+    ("eval.final_episodes", 251, "eval.final_episodes"),
 ])
 def test_invalid_values_name_the_field(field, value, needle):
     cfg = libero.get_config("freqfm")

@@ -196,6 +196,7 @@ def trained_with_eval(tmp_path_factory):
     cfg.eval.tasks = (0,)
     cfg.eval.episodes_per_task = 2
     cfg.eval.max_steps = 10
+    cfg.eval.final_episodes = 2
     return cfg, loop.train(cfg)
 
 
@@ -207,6 +208,17 @@ def test_training_logs_evaluation(trained_with_eval):
     assert "eval/success" not in records[0]
     assert 0.0 <= records[-1]["eval/success"] <= 1.0
     assert "eval/success/spatial" in records[-1] and "loss" in records[-1]
+
+
+@pytest.mark.slow
+def test_training_ends_with_the_test_evaluation_of_its_bundle(trained_with_eval):
+    cfg, result = trained_with_eval
+    with open(os.path.join(cfg.train.workdir, "eval", "results.json")) as f:
+        saved = json.load(f)
+    assert saved["settings"]["split"] == "test" and saved["settings"]["task_ids"] == [0]
+    assert saved["settings"]["checkpoint"] == result["export"]
+    assert saved["summary"]["overall"]["episodes"] == 2
+    assert result["eval"]["success_rate"] == saved["summary"]["overall"]["success_rate"]
 
 
 @pytest.mark.slow

@@ -85,9 +85,14 @@ def train(cfg) -> dict:
                            title=cfg.data.name)
 
     evaluator = None
-    if cfg.eval.every:  # built (and its selection checked) before the first step
+    if cfg.eval.every or cfg.eval.final_episodes:
         from freqfm_jax.evaluation import pipeline as eval_lib
+        from freqfm_jax.evaluation import rollout as rollout_lib
 
+        final_tasks = rollout_lib.select_tasks(tuple(cfg.eval.suites), tuple(cfg.eval.tasks))
+        if cfg.eval.final_episodes:  # checked now, so a bad selection fails before training
+            rollout_lib.check_selection(final_tasks, int(cfg.eval.final_episodes), "test")
+    if cfg.eval.every:  # built (and its selection checked) before the first step
         evaluator = eval_lib.train_evaluator(cfg, run["graphdef"], stats, run["tokenizer"],
                                              log=progress_write)
     logger = log_lib.MetricsLogger(workdir, resume_from=start if cfg.resume else None)
@@ -117,4 +122,12 @@ def train(cfg) -> dict:
     if cfg.train.export:
         result["export"] = export_lib.export_bundle(
             os.path.join(workdir, "export"), state.ema["model"], cfg_dict, stats)
+    if cfg.eval.final_episodes:  # the test evaluation of the bundle, exactly as eval.py runs it
+        final = eval_lib.run(result["export"], tasks=final_tasks,
+                             episodes=int(cfg.eval.final_episodes), split="test",
+                             guidance=cfg.eval.guidance or None,
+                             max_steps=int(cfg.eval.max_steps) or None,
+                             out=os.path.join(workdir, "eval"), log=progress_write)
+        result["eval"] = final["summary"]["overall"]
+        result["eval_report"] = final["paths"]
     return result

@@ -1,0 +1,75 @@
+"""Evaluation wall time: every task of both suites x N episodes, policy in the loop, compile included.
+
+    python bench/eval.py [--episodes 50] [--guidance stb] [--bundle DIR]
+
+Without --bundle, the default model of configs/libero.py is trained for 2 steps on the synthetic
+dataset and exported, so the figure is the evaluation's, not a policy's: an untrained policy
+succeeds nowhere, every episode runs its full horizon (the slowest case). Reports per scene the
+reset + compile time and the rollout time, and control steps per second with the policy sampling
+a 10-step chunk every 5 steps (executed env steps / rollout seconds).
+"""
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from bench import jax_compat  # noqa: F401  (before flax)
+from bench import common
+from bench.train_step import load_config
+
+
+def untrained_bundle(workdir: str) -> str:
+    from freqfm_jax.train import loop
+
+    cfg = load_config("configs/libero.py", "freqfm")
+    cfg.data.dir = os.path.join(workdir, "data")
+    cfg.data.generator = "synthetic"
+    cfg.data.name = "libero_mjx_synthetic"
+    cfg.data.batch_size = 8
+    cfg.train.workdir = os.path.join(workdir, "run")
+    cfg.train.steps, cfg.train.log_every, cfg.train.ckpt_every = 2, 1, 2
+    cfg.eval.final_episodes = 0
+    return loop.train(cfg)["export"]
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--guidance", default="stb", choices=["none", "cfg", "stb"])
+    p.add_argument("--bundle", default=None)
+    args = p.parse_args()
+    from freqfm_jax.evaluation import pipeline
+
+    bundle = args.bundle or untrained_bundle(tempfile.mkdtemp())
+    events = []
+
+    def log(message):
+        events.append((time.perf_counter(), message))
+        print(message, flush=True)
+
+    t0 = time.perf_counter()
+    result = pipeline.run(bundle, episodes=args.episodes, guidance=args.guidance, log=log)
+    wall = time.perf_counter() - t0
+    rows = []
+    for scene in ("kitchen_table", "kitchen_goal"):
+        times = {key: t for t, m in events for key in ("compiling", "running", "done")
+                 if m.startswith(f"[eval] {scene}: {key}")}
+        reset_t = next(t for t, m in events if m.startswith(f"[eval] {scene}: reset"))
+        rows.append((scene, reset_t, times["running"], times["done"]))
+    summary = result["summary"]
+    executed = sum(r["episodes"] * r["mean_length"] for r in summary["tasks"])
+    rollout_s = sum(done - run for _, _, run, done in rows)
+    common.print_table("evaluation by scene", ["scene", "reset + compile s", "rollout s"],
+                       [[scene, f"{run - reset:.1f}", f"{done - run:.1f}"]
+                        for scene, reset, run, done in rows])
+    print(f"\n{common.device_name()}: {len(summary['tasks'])} tasks x {args.episodes} episodes "
+          f"({args.guidance}), wall {wall:.1f} s including bundle load, compile and reports; "
+          f"{executed:.0f} env steps executed, {executed / rollout_s:,.0f} control steps/s "
+          f"with the policy in the loop; success {summary['overall']['success_rate']:.1%}")
+
+
+if __name__ == "__main__":
+    main()
