@@ -20,6 +20,8 @@ import numpy as np
 
 from freqfm_jax.data import builder, schema
 
+ACCELERATOR_BATCH = 1024  # envs per expert rollout on a GPU: a scene's first round (10 tasks x 77
+#                          jobs for 50 demos each) fits in one
 NOOP_EPS = 1e-3  # |a[:6]| below this (action units) is a no-op (OpenVLA's LIBERO filter)
 
 
@@ -60,7 +62,8 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
     suites: registry suites to include; task_ids: optional subset of their task ids (tests);
     seed: offsets which demo seeds are used (seed k starts each task's block at k *
     demos_per_task, wrapping inside the task's SEEDS_PER_TASK); batch_size: episodes per
-    compiled rollout (default: 10 per task of the scene on CPU, 256 on an accelerator);
+    compiled rollout (default: 10 per task of the scene on CPU; ACCELERATOR_BATCH on an
+    accelerator);
     max_attempts: episodes tried per task before giving up (default 4 * demos_per_task, at most
     the task's SEEDS_PER_TASK demo seeds).
     """
@@ -106,7 +109,7 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
         scene_tasks = [t for t in chosen if t.scene == scene]
         env = env_lib.Env(scene)
         max_steps = max(t.max_steps for t in scene_tasks)
-        size = batch_size or (10 * len(scene_tasks) if on_cpu else 256)
+        size = batch_size or (10 * len(scene_tasks) if on_cpu else ACCELERATOR_BATCH)
         all_seeds = {t.id: np.roll(tasks.seeds(t.id, "demo", tasks.SEEDS_PER_TASK),
                                    -(seed * demos_per_task) % tasks.SEEDS_PER_TASK)
                      for t in scene_tasks}
