@@ -29,6 +29,20 @@ def wilson_interval(successes: int, trials: int, z: float = Z95):
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def difference_interval(successes_a: int, trials_a: int, successes_b: int, trials_b: int,
+                        z: float = Z95):
+    """(low, high) 95% interval of p_a - p_b for two independent binomial proportions:
+    Newcombe's hybrid score interval (method 10 of Newcombe 1998), built from the two Wilson
+    intervals, so it stays inside [-1, 1] and behaves at 0% / 100%."""
+    pa = successes_a / trials_a if trials_a > 0 else 0.0
+    pb = successes_b / trials_b if trials_b > 0 else 0.0
+    la, ua = wilson_interval(successes_a, trials_a, z)
+    lb, ub = wilson_interval(successes_b, trials_b, z)
+    d = pa - pb
+    return (max(-1.0, d - math.sqrt((pa - la) ** 2 + (ub - pb) ** 2)),
+            min(1.0, d + math.sqrt((ua - pa) ** 2 + (pb - lb) ** 2)))
+
+
 def third_difference(q):
     """q [..., T, D] -> [..., T - 3, D]."""
     q = np.asarray(q, np.float64)
@@ -54,7 +68,7 @@ def episode_jerks(rollouts, dt: float = physics.CONTROL_DT) -> np.ndarray:
 
 
 def _summary(success, jerk, length):
-    n, k = int(len(success)), int(np.sum(success))
+    n, k = len(success), int(np.sum(success))
     low, high = wilson_interval(k, n)
     finite = jerk[np.isfinite(jerk)]
     return {"episodes": n, "successes": k, "success_rate": k / n if n else float("nan"),

@@ -1,9 +1,12 @@
-"""Evaluation results as JSON and a markdown table; episodes to GIF through sim/viewer.py."""
+"""Evaluation results as JSON and markdown tables (one run; comparisons over training seeds);
+episodes to GIF through sim/viewer.py."""
 import json
 import math
 import os
 
 import numpy as np
+
+from freqfm_jax.evaluation import metrics
 
 
 def _pct(x):
@@ -46,6 +49,10 @@ def _plain(x):
     return x
 
 
+def json_plain(x):
+    """A JSON-safe copy: numpy to lists / scalars, nan -> None, inf -> "inf" (as write() does)."""
+    return _plain(x)
+
 def write(out_dir: str, result: dict, name: str = "results") -> dict:
     """result: {"summary": ..., "settings": ..., ...} -> out_dir/{name}.json and {name}.md."""
     os.makedirs(out_dir, exist_ok=True)
@@ -83,3 +90,94 @@ def write_videos(out_dir: str, videos, envs, fps: int = 20) -> list:
         viewer.render_episode(envs.get(scene).model, qpos, path, fps=fps)
         paths.append(path)
     return paths
+
+
+# --- comparison tables over training seeds (scripts/paper_tables.py) --------------------------
+# The inputs are metrics.summarize summaries (or the same read back from results.json, where nan
+# became None), one per training seed of one evaluation.
+def group_row(summary: dict, group: str):
+    """The row of `group` ("overall" or a suite name) of a summary; None if absent."""
+    return summary["overall"] if group == "overall" else summary["suites"].get(group)
+
+
+def _finite(x):
+    return x is not None and not (isinstance(x, float) and math.isnan(x))
+
+
+def _mean_sd(values):
+    values = [float(v) for v in values if _finite(v)]
+    if not values:
+        return None, None
+    mean = sum(values) / len(values)
+    sd = float(np.std(values, ddof=1)) if len(values) > 1 else None
+    return mean, sd
+
+
+def seed_stats(summaries, group: str):
+    """One evaluation of several training seeds -> {"success_rate": mean over seeds, "sd": sample
+    sd over seeds (None for one seed), "per_seed": [rates], "successes" / "episodes": pooled
+    counts, "ci95": Wilson interval of the pooled counts, "mean_jerk" (mean over seeds), "jerk_sd",
+    "per_seed_jerk", "seeds"}; None if no summary has the group."""
+    rows = [group_row(s, group) for s in summaries]
+    rows = [r for r in rows if r is not None]
+    if not rows:
+        return None
+    rates = [r["success_rate"] for r in rows]
+    k, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+    jerks = [r["mean_jerk"] for r in rows]
+    jerk, jerk_sd = _mean_sd(jerks)
+    return {"success_rate": sum(rates) / len(rates), "sd": _mean_sd(rates)[1], "per_seed": rates,
+            "successes": k, "episodes": n, "ci95": list(metrics.wilson_interval(k, n)),
+            "mean_jerk": jerk, "jerk_sd": jerk_sd, "per_seed_jerk": jerks, "seeds": len(rows)}
+
+
+def paired_delta(summaries_a, summaries_b, group: str):
+    """a - b in success rate, paired seed by seed (equal-length lists, same seed order):
+    {"delta": mean of the per-seed differences, "sd" (None for one seed), "per_seed",
+    "ci95": Newcombe interval of the pooled counts (metrics.difference_interval)}; None if a pair
+    lacks the group."""
+    pairs = [(group_row(a, group), group_row(b, group)) for a, b in zip(summaries_a, summaries_b)]
+    if not pairs or any(a is None or b is None for a, b in pairs):
+        return None
+    diffs = [a["success_rate"] - b["success_rate"] for a, b in pairs]
+    ci = metrics.difference_interval(sum(a["successes"] for a, _ in pairs),
+                                     sum(a["episodes"] for a, _ in pairs),
+                                     sum(b["successes"] for _, b in pairs),
+                                     sum(b["episodes"] for _, b in pairs))
+    return {"delta": sum(diffs) / len(diffs), "sd": _mean_sd(diffs)[1], "per_seed": diffs,
+            "ci95": list(ci)}
+
+
+def rate_cell(stat) -> str:
+    """"58.0 [44.2, 70.6]" (one seed) or "58.0 ± 3.1 [44.2, 70.6]" (mean ± sd over seeds)."""
+    if stat is None:
+        return "-"
+    sd = f" ± {100 * stat['sd']:.1f}" if stat.get("sd") is not None else ""
+    low, high = stat["ci95"]
+    return f"{_pct(stat['success_rate'])}{sd} [{_pct(low)}, {_pct(high)}]"
+
+
+def delta_cell(delta) -> str:
+    """Percentage points with sign: "+2.6 [-1.0, 6.0]" or "+2.6 ± 1.1 [-1.0, 6.0]"."""
+    if delta is None:
+        return "-"
+    sd = f" ± {100 * delta['sd']:.1f}" if delta.get("sd") is not None else ""
+    low, high = delta["ci95"]
+    return f"{100 * delta['delta']:+.1f}{sd} [{100 * low:+.1f}, {100 * high:+.1f}]"
+
+
+def jerk_cell(stat) -> str:
+    if stat is None or not _finite(stat.get("mean_jerk")):
+        return "-"
+    def num(x):  # 4 significant digits, no exponent for the large rad/s^3 of short runs
+        return f"{x:.4g}" if abs(x) < 1e4 else f"{x:.0f}"
+    sd = f" ± {num(stat['jerk_sd'])}" if stat.get("jerk_sd") is not None else ""
+    return f"{num(stat['mean_jerk'])}{sd}"
+
+
+def markdown_table(header, rows) -> str:
+    """header [str], rows [[str]] -> a GitHub markdown table (first column left-aligned)."""
+    lines = ["| " + " | ".join(header) + " |",
+             "|" + "|".join([":---"] + ["---:"] * (len(header) - 1)) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"

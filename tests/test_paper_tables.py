@@ -1,0 +1,201 @@
+"""scripts/paper_tables.py end to end on configs/debug.py (2 variants x 1 backbone, 30 train steps,
+2 episodes of task 0 of at most 10 agent steps): the tables exist and start with the command,
+every delta is recomputed from results.json, a rerun skips finished runs, and bad names or changed
+settings fail before any training."""
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from freqfm_jax.evaluation import metrics, pipeline, report
+from freqfm_jax.train import loop
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCRIPT = os.path.join(ROOT, "scripts", "paper_tables.py")
+_spec = importlib.util.spec_from_file_location("paper_tables", SCRIPT)
+paper_tables = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(paper_tables)
+
+STEPS = 30  # the train step of tests/test_evaluation.py (same config): a persistent-cache hit
+RUNS = ("temporal_pi0_s0", "freqfm_pi0_s0")
+
+
+def argv(out, data, steps=STEPS, variants="temporal,freqfm", extra=()):
+    return ["--config", "configs/debug.py", "--variants", variants, "--backbones", "pi0",
+            "--seeds", "0", "--steps", str(steps), "--episodes", "2", "--tasks", "0",
+            "--out", out, "--set", f"data.dir={data}", "--set", "eval.max_steps=10",
+            "--set", "train.log_every=10", "--set", "train.ckpt_every=30",
+            "--eval_workers", "1", *extra]
+
+
+def refuse_work(monkeypatch):
+    def boom(*args, **kwargs):
+        raise AssertionError("trained or evaluated although nothing was to do")
+    monkeypatch.setattr(loop, "train", boom)
+    monkeypatch.setattr(pipeline, "run", boom)
+
+
+@pytest.fixture(scope="module")
+def produced(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("paper_tables")
+    out, data = str(tmp / "results"), str(tmp / "data")
+    record = paper_tables.main(argv(out, data))
+    with open(os.path.join(out, "results.json")) as f:
+        saved = json.load(f)
+    return out, data, record, saved
+
+
+def _md(out, name):
+    with open(os.path.join(out, name)) as f:
+        return f.read()
+
+
+def _row(text, first_cell):
+    """The cells of the first markdown table row whose first cell starts with first_cell."""
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("|") and cells[0].startswith(first_cell):
+            return cells
+    raise AssertionError(f"no row {first_cell!r} in\n{text}")
+
+
+@pytest.mark.slow
+def test_tables_exist_and_record_the_run(produced):
+    out, _, record, saved = produced
+    for name in ("main.md", "ablations.md", "jerk.md"):
+        assert _md(out, name).splitlines()[0] == f"`{saved['command']}`"
+    assert saved["command"].startswith("python scripts/paper_tables.py --config configs/debug.py")
+    assert saved["argv"] == record["argv"]
+    assert len(saved["git"]["commit"]) == 40 and saved["date"]
+    assert saved["plan"]["seeds"] == [0] and saved["plan"]["steps"] == STEPS
+    assert saved["plan"]["selection"]["task_ids"] == [0]
+    assert sorted(saved["runs"]) == sorted(RUNS) and saved["skipped"] == []
+    for name in RUNS:
+        run = saved["runs"][name]
+        assert run["train"]["step"] == STEPS
+        assert run["dir"] == os.path.join(out, "runs", name)
+        assert os.path.exists(os.path.join(run["dir"], "result.json"))
+        for ev in run["evals"].values():
+            overall = ev["summary"]["overall"]
+            assert overall["episodes"] == 2 and 0 <= overall["successes"] <= 2
+            assert overall["mean_jerk"] > 0
+    # Each variant with its own guidance; the freqfm policy also under standard CFG.
+    temporal, freqfm = (saved["runs"][n] for n in RUNS)
+    assert temporal["main_guidance"] == "none" and sorted(temporal["evals"]) == ["none"]
+    assert freqfm["main_guidance"] == "stb" and sorted(freqfm["evals"]) == ["cfg", "stb"]
+    cfg_s, stb_s = freqfm["evals"]["cfg"]["settings"], freqfm["evals"]["stb"]["settings"]
+    assert cfg_s["lambda0"] == stb_s["lambda0"]
+
+
+@pytest.mark.slow
+def test_deltas_are_recomputed_from_results_json(produced):
+    out, _, _, saved = produced
+    temporal = saved["runs"]["temporal_pi0_s0"]["evals"]["none"]["summary"]
+    freqfm = saved["runs"]["freqfm_pi0_s0"]["evals"]["stb"]["summary"]
+    main = saved["tables"]["main"]["pi0"]
+    groups = saved["tables"]["groups"]
+    assert groups == ["spatial", "overall"]
+    text = _md(out, "main.md")
+    delta_row, f_row = _row(text, "**Δ**"), _row(text, "FreqFM (π0")
+    for i, group in enumerate(groups):
+        f, t = report.group_row(freqfm, group), report.group_row(temporal, group)
+        delta = f["success_rate"] - t["success_rate"]
+        assert main["delta"][group]["delta"] == delta
+        assert main["delta"][group]["ci95"] == list(metrics.difference_interval(
+            f["successes"], f["episodes"], t["successes"], t["episodes"]))
+        assert delta_row[1 + i].startswith(f"{100 * delta:+.1f} [")
+        assert f_row[1 + i].startswith(f"{100 * f['success_rate']:.1f} [")
+        assert main["rows"]["freqfm"][group]["ci95"] == list(
+            metrics.wilson_interval(f["successes"], f["episodes"]))
+    overall = freqfm["overall"]["success_rate"] - temporal["overall"]["success_rate"]
+    abl = saved["tables"]["ablations"]["pi0"]
+    assert abl["freqfm"]["delta_vs_temporal"]["delta"] == overall
+    assert abl["temporal"]["delta_vs_freqfm"]["delta"] == -overall
+    assert abl["freqfm"]["delta_vs_freqfm"] is None
+    assert _row(_md(out, "ablations.md"), "FreqFM")[-1].startswith(f"{100 * overall:+.1f} [")
+    # jerk.md: the same freqfm policy under CFG and STB-CFG.
+    cfg = saved["runs"]["freqfm_pi0_s0"]["evals"]["cfg"]["summary"]["overall"]
+    jerk = saved["tables"]["jerk"]["pi0"]
+    assert jerk["cfg"]["overall"]["mean_jerk"] == cfg["mean_jerk"]
+    assert jerk["stb"]["overall"]["mean_jerk"] == freqfm["overall"]["mean_jerk"]
+    assert jerk["stb_vs_cfg_jerk"] == pytest.approx(
+        freqfm["overall"]["mean_jerk"] / cfg["mean_jerk"] - 1, rel=1e-12)
+    jtext = _md(out, "jerk.md")
+    assert _row(jtext, "Standard CFG")[-2] == report.jerk_cell(jerk["cfg"]["overall"])
+    assert _row(jtext, "STB-CFG")[-1] == f"{100 * jerk['stb_vs_cfg_jerk']:+.1f}%"
+
+
+@pytest.mark.slow
+def test_rerun_skips_finished_runs(produced, monkeypatch):
+    out, data, _, saved = produced
+    stamps = {n: os.path.getmtime(os.path.join(out, "runs", n, "result.json")) for n in RUNS}
+    refuse_work(monkeypatch)
+    again = paper_tables.main(argv(out, data))
+    assert sorted(again["skipped"]) == sorted(RUNS)
+    with open(os.path.join(out, "results.json")) as f:
+        assert json.load(f)["runs"] == saved["runs"]
+    assert stamps == {n: os.path.getmtime(os.path.join(out, "runs", n, "result.json"))
+                      for n in RUNS}
+
+
+@pytest.mark.slow
+def test_changed_training_settings_fail_before_training(produced, monkeypatch):
+    out, data, _, _ = produced
+    refuse_work(monkeypatch)
+    with pytest.raises(paper_tables.UsageError, match=r"train\.steps: on disk 30, now 31"):
+        paper_tables.main(argv(out, data, steps=STEPS + 1))
+
+
+def test_bad_names_fail_before_training(tmp_path, monkeypatch):
+    refuse_work(monkeypatch)
+    out, data = str(tmp_path / "out"), str(tmp_path / "data")
+    cases = [
+        ({"variants": "freqfm,nope"},
+         "--variants: unknown name 'nope'; choose from freqfm, temporal"),
+        ({"variants": "freqfm,freqfm"}, "repeat"),
+        ({"extra": ("--backbones", "pi1")}, "unknown name 'pi1'"),
+        ({"extra": ("--set", "model.nope=1")}, "--set model.nope: unknown config field"),
+        ({"extra": ("--set", "train.steps=5")}, "set by --steps"),
+        ({"extra": ("--set", "flow.rho=2")}, "flow.rho"),
+        ({"extra": ("--tasks", "99")}, "99"),
+        ({"extra": ("--seeds", "0,x")}, "--seeds"),
+    ]
+    for kwargs, message in cases:
+        with pytest.raises(paper_tables.UsageError, match=message):
+            paper_tables.main(argv(out, data, **kwargs))
+    assert not os.path.exists(out) and not os.path.exists(data)
+
+
+def test_command_line_error_exits_with_the_message(tmp_path):
+    proc = subprocess.run([sys.executable, SCRIPT, "--variants", "freqfm,nope", "--out",
+                           str(tmp_path / "out")], cwd=str(tmp_path), capture_output=True,
+                          text=True, env=dict(os.environ, JAX_PLATFORMS="cpu"), check=False)
+    assert proc.returncode != 0
+    assert "unknown name 'nope'" in proc.stderr
+    assert not os.path.exists(tmp_path / "out")
+
+
+def test_delta_statistics():
+    # Newcombe (1998), Table II, example (a): 56/70 vs 48/80 -> 0.0524 to 0.3339 (method 10).
+    low, high = metrics.difference_interval(56, 70, 48, 80)
+    assert (low, high) == pytest.approx((0.0524, 0.3339), abs=1e-4)
+    assert metrics.difference_interval(0, 5, 0, 5)[0] < 0 < metrics.difference_interval(0, 5,
+                                                                                        0, 5)[1]
+
+    def summary(k, n):
+        row = {"successes": k, "episodes": n, "success_rate": k / n, "mean_jerk": float(k + 1)}
+        return {"overall": row, "suites": {"spatial": row}}
+    a, b = [summary(6, 10), summary(8, 10)], [summary(5, 10), summary(5, 10)]
+    d = report.paired_delta(a, b, "overall")
+    assert d["per_seed"] == pytest.approx([0.1, 0.3]) and d["delta"] == pytest.approx(0.2)
+    assert d["sd"] == pytest.approx(0.1 * 2 ** 0.5)
+    assert d["ci95"] == list(metrics.difference_interval(14, 20, 10, 20))
+    s = report.seed_stats(a, "spatial")
+    assert s["success_rate"] == pytest.approx(0.7) and s["successes"] == 14
+    assert s["ci95"] == list(metrics.wilson_interval(14, 20)) and s["mean_jerk"] == 8.0
+    assert report.rate_cell(s).startswith("70.0 ± 14.1 [")
+    assert report.delta_cell(d).startswith("+20.0 ± 14.1 [")
+    assert report.seed_stats(a, "goal") is None and report.delta_cell(None) == "-"
