@@ -45,5 +45,17 @@ def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
     )
 
 
-def ema_update(ema, params, decay):
-    return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+EMA_WARMUP = 10.0  # the decay ramps as (1 + step) / (EMA_WARMUP + step) up to its configured value
+
+
+def ema_decay_at(step, decay):
+    """The EMA decay after `step` updates: min(decay, (1 + step) / (10 + step)), so a short run
+    does not export mostly its initial weights (0.999 ** 1000 = 37% of them otherwise)."""
+    step = jnp.asarray(step, jnp.float32)
+    return jnp.minimum(decay, (1.0 + step) / (EMA_WARMUP + step))
+
+
+def ema_update(ema, params, decay, step):
+    """EMA of params after `step` updates (step >= 1), with the warmed-up decay."""
+    d = ema_decay_at(step, decay)
+    return jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, ema, params)

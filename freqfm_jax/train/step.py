@@ -80,7 +80,7 @@ def train_step(state: TrainState, batch, power, *, graphdef, spec, smooth_mask, 
         step=state.step + 1,
         params=params,
         opt_state=opt_state,
-        ema=optimizer_lib.ema_update(state.ema, params, ema_decay),
+        ema=optimizer_lib.ema_update(state.ema, params, ema_decay, state.step + 1),
     )
     metrics = {
         "loss": loss,
