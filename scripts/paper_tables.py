@@ -201,6 +201,7 @@ class Run:
         guidances = [self.main_guidance] + (list(JERK_GUIDANCES) if variant == METHOD else [])
         self.guidances = tuple(dict.fromkeys(guidances))
         self.selection = selection  # task_ids, episodes, split, max_steps
+        self.trained_by = None  # an earlier Run whose training is identical (make_plan)
         from freqfm_jax.train import checkpoint as ckpt_lib
 
         # What fixes the trained weights. sampling.* and eval.* are read only at inference
@@ -306,6 +307,16 @@ def make_plan(args):
     order = {v: i for i, v in enumerate(variants)}
     runs.sort(key=lambda r: (r.variant not in MAIN_VARIANTS, seeds.index(r.seed),
                              backbones.index(r.backbone), order[r.variant]))
+    # Variants that differ only in inference switches (no_budget is freqfm sampled with plain
+    # CFG) train identical weights: train once, evaluate that policy under each guidance.
+    first_of = {}
+    for run in runs:
+        train_cfg = {k: v for k, v in run.spec["train_config"].items() if k != "variant"}
+        key = json.dumps(train_cfg, sort_keys=True)
+        run.trained_by = first_of.setdefault(key, run)
+        if run.trained_by is run:
+            run.trained_by = None
+    runs.sort(key=lambda r: r.trained_by is not None)  # stable: shared runs after their source
     return runs, {"variants": variants, "backbones": backbones, "seeds": seeds,
                   "selection": selection}
 
@@ -323,6 +334,9 @@ def finished_result(run):
 
 
 def train_run(run, log):
+    if run.trained_by is not None:
+        log(f"{run.name}: trains exactly as {run.trained_by.name}; reusing its policy")
+        return train_run(run.trained_by, log)
     if os.path.exists(run.path("train.json")) and os.path.exists(run.path("export")):
         log(f"{run.name}: already trained ({run.path('train.json')})")
         return _read(run.path("train.json"))
@@ -343,6 +357,8 @@ def train_run(run, log):
 def evaluate_run(run, guidance, log):
     """One evaluation of the run's exported policy through pipeline.run; reuses eval_<g>/ when
     its settings match. -> {"dir", "settings", "summary", "wall_s"} as read back from JSON."""
+    if run.trained_by is not None:  # the source's policy; its eval_<g>/ if already there
+        return evaluate_run(run.trained_by, guidance, log)
     out = run.path(f"eval_{guidance}")
     wanted = run.eval_settings(guidance)
     saved = os.path.join(out, "results.json")
@@ -636,8 +652,11 @@ def main(argv=None) -> dict:
             log(f"run {i + 1}/{len(todo)} {run.name}: train {run.cfg.train.steps} steps, "
                 f"evaluate {', '.join(run.guidances)} | elapsed {_fmt_s(elapsed)} | {eta}")
             t0 = time.perf_counter()
+            if run.trained_by is not None:  # its source's evaluations first (no two writers)
+                collect(wait=True)
+            os.makedirs(run.dir, exist_ok=True)
             train = train_run(run, log)
-            if pool is None:
+            if pool is None or run.trained_by is not None:
                 evals = {g: evaluate_run(run, g, log) for g in run.guidances}
                 finish(run, train, evals, t0)
             else:

@@ -142,6 +142,17 @@ def test_rerun_skips_finished_runs(produced, monkeypatch):
 
 
 @pytest.mark.slow
+def test_no_budget_reuses_the_freqfm_policy_and_its_cfg_evaluation(produced, monkeypatch):
+    out, data, _, saved = produced
+    refuse_work(monkeypatch)  # no_budget trains as freqfm; freqfm's CFG run is already on disk
+    again = paper_tables.main(argv(out, data, variants="temporal,freqfm,no_budget"))
+    run = again["runs"]["no_budget_pi0_s0"]
+    assert run["evals"]["cfg"]["summary"] == saved["runs"]["freqfm_pi0_s0"]["evals"]["cfg"][
+        "summary"]
+    assert run["train"] == saved["runs"]["freqfm_pi0_s0"]["train"]
+
+
+@pytest.mark.slow
 def test_changed_training_settings_fail_before_training(produced, monkeypatch):
     out, data, _, _ = produced
     refuse_work(monkeypatch)
