@@ -1,6 +1,7 @@
 """Where the train step's GPU time goes: a jax.profiler trace of a few steps, kernels aggregated.
 
-    python bench/profile_step.py [--batch 256] [--variant freqfm] [--set group.field=value ...]
+    python bench/profile_step.py [--batch 256] [--variant freqfm] [--preset small|base|paper]
+        [--set group.field=value ...]
 
 Prints the top kernels by total device time and writes the raw trace under --out.
 """
@@ -12,6 +13,7 @@ import json
 import os
 import sys
 
+os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.95")  # as bench/train_step.py
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench import jax_compat  # noqa: F401  (before flax)
@@ -55,12 +57,14 @@ def main():
     p.add_argument("--config", default="configs/libero.py")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--variant", default="freqfm")
+    p.add_argument("--backbone", default="pi0")
+    p.add_argument("--preset", default="small", help="model size (freqfm_jax.config.MODEL_PRESETS)")
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--steps", type=int, default=5)
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--out", default="/tmp/freqfm_trace")
     args = p.parse_args()
-    cfg = load_config(args.config, args.variant, args.set)
+    cfg = load_config(args.config, f"{args.variant},{args.backbone},{args.preset}", args.set)
     tokenizer = Tokenizer.load()
     mesh = sharding.make_mesh(cfg.train)
     model = loop.build_model(cfg, tokenizer, 0)

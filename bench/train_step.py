@@ -1,16 +1,24 @@
 """Train-step throughput and MFU: FreqFM and the temporal baseline side by side.
 
-    python bench/train_step.py [--batch 256] [--backbone pi0] [--config configs/libero.py]
+    python bench/train_step.py [--batch 256] [--backbone pi0] [--preset small|base|paper]
+        [--variants temporal,freqfm] [--passes 2] [--set model.remat=dots ...]
 
-Times the jitted, donated, sharded train step of the default model (configs/libero.py) on all
-local devices with random inputs of the real shapes. MFU counts the model's matmul FLOPs
-(freqfm_jax.model.flops_per_sample, forward + backward) against the card's bf16 dense peak.
+Times the jitted, donated, sharded train step of configs/libero.py at a model size of
+freqfm_jax.config.MODEL_PRESETS on all local devices with random inputs of the real shapes. MFU
+counts the model's matmul FLOPs (freqfm_jax.model.flops_per_sample, forward + backward; not the
+recomputation of model.remat) against the card's bf16 dense peak. Peak memory is the allocator's
+high-water mark of the process so far (`memory_stats`), next to XLA's plan for the step.
 """
 import argparse
+import gc
 import importlib.util
 import os
 import sys
 import time
+
+# The paper preset's state (2.2B float32 parameters, AdamW moments, EMA) and activations need
+# more than JAX's default 75% of the card; set before jax is imported. An explicit value wins.
+os.environ.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", "0.95")
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -20,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bench import common
+from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment, flow
 from freqfm_jax.model import flops_per_sample, ModelConfig
 from freqfm_jax.model.tokenizer import Tokenizer
@@ -53,8 +62,14 @@ def random_batch(cfg, vocab_size, batch, rng):
     }
 
 
+def peak_memory_gib():
+    """The allocator's peak bytes in use on device 0 so far (GiB), or nan where not reported."""
+    stats = jax.local_devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use", float("nan")) / 2**30
+
+
 def bench_variant(variant, args, steps):
-    cfg = load_config(args.config, f"{variant},{args.backbone}", args.set)
+    cfg = load_config(args.config, f"{variant},{args.backbone},{args.preset}", args.set)
     cfg.data.batch_size = args.batch
     tokenizer = Tokenizer.load()
     mesh = sharding.make_mesh(cfg.train)
@@ -64,6 +79,8 @@ def bench_variant(variant, args, steps):
     graphdef, _ = nnx.split(model)
     optimizer = optimizer_lib.make_optimizer(cfg.optim, 10_000)
     state = step_lib.init_train_state(model, optimizer, cfg.data.horizon, embodiment.ACTION_DIM, 0)
+    del model  # its arrays are the state's (donated by the first step)
+    params = sum(x.size for x in jax.tree.leaves(state.params["model"]))
     H = cfg.data.horizon
     power = jnp.asarray(np.outer(10.0 ** -np.linspace(0, 3, H), np.ones(embodiment.ACTION_DIM)),
                         jnp.float32)
@@ -75,27 +92,33 @@ def bench_variant(variant, args, steps):
     rng = np.random.default_rng(0)
     batches = [jax.device_put(random_batch(cfg, tokenizer.vocab_size, args.batch, rng),
                               sharding.batch_sharding(mesh)) for _ in range(4)]
-    state, m = step_fn(state, batches[0], power)
+    compiled = step_fn.lower(state, batches[0], power).compile()
+    mem = compiled.memory_analysis()
+    planned_gib = float("nan") if mem is None else (
+        mem.argument_size_in_bytes + mem.output_size_in_bytes - mem.alias_size_in_bytes
+        + mem.temp_size_in_bytes) / 2**30
+    state, m = compiled(state, batches[0], power)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
-    for i in range(5):
-        state, m = step_fn(state, batches[i % 4], power)
+    for i in range(args.warmup):
+        state, m = compiled(state, batches[i % 4], power)
     jax.block_until_ready(m)
     # Throughput as the training loop sees it: steps are dispatched back to back (the loop only
-    # blocks when it logs), so host dispatch overlaps device work. Median over 5 windows.
+    # blocks when it logs), so host dispatch overlaps device work. Median over the windows.
     times = []
-    for _ in range(5):
+    for _ in range(args.windows):
         t = time.perf_counter()
         for i in range(steps):
-            state, m = step_fn(state, batches[i % 4], power)
+            state, m = compiled(state, batches[i % 4], power)
         jax.block_until_ready(m)
         times.append((time.perf_counter() - t) / steps)
     step_s = float(np.median(times))
     flops = flops_per_sample(ModelConfig.from_config(cfg, tokenizer.vocab_size), training=True)
-    return dict(variant=variant, step_s=step_s, compile_s=compile_s,
-                samples_per_s=args.batch / step_s,
-                mfu=flops * args.batch / step_s / (common.bf16_peak() * len(jax.devices())),
-                loss=float(m["loss"]), flops=flops)
+    return {"variant": variant, "step_s": step_s, "compile_s": compile_s,
+            "samples_per_s": args.batch / step_s,
+            "mfu": flops * args.batch / step_s / (common.bf16_peak() * len(jax.devices())),
+            "loss": float(m["loss"]), "flops": flops, "params": params,
+            "planned_gib": planned_gib, "peak_gib": peak_memory_gib()}
 
 
 def main():
@@ -103,25 +126,39 @@ def main():
     p.add_argument("--config", default="configs/libero.py")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--backbone", default="pi0")
+    p.add_argument("--preset", default=config_lib.MODEL_PRESET_DEFAULT,
+                   choices=tuple(config_lib.MODEL_PRESETS), help="model size (config.py)")
+    p.add_argument("--variants", default="temporal,freqfm", help="comma-separated, in order")
+    p.add_argument("--passes", type=int, default=2,
+                   help="rebuild-and-time passes over the variants: their spread is the noise")
     p.add_argument("--steps", type=int, default=20, help="steps per timed window")
+    p.add_argument("--windows", type=int, default=5, help="timed windows (median reported)")
+    p.add_argument("--warmup", type=int, default=5, help="untimed steps after the first")
     p.add_argument("--set", action="append", default=[], help="group.field=value override")
     args = p.parse_args()
-    results = [bench_variant(v, args, args.steps) for v in ("temporal", "freqfm")]
-    # A second pass of each: a difference smaller than this spread is noise.
-    results += [bench_variant(v, args, args.steps) for v in ("temporal", "freqfm")]
+    variants = [v for v in args.variants.split(",") if v]
+    results = []
+    for _ in range(args.passes):
+        for v in variants:
+            results.append(bench_variant(v, args, args.steps))
+            gc.collect()  # free this run's state before the next one allocates its own
     rows = [[r["variant"], f"{r['step_s'] * 1e3:.2f}", f"{r['samples_per_s']:.0f}",
-             f"{100 * r['mfu']:.1f}%", f"{r['compile_s']:.1f}", f"{r['flops'] / 1e9:.2f}"]
+             f"{100 * r['mfu']:.1f}%", f"{r['compile_s']:.1f}", f"{r['flops'] / 1e9:.2f}",
+             f"{r['params'] / 1e6:.1f}", f"{r['planned_gib']:.1f}", f"{r['peak_gib']:.1f}"]
             for r in results]
     common.print_table(
-        f"train step, {args.backbone}, batch {args.batch}, {len(jax.devices())}x "
-        f"{common.device_name()} {' '.join(args.set)}",
-        ["variant", "step ms (median of 5 windows)", "samples/s", "MFU (bf16 peak)", "compile s",
-         "GFLOP/sample"], rows)
+        f"train step, {args.preset} model, {args.backbone}, batch {args.batch}, "
+        f"{len(jax.devices())}x {common.device_name()}, jax {jax.__version__} "
+        f"{' '.join(args.set)}",
+        ["variant", f"step ms (median of {args.windows} windows)", "samples/s",
+         "MFU (bf16 peak)", "compile s", "GFLOP/sample", "params M", "XLA plan GiB",
+         "peak GiB (process)"], rows)
     by = {}
     for r in results:
         by.setdefault(r["variant"], []).append(r["step_s"])
-    ratio = min(by["freqfm"]) / min(by["temporal"])
-    print(f"\nfreqfm / temporal step time: {ratio:.3f} (best of two passes each)")
+    if "freqfm" in by and "temporal" in by:
+        ratio = min(by["freqfm"]) / min(by["temporal"])
+        print(f"\nfreqfm / temporal step time: {ratio:.3f} (best of {args.passes} pass(es) each)")
 
 
 if __name__ == "__main__":

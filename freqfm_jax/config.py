@@ -11,6 +11,27 @@ from freqfm_jax import embodiment
 
 VARIANTS = ("freqfm", "temporal", "time_components", "no_source", "no_objective", "no_budget")
 
+# Named model sizes: values of the model.* shape fields (documented in default_config), selected
+# by configs/libero.py:VARIANT,BACKBONE,SIZE (`apply_model_preset`). The prefix (condition) stream
+# is the backbone, the expert stream the action expert; attention is shared layer by layer, so
+# depth and heads are common to both. Parameters and training FLOPs per sample (flops.py) are
+# those of the pi0 backbone.
+MODEL_PRESETS = {
+    # The default: 29.6M parameters, 5.25 GFLOP.
+    "small": {"depth": 6, "num_heads": 8, "num_kv_heads": 0, "head_dim": 64,
+              "width": 512, "mlp_dim": 2048, "expert_width": 256, "expert_mlp_dim": 1024},
+    # A Gemma-300M-shaped backbone and a half-width expert: 395M parameters, 71 GFLOP.
+    "base": {"depth": 18, "num_heads": 8, "num_kv_heads": 1, "head_dim": 256,
+             "width": 1024, "mlp_dim": 4096, "expert_width": 512, "expert_mlp_dim": 2048},
+    # pi0's shapes (openpi): the PaliGemma Gemma-2B backbone (width 2048, GeGLU 16384, 18 layers,
+    # 8 query heads, one KV head of 256) and the Gemma-300M action expert (width 1024, GeGLU
+    # 4096). 2.19B parameters (no 257k vocabulary, no SigLIP) and, with no image tokens in our
+    # prefix, 426 GFLOP.
+    "paper": {"depth": 18, "num_heads": 8, "num_kv_heads": 1, "head_dim": 256,
+              "width": 2048, "mlp_dim": 16384, "expert_width": 1024, "expert_mlp_dim": 4096},
+}
+MODEL_PRESET_DEFAULT = "small"
+
 
 def default_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
@@ -33,14 +54,24 @@ def default_config() -> ml_collections.ConfigDict:
 
     c.model = ml_collections.ConfigDict()
     c.model.backbone = "pi0"  # "pi0" (state as suffix token, MLP time fusion) or "pi05" (adaRMSNorm)
-    c.model.depth = 6  # layers, shared by the prefix backbone and the action expert
-    c.model.num_heads = 8  # attention heads (both streams)
-    c.model.head_dim = 64  # per-head width (both streams: attention is shared layer by layer)
-    c.model.width = 512  # prefix (condition) stream width
-    c.model.mlp_dim = 2048  # prefix stream MLP hidden width
-    c.model.expert_width = 256  # action-expert stream width
-    c.model.expert_mlp_dim = 1024  # action-expert MLP hidden width
+    # Shape fields: their values are MODEL_PRESETS[MODEL_PRESET_DEFAULT] (others by name there).
+    size = MODEL_PRESETS[MODEL_PRESET_DEFAULT]
+    c.model.depth = size["depth"]  # layers, shared by the prefix backbone and the action expert
+    c.model.num_heads = size["num_heads"]  # attention query heads (both streams)
+    # Key / value heads (grouped-query attention, both streams; must divide num_heads): 1 is
+    # multi-query attention as Gemma-2B's, 0 means num_heads (multi-head attention).
+    c.model.num_kv_heads = size["num_kv_heads"]
+    c.model.head_dim = size["head_dim"]  # per-head width (both streams: attention is shared)
+    c.model.width = size["width"]  # prefix (condition) stream width
+    c.model.mlp_dim = size["mlp_dim"]  # prefix stream GeGLU hidden width
+    c.model.expert_width = size["expert_width"]  # action-expert stream width
+    c.model.expert_mlp_dim = size["expert_mlp_dim"]  # action-expert GeGLU hidden width
     c.model.compute_dtype = "bfloat16"  # activations / matmuls; parameters stay float32
+    # Training memory: recompute each layer's activations in the backward pass instead of
+    # keeping them. "none"; "dots" (keep matmul outputs, recompute norms, RoPE, attention,
+    # activations); "full" (keep layer inputs only, ~1/3 more compute). Same function, same
+    # parameters; MFU counts model FLOPs, so recomputation shows as lower MFU.
+    c.model.remat = "none"
 
     c.flow = ml_collections.ConfigDict()
     # The switches of DESIGN.md section 3; `variant` fills them in (flow.VARIANT_SWITCHES).
@@ -95,6 +126,14 @@ def default_config() -> ml_collections.ConfigDict:
     return c
 
 
+def apply_model_preset(cfg, name: str) -> None:
+    """Sets the model shape fields of `cfg` to MODEL_PRESETS[name] (in place)."""
+    if name not in MODEL_PRESETS:
+        raise ValueError(f"unknown model size {name!r}; choose one of {tuple(MODEL_PRESETS)}")
+    for field, value in MODEL_PRESETS[name].items():
+        cfg.model[field] = value
+
+
 def _fail(field, msg):
     raise ValueError(f"config field '{field}': {msg}")
 
@@ -126,6 +165,7 @@ def validate(cfg) -> None:
     _one_of(cfg, "data.generator", ("mjx", "synthetic"))
     _one_of(cfg, "model.backbone", ("pi0", "pi05"))
     _one_of(cfg, "model.compute_dtype", ("bfloat16", "float32"))
+    _one_of(cfg, "model.remat", ("none", "dots", "full"))
     _one_of(cfg, "flow.coords", ("dct", "time"))
     _one_of(cfg, "flow.source", ("matched", "white"))
     _one_of(cfg, "flow.objective", ("adaptive", "mse"))
@@ -140,6 +180,12 @@ def validate(cfg) -> None:
         group, name = field.split(".")
         if int(cfg[group][name]) < 1:
             _fail(field, f"must be a positive integer, got {cfg[group][name]}")
+    kv_heads = int(cfg.model.num_kv_heads)
+    if kv_heads < 0 or (kv_heads and int(cfg.model.num_heads) % kv_heads):
+        _fail("model.num_kv_heads", f"must divide model.num_heads = {cfg.model.num_heads} "
+              f"(0: num_heads), got {kv_heads}")
+    if int(cfg.model.head_dim) % 2:
+        _fail("model.head_dim", f"RoPE needs an even head_dim, got {cfg.model.head_dim}")
     if not 0.0 <= cfg.flow.rho <= 1.0:
         _fail("flow.rho", f"rho must lie in [0, 1], got {cfg.flow.rho}")
     if not 0.0 <= cfg.flow.p_drop < 1.0:

@@ -81,3 +81,37 @@ def test_unknown_field_on_command_line_fails_before_jax():
         capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0
     assert "stepz" in proc.stderr
+
+
+def test_model_size_presets():
+    small, paper = libero.get_config("freqfm"), libero.get_config("freqfm,pi0,paper")
+    # The default model is the "small" preset, field for field.
+    for field, value in config_lib.MODEL_PRESETS["small"].items():
+        assert small.model[field] == value == config_lib.default_config().model[field]
+    assert (paper.model.width, paper.model.mlp_dim, paper.model.depth, paper.model.num_kv_heads,
+            paper.model.head_dim, paper.model.expert_width) == (2048, 16384, 18, 1, 256, 1024)
+    assert small.train.workdir == "runs/libero_freqfm_pi0"
+    assert paper.train.workdir == "runs/libero_freqfm_pi0_paper"
+    both = libero.get_config("temporal,,base")  # an empty part keeps its default
+    assert (both.variant, both.model.backbone, both.model.width) == ("temporal", "pi0", 1024)
+    for size in config_lib.MODEL_PRESETS:
+        for backbone in ("pi0", "pi05"):
+            config_lib.validate(libero.get_config(f"freqfm,{backbone},{size}"))
+    with pytest.raises(ValueError, match="unknown model size"):
+        libero.get_config("freqfm,pi0,huge")
+    with pytest.raises(ValueError, match="VARIANT"):
+        libero.get_config("freqfm,pi0,small,extra")
+
+
+@pytest.mark.parametrize("field,value,needle", [
+    ("model.num_kv_heads", 3, "model.num_kv_heads"),  # does not divide 8 heads
+    ("model.num_kv_heads", -1, "model.num_kv_heads"),
+    ("model.remat", "everything", "model.remat"),
+    ("model.head_dim", 63, "model.head_dim"),
+])
+def test_invalid_model_fields_name_the_field(field, value, needle):
+    cfg = libero.get_config("freqfm")
+    group, name = field.split(".")
+    cfg[group][name] = value
+    with pytest.raises(ValueError, match=needle.replace(".", r"\.")):
+        config_lib.validate(cfg)

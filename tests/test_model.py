@@ -1,4 +1,4 @@
-"""ActionExpert: cache == full pass, masking, null prefix, precision, FLOPs."""
+"""ActionExpert: cache == full pass, masking, null prefix, precision, GQA, remat, FLOPs."""
 import dataclasses
 
 import jax
@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from configs import libero
 from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment
 from freqfm_jax.model import (ActionExpert, ModelConfig, PrefixCache, doubled_cache,
@@ -73,9 +74,11 @@ prefix_cache = nnx.jit(lambda model, obs, drop: model.prefix_cache(obs, drop))
 null_prefix_cache = nnx.jit(lambda model: model.null_prefix_cache(B))
 
 
-@pytest.fixture(scope="module", params=["pi0", "pi05"])
+@pytest.fixture(scope="module", params=["pi0", "pi05", "pi0-mqa"])
 def model(request):
-    return build(tiny_config(request.param))
+    backbone, _, kind = request.param.partition("-")
+    # -mqa: one KV head for the TINY config's two query heads (multi-query, as the paper preset).
+    return build(tiny_config(backbone, num_kv_heads=1 if kind == "mqa" else 0))
 
 
 def test_cached_velocity_equals_full_pass(model):
@@ -93,7 +96,7 @@ def test_cache_is_suffix_independent_and_velocity_depends_on_suffix(model):
     cache = prefix_cache(model, obs, drop)
     assert isinstance(cache, PrefixCache)
     c = model.config
-    assert cache.k.shape == (B, c.depth, c.prefix_length, c.num_heads, c.head_dim)
+    assert cache.k.shape == (B, c.depth, c.prefix_length, c.num_kv_heads, c.head_dim)
     (z1, t1), (z2, t2) = make_suffix(c, 0), make_suffix(c, 1)
     v = nnx.jit(lambda m, cache, o, z, t: m.velocity(cache, o, z, t))
     v11, v21 = v(model, cache, obs, z1, t1), v(model, cache, obs, z2, t1)
@@ -220,14 +223,101 @@ def test_bfloat16_compute_float32_params_and_output():
     assert float(jnp.abs(v - v32).max()) < 0.1 * float(jnp.abs(v32).max())
 
 
+def _repeat_kv_heads(gqa_model, mha_model):
+    """Copies gqa_model's parameters into mha_model, each K / V head repeated for the query heads
+    that read it (head h reads KV head h // (H / G)): the same function as multi-head attention."""
+    c = gqa_model.config
+    repeats = c.num_heads // c.num_kv_heads
+
+    def widen(path, x):
+        if path[-2:] != ("kv_proj", "kernel"):
+            return x
+        k, v = jnp.split(x.reshape(x.shape[0], 2 * c.num_kv_heads, c.head_dim), 2, axis=1)
+        k, v = (jnp.repeat(y, repeats, axis=1) for y in (k, v))
+        return jnp.concatenate([k, v], axis=1).reshape(x.shape[0], -1)
+
+    flat = nnx.to_flat_state(nnx.state(gqa_model, nnx.Param))
+    state = nnx.from_flat_state([(path, v.replace(widen(path, v[...]))) for path, v in flat])
+    nnx.update(mha_model, state)
+    return mha_model
+
+
+@pytest.mark.parametrize("backbone", ["pi0", "pi05"])
+def test_grouped_query_attention_is_multi_head_with_repeated_kv_heads(backbone):
+    gqa = build(tiny_config(backbone, num_heads=4, num_kv_heads=2))
+    assert gqa.config.num_kv_heads == 2
+    assert gqa.layers[0].prefix.kv_proj.kernel.shape == (TINY["width"], 2 * 2 * TINY["head_dim"])
+    mha = _repeat_kv_heads(gqa, build(tiny_config(backbone, num_heads=4)))
+    assert mha.config.num_kv_heads == 4  # 0 means num_heads
+    obs, (z, t) = make_obs(gqa.config), make_suffix(gqa.config)
+    drop = jnp.array([False, True, False])
+    ref = full_pass(mha, obs, z, t, drop)
+    np.testing.assert_allclose(full_pass(gqa, obs, z, t, drop), ref, atol=2e-5, rtol=2e-5)
+    np.testing.assert_allclose(cached_pass(gqa, obs, z, t, drop), ref, atol=2e-5, rtol=2e-5)
+    assert prefix_cache(gqa, obs, drop).k.shape[3] == 2  # the cache holds KV heads only
+    with pytest.raises(ValueError, match="num_kv_heads"):
+        tiny_config(backbone, num_heads=4, num_kv_heads=3)
+
+
+@pytest.mark.parametrize("policy", ["full", "dots"])
+def test_remat_is_the_same_function_and_gradient(policy):
+    cfg = tiny_config("pi05", num_kv_heads=1)
+    plain, remat = build(cfg), build(dataclasses.replace(cfg, remat=policy))  # same parameters
+    obs, (z, t) = make_obs(cfg), make_suffix(cfg)
+    drop = jnp.array([False, True, False])
+
+    def loss_and_grad(model):
+        graphdef, params = nnx.split(model)
+
+        def loss(p):
+            return jnp.sum(nnx.merge(graphdef, p)(obs, z, t, drop) ** 2)
+
+        return jax.jit(jax.value_and_grad(loss))(params)
+
+    (l0, g0), (l1, g1) = loss_and_grad(plain), loss_and_grad(remat)
+    np.testing.assert_allclose(l1, l0, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="remat"):
+        dataclasses.replace(cfg, remat="some")
+
+
+def test_model_presets_build_with_their_published_shapes():
+    """The presets are real configurations: each builds (abstractly) from configs/libero.py."""
+    counts = {}
+    for size in config_lib.MODEL_PRESETS:
+        mc = ModelConfig.from_config(libero.get_config(f"freqfm,pi0,{size}"), vocab_size=71)
+        model = nnx.eval_shape(lambda mc=mc: ActionExpert(mc, rngs=nnx.Rngs(0)))
+        counts[size] = sum(x.size for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
+        layer = model.layers[0]
+        # Q [W, H hd], K and V [W, G hd] per stream, output [H hd, W].
+        for stream, width in ((layer.prefix, mc.width), (layer.expert, mc.expert_width)):
+            assert stream.q_proj.kernel.shape == (width, mc.num_heads * mc.head_dim)
+            assert stream.kv_proj.kernel.shape == (width, 2 * mc.num_kv_heads * mc.head_dim)
+    assert counts["small"] == pytest.approx(29.6e6, rel=0.01)
+    # Gemma-2B without its 257k x 2048 embedding (~1.98B) + Gemma-300M (~0.31B) less what our
+    # last prefix layer omits (only its K, V are read): 2.19B.
+    assert counts["paper"] == pytest.approx(2.19e9, rel=0.01)
+    paper = ModelConfig.from_config(libero.get_config("freqfm,pi0,paper"), vocab_size=71)
+    assert (paper.width, paper.mlp_dim, paper.depth, paper.num_heads, paper.num_kv_heads,
+            paper.head_dim, paper.expert_width, paper.expert_mlp_dim) == (
+        2048, 16384, 18, 8, 1, 256, 1024, 4096)
+    assert flops_per_sample(paper, training=True) == pytest.approx(426e9, rel=0.01)
+
+
 def test_flops_per_sample_matches_xla_cost_analysis():
     base = tiny_config("pi0", depth=2, num_heads=4, head_dim=32, width=128, mlp_dim=512,
                        expert_width=64, expert_mlp_dim=256, max_tokens=16, max_objects=6,
                        horizon=8)
-    # (backbone, which passes): every pass is checked once, both backbones' forward pass.
-    for backbone, passes in (("pi0", ("forward", "train")), ("pi05", ("forward", "prefix",
-                                                                      "velocity"))):
-        cfg = dataclasses.replace(base, backbone=backbone)
+    # (backbone, KV heads, remat, which passes): every pass is checked once for multi-head and
+    # grouped-query attention, both backbones' forward pass; under remat XLA counts the
+    # recomputation too, which the model FLOPs of MFU leave out.
+    for backbone, kv_heads, remat, passes in (
+            ("pi0", 0, "none", ("forward", "train")),
+            ("pi05", 0, "none", ("forward", "prefix", "velocity")),
+            ("pi05", 2, "none", ("forward", "train", "prefix", "velocity")),
+            ("pi0", 1, "full", ("train",))):
+        cfg = dataclasses.replace(base, backbone=backbone, num_kv_heads=kv_heads, remat=remat)
         graphdef, params = nnx.split(build(cfg))
         obs = make_obs(cfg)
         # NaN in absent object slots must not reach the gradients (checked on "train" below).
@@ -251,7 +341,10 @@ def test_flops_per_sample_matches_xla_cost_analysis():
             fn, arg, analytic = fns[name]
             compiled = jax.jit(fn).lower(arg).compile()
             measured = compiled.cost_analysis()["flops"] / B
-            assert measured == pytest.approx(analytic, rel=0.15), (backbone, name)
+            if remat == "none":  # XLA also counts norms, softmax, activations: a few %
+                assert measured == pytest.approx(analytic, rel=0.05), (backbone, kv_heads, name)
+            else:  # the recomputed forward pass: about 4/3 of the model FLOPs
+                assert 1.15 < measured / analytic < 1.4, (backbone, kv_heads, name)
             if name == "train":
                 grads = compiled(arg)
                 assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))

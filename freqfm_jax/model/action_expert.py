@@ -6,16 +6,29 @@ Two parameter sets run side by side (as openpi's pi0 with its Gemma backbone and
   `pi05`, one proprio-state token;
 - the expert (suffix) stream, width `expert_width`: H action tokens and, for `pi0`, the state token.
 
-In every layer each stream pre-norms (RMSNorm) and projects its own Q, K, V with the same
-`num_heads x head_dim`; attention runs over the concatenated [prefix; suffix] sequence; each stream
-then applies its own output projection and GeGLU MLP. Mask: prefix queries see valid prefix keys
-only (never the suffix); suffix queries see all valid prefix keys and every suffix key. Because the
-prefix never sees the suffix, its per-layer K, V are computed once per sample (`prefix_cache`) and
-reused at every solver step (`velocity`).
+In every layer each stream pre-norms (RMSNorm) and projects its own Q, K, V (one fused matmul)
+with the same `num_heads x head_dim` queries and `num_kv_heads x head_dim` keys / values (grouped-
+query attention; Gemma-2B and pi0 use one KV head); attention runs over the [prefix; suffix]
+sequence; each stream then applies its own output projection and GeGLU MLP. Mask: prefix queries
+see valid prefix keys only (never the suffix); suffix queries see all valid prefix keys and every
+suffix key. Because the prefix never sees the suffix, its per-layer K, V are computed once per
+sample (`prefix_cache`) and reused at every solver step (`velocity`).
+
+Why one joint attention over concatenated [prefix; suffix] Q, K, V rather than a prefix attention
+and a suffix attention over two key blocks (one softmax): XLA fuses the concatenation into the
+fusion that writes Q and K anyway (RoPE and, for multi-head, the head-major transpose), so it costs
+no extra pass over memory, while two blocks add small matmuls and kernels to save a masked
+Lp x S block of logits. On XLA:CPU's optimized train step of the small model the two-block form
+had 951 kernels against 758, for bytes accessed within 1%.
 
 Positions: RoPE on Q and K with pi0's positions `cumsum(valid) - 1` over [prefix; suffix], so
 padding neither takes a position nor shifts the suffix; object slots are additionally told apart by
-a learned slot embedding (they are a set, not a sequence).
+a learned slot embedding (they are a set, not a sequence). The RoPE angles are computed once per
+pass, not per layer.
+
+Memory: `remat` recomputes each layer's activations in the backward pass instead of keeping them
+("full": keeps only the layer inputs; "dots": keeps the matmul outputs, recomputes norms, RoPE,
+attention and activations), for large presets at large batches.
 
 Time conditioning: `pi0` concatenates the action embedding with a sinusoidal time embedding and
 fuses them with a swish MLP per action token; `pi05` feeds a time MLP into adaRMSNorm
@@ -34,10 +47,17 @@ from flax import nnx
 
 from freqfm_jax import embodiment
 from freqfm_jax.model.layers import (AdaRMSNorm, GatedMLP, RMSNorm, apply_rope, attention,
-                                     linear, sinusoidal_time_embedding)
+                                     fused_projection, linear, rope_table,
+                                     sinusoidal_time_embedding)
 
 BACKBONES = ("pi0", "pi05")
 COMPUTE_DTYPES = ("bfloat16", "float32")
+# Per-layer rematerialisation (jax.checkpoint) policies of the training pass; None: no remat.
+REMAT_POLICIES = {
+    "none": None,
+    "full": jax.checkpoint_policies.nothing_saveable,
+    "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+}
 _EMBED_INIT_STD = 0.02  # learned slot embeddings and the null prefix
 
 
@@ -61,6 +81,8 @@ class ModelConfig:
     vocab_size: int
     max_objects: int
     object_features: int
+    num_kv_heads: int = 0  # keys / values heads (grouped-query attention); 0: num_heads
+    remat: str = "none"  # a key of REMAT_POLICIES (training memory; the function is the same)
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
@@ -68,9 +90,14 @@ class ModelConfig:
         if self.compute_dtype not in COMPUTE_DTYPES:
             raise ValueError(f"ModelConfig.compute_dtype: {self.compute_dtype!r} is not one of "
                              f"{COMPUTE_DTYPES}")
-        for field in ("depth", "num_heads", "head_dim", "width", "mlp_dim", "expert_width",
-                      "expert_mlp_dim", "horizon", "action_dim", "state_dim", "max_tokens",
-                      "vocab_size", "max_objects", "object_features"):
+        if self.num_kv_heads == 0:
+            object.__setattr__(self, "num_kv_heads", self.num_heads)
+        if self.remat not in REMAT_POLICIES:
+            raise ValueError(f"ModelConfig.remat: {self.remat!r} is not one of "
+                             f"{tuple(REMAT_POLICIES)}")
+        for field in ("depth", "num_heads", "num_kv_heads", "head_dim", "width", "mlp_dim",
+                      "expert_width", "expert_mlp_dim", "horizon", "action_dim", "state_dim",
+                      "max_tokens", "vocab_size", "max_objects", "object_features"):
             value = getattr(self, field)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"ModelConfig.{field}: must be a positive integer, got {value!r}")
@@ -78,6 +105,9 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.object_features: must be embodiment.OBJECT_FEATURES = "
                              f"{embodiment.OBJECT_FEATURES} (the object mask reads its present "
                              f"column), got {self.object_features}")
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"ModelConfig.num_kv_heads: {self.num_kv_heads} must divide "
+                             f"num_heads = {self.num_heads}")
         if self.head_dim % 2:
             raise ValueError(f"ModelConfig.head_dim: RoPE needs an even head_dim, got "
                              f"{self.head_dim}")
@@ -90,7 +120,9 @@ class ModelConfig:
         """From the experiment ConfigDict (model.*, data.horizon, data.max_tokens); the action,
         state and object shapes come from `freqfm_jax.embodiment`."""
         m = cfg.model
+        # .get: bundles exported before these fields existed are multi-head, without remat.
         return cls(backbone=str(m.backbone), depth=int(m.depth), num_heads=int(m.num_heads),
+                   num_kv_heads=int(m.get("num_kv_heads", 0)), remat=str(m.get("remat", "none")),
                    head_dim=int(m.head_dim), width=int(m.width), mlp_dim=int(m.mlp_dim),
                    expert_width=int(m.expert_width), expert_mlp_dim=int(m.expert_mlp_dim),
                    compute_dtype=str(m.compute_dtype), horizon=int(cfg.data.horizon),
@@ -114,7 +146,7 @@ class ModelConfig:
 class PrefixCache:
     """Per-layer keys / values of the prefix, batch first (tree_map over axis 0 to split / concat).
 
-    k, v: [B, depth, Lp, num_heads, head_dim] (compute dtype, RoPE applied to k);
+    k, v: [B, depth, Lp, num_kv_heads, head_dim] (compute dtype, RoPE applied to k);
     mask: bool [B, Lp] (which prefix tokens are valid keys).
     """
 
@@ -130,31 +162,37 @@ class Stream(nnx.Module):
     reads the prefix's last-layer outputs, so Q, output projection and MLP are not created.
     """
 
-    def __init__(self, width, mlp_dim, num_heads, head_dim, dtype, *, cond_width, kv_only,
-                 rngs: nnx.Rngs):
+    def __init__(self, width, mlp_dim, num_heads, num_kv_heads, head_dim, dtype, *, cond_width,
+                 kv_only, rngs: nnx.Rngs):
         def norm():
             if cond_width:
                 return AdaRMSNorm(width, cond_width, dtype, rngs)
             return RMSNorm(width, dtype)
 
-        inner = num_heads * head_dim
-        self.num_heads, self.head_dim, self.kv_only = num_heads, head_dim, kv_only
+        self.num_heads, self.num_kv_heads = num_heads, num_kv_heads
+        self.head_dim, self.kv_only = head_dim, kv_only
+        # Creation order fixes the parameter draws: kept as before num_kv_heads existed.
         self.attn_norm = norm()
-        self.kv_proj = linear(width, 2 * inner, dtype, rngs)
+        self.kv_proj = linear(width, 2 * num_kv_heads * head_dim, dtype, rngs)
         if not kv_only:
-            self.q_proj = linear(width, inner, dtype, rngs)
-            self.out_proj = linear(inner, width, dtype, rngs)
+            self.q_proj = linear(width, num_heads * head_dim, dtype, rngs)
+            self.out_proj = linear(num_heads * head_dim, width, dtype, rngs)
             self.mlp_norm = norm()
             self.mlp = GatedMLP(width, mlp_dim, dtype, rngs)
 
-    def project(self, x, positions, cond):
-        """x [B, T, W] (float32 residual) -> q (None if kv_only), k, v [B, T, heads, hd], gate."""
+    def project(self, x, rope, cond):
+        """x [B, T, W] (float32 residual), rope = rope_table(positions) -> q [B, T, heads, hd]
+        (None if kv_only), k, v [B, T, kv_heads, hd], gate (None unless adaRMSNorm)."""
         h, gate = self.attn_norm(x, cond)
-        split = lambda y: y.reshape(*y.shape[:2], self.num_heads, self.head_dim)  # noqa: E731
-        k, v = jnp.split(self.kv_proj(h), 2, axis=-1)
-        k, v = apply_rope(split(k), positions), split(v)
-        q = None if self.kv_only else apply_rope(split(self.q_proj(h)), positions)
-        return q, k, v, gate
+        split = lambda y, n: y.reshape(*y.shape[:2], n, self.head_dim)  # noqa: E731
+        if self.kv_only:
+            (kv,) = fused_projection(h, (self.kv_proj,))
+            q = None
+        else:
+            q, kv = fused_projection(h, (self.q_proj, self.kv_proj))
+            q = apply_rope(split(q, self.num_heads), rope)
+        k, v = jnp.split(split(kv, 2 * self.num_kv_heads), 2, axis=2)
+        return q, apply_rope(k, rope), v, gate
 
     def finish(self, x, attn_out, gate, cond):
         """Output projection + MLP with (gated, for pi05) residuals: -> x [B, T, W] float32."""
@@ -170,21 +208,41 @@ class Stream(nnx.Module):
 class SharedLayer(nnx.Module):
     def __init__(self, config: ModelConfig, dtype, *, last: bool, rngs: nnx.Rngs):
         c = config
-        self.prefix = Stream(c.width, c.mlp_dim, c.num_heads, c.head_dim, dtype, cond_width=None,
-                             kv_only=last, rngs=rngs)
-        self.expert = Stream(c.expert_width, c.expert_mlp_dim, c.num_heads, c.head_dim, dtype,
+        self.prefix = Stream(c.width, c.mlp_dim, c.num_heads, c.num_kv_heads, c.head_dim, dtype,
+                             cond_width=None, kv_only=last, rngs=rngs)
+        self.expert = Stream(c.expert_width, c.expert_mlp_dim, c.num_heads, c.num_kv_heads,
+                             c.head_dim, dtype,
                              cond_width=c.expert_width if c.backbone == "pi05" else None,
                              kv_only=False, rngs=rngs)
 
 
+def _joint_layer(layer: SharedLayer, prefix, suffix, prefix_rope, suffix_rope, joint_mask, cond):
+    """One shared-attention layer of the training pass -> (prefix, suffix) residual streams.
+
+    joint_mask bool [B, Lp + S, Lp + S]. A function, not a method, so that nnx.remat can wrap it
+    (`ModelConfig.remat`).
+    """
+    qp, kp, vp, gp = layer.prefix.project(prefix, prefix_rope, None)
+    qs, ks, vs, gs = layer.expert.project(suffix, suffix_rope, cond)
+    k, v = jnp.concatenate([kp, ks], 1), jnp.concatenate([vp, vs], 1)
+    lp = kp.shape[1]
+    if qp is None:  # last layer: nothing reads the prefix any more
+        out_s = attention(qs, k, v, joint_mask[:, lp:])
+    else:
+        out = attention(jnp.concatenate([qp, qs], 1), k, v, joint_mask)
+        out_s = out[:, lp:]
+        prefix = layer.prefix.finish(prefix, out[:, :lp], gp, None)
+    return prefix, layer.expert.finish(suffix, out_s, gs, cond)
+
+
 def _suffix_positions_and_mask(prefix_mask, suffix_length):
-    """prefix_mask [B, Lp] -> suffix positions int [B, S], suffix-query mask bool [B, S, Lp + S]."""
+    """prefix_mask [B, Lp] -> suffix positions int [B, S], suffix-query mask bool [B, 1, Lp + S]
+    (every suffix query sees the valid prefix keys and all suffix keys)."""
     batch = prefix_mask.shape[0]
     positions = (jnp.sum(prefix_mask, axis=-1, dtype=jnp.int32)[:, None]
                  + jnp.arange(suffix_length, dtype=jnp.int32))
     key_valid = jnp.concatenate([prefix_mask, jnp.ones((batch, suffix_length), bool)], axis=-1)
-    mask = jnp.broadcast_to(key_valid[:, None, :], (batch, suffix_length, key_valid.shape[-1]))
-    return positions, mask
+    return positions, key_valid[:, None, :]
 
 
 def _prefix_positions(prefix_mask):
@@ -324,41 +382,36 @@ class ActionExpert(nnx.Module):
         if z_t.shape[0] != obs["tokens"].shape[0]:
             raise ValueError(f"z_t batch {z_t.shape[0]} != observation batch "
                              f"{obs['tokens'].shape[0]}")
+        c = self.config
         prefix, prefix_mask = self.embed_prefix(obs, drop_mask)
         suffix, cond = self.embed_suffix(obs, z_t, t)
         lp, s = prefix.shape[1], suffix.shape[1]
-        prefix_pos = _prefix_positions(prefix_mask)
         suffix_pos, suffix_mask = _suffix_positions_and_mask(prefix_mask, s)
+        # RoPE angles once for all layers.
+        prefix_rope = rope_table(_prefix_positions(prefix_mask), c.head_dim)
+        suffix_rope = rope_table(suffix_pos, c.head_dim)
         # Joint mask [B, Lp + S, Lp + S]: prefix queries see prefix keys only.
         key_is_prefix = jnp.arange(lp + s) < lp
-        query_is_prefix = key_is_prefix
-        joint_mask = suffix_mask[:, :1, :] & (key_is_prefix[None, None, :]
-                                              | ~query_is_prefix[None, :, None])
+        joint_mask = suffix_mask & (key_is_prefix[None, None, :] | ~key_is_prefix[None, :, None])
+        layer_fn = _joint_layer
+        if REMAT_POLICIES[c.remat] is not None:
+            layer_fn = nnx.remat(_joint_layer, policy=REMAT_POLICIES[c.remat])
         for layer in self.layers:
-            qp, kp, vp, gp = layer.prefix.project(prefix, prefix_pos, None)
-            qs, ks, vs, gs = layer.expert.project(suffix, suffix_pos, cond)
-            k, v = jnp.concatenate([kp, ks], 1), jnp.concatenate([vp, vs], 1)
-            if qp is None:  # last layer: nothing reads the prefix any more
-                out_s = attention(qs, k, v, suffix_mask)
-            else:
-                out = attention(jnp.concatenate([qp, qs], 1), k, v, joint_mask)
-                out_p, out_s = out[:, :lp], out[:, lp:]
-                prefix = layer.prefix.finish(prefix, out_p, gp, None)
-            suffix = layer.expert.finish(suffix, out_s, gs, cond)
+            prefix, suffix = layer_fn(layer, prefix, suffix, prefix_rope, suffix_rope,
+                                      joint_mask, cond)
         return self._decode(suffix, cond)
 
     # --------------------------------------------------------------------------- cached passes
     def _encode_prefix(self, prefix, prefix_mask) -> PrefixCache:
-        positions = _prefix_positions(prefix_mask)
-        batch, lp = prefix_mask.shape
-        mask = jnp.broadcast_to(prefix_mask[:, None, :], (batch, lp, lp))
+        rope = rope_table(_prefix_positions(prefix_mask), self.config.head_dim)
         keys, values = [], []
         for layer in self.layers:
-            q, k, v, gate = layer.prefix.project(prefix, positions, None)
+            q, k, v, gate = layer.prefix.project(prefix, rope, None)
             keys.append(k)
             values.append(v)
             if q is not None:
-                prefix = layer.prefix.finish(prefix, attention(q, k, v, mask), gate, None)
+                out = attention(q, k, v, prefix_mask[:, None, :])
+                prefix = layer.prefix.finish(prefix, out, gate, None)
         return PrefixCache(k=jnp.stack(keys, 1), v=jnp.stack(values, 1), mask=prefix_mask)
 
     def prefix_cache(self, obs, drop_mask) -> PrefixCache:
@@ -383,13 +436,15 @@ class ActionExpert(nnx.Module):
             raise ValueError(f"cache must be a PrefixCache, got {type(cache)}")
         if cache.k.shape[0] != z_t.shape[0]:
             raise ValueError(f"cache batch {cache.k.shape[0]} != z_t batch {z_t.shape[0]}")
-        if tuple(cache.k.shape[1:3]) != (c.depth, c.prefix_length):
+        if tuple(cache.k.shape[1:4]) != (c.depth, c.prefix_length, c.num_kv_heads):
             raise ValueError(f"cache.k has shape {tuple(cache.k.shape)}, expected "
-                             f"[N, {c.depth}, {c.prefix_length}, {c.num_heads}, {c.head_dim}]")
+                             f"[N, {c.depth}, {c.prefix_length}, {c.num_kv_heads}, "
+                             f"{c.head_dim}]")
         suffix, cond = self.embed_suffix(obs, z_t, t)
         positions, mask = _suffix_positions_and_mask(cache.mask, suffix.shape[1])
+        rope = rope_table(positions, c.head_dim)  # once for all layers
         for i, layer in enumerate(self.layers):
-            q, k, v, gate = layer.expert.project(suffix, positions, cond)
+            q, k, v, gate = layer.expert.project(suffix, rope, cond)
             k = jnp.concatenate([cache.k[:, i].astype(k.dtype), k], 1)
             v = jnp.concatenate([cache.v[:, i].astype(v.dtype), v], 1)
             suffix = layer.expert.finish(suffix, attention(q, k, v, mask), gate, cond)

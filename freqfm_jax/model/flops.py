@@ -1,7 +1,11 @@
 """Analytic matmul FLOPs of the ActionExpert (2 m n k per matmul, attention included), for MFU.
 
 Counts exactly the matmuls `action_expert.py` runs: norms, RoPE, softmax and activations are left
-out (they are not what MFU measures). Embedding lookups are gathers, not matmuls.
+out (they are not what MFU measures). Embedding lookups are gathers, not matmuls. The fused QKV
+projection counts as its two parts; grouped-query attention's K, V projections have
+`num_kv_heads x head_dim` outputs, its attention products the FLOPs of all `num_heads` query
+heads. The training count is forward x 3 whatever `remat` recomputes (model FLOPs, not hardware
+FLOPs: recomputation is overhead, as in the usual MFU).
 """
 from freqfm_jax.model.action_expert import ModelConfig
 
@@ -27,9 +31,9 @@ def _suffix_embed_flops(c: ModelConfig) -> float:
     return flops
 
 
-def _stream_flops(tokens, width, mlp_dim, inner, *, kv_only) -> float:
+def _stream_flops(tokens, width, mlp_dim, inner, kv_inner, *, kv_only) -> float:
     """Per-layer projection + MLP FLOPs of one stream over `tokens` tokens."""
-    flops = 2 * tokens * width * 2 * inner  # kv_proj
+    flops = 2 * tokens * width * 2 * kv_inner  # kv_proj
     if not kv_only:
         flops += 2 * tokens * width * inner  # q_proj
         flops += 2 * tokens * inner * width  # out_proj
@@ -38,16 +42,21 @@ def _stream_flops(tokens, width, mlp_dim, inner, *, kv_only) -> float:
 
 
 def _attention_flops(queries, keys, inner) -> float:
-    return 2 * 2 * queries * keys * inner  # logits q k^T and probs @ v
+    return 2 * 2 * queries * keys * inner  # logits q k^T and probs @ v, over all query heads
+
+
+def _inner(c: ModelConfig):
+    return c.num_heads * c.head_dim, c.num_kv_heads * c.head_dim
 
 
 def prefix_flops_per_sample(config: ModelConfig) -> float:
     """`prefix_cache` forward FLOPs of one sample (prefix attends to itself only)."""
-    c, lp, inner = config, config.prefix_length, config.num_heads * config.head_dim
+    c, lp = config, config.prefix_length
+    inner, kv_inner = _inner(c)
     flops = _prefix_embed_flops(c)
     for i in range(c.depth):
         last = i == c.depth - 1
-        flops += _stream_flops(lp, c.width, c.mlp_dim, inner, kv_only=last)
+        flops += _stream_flops(lp, c.width, c.mlp_dim, inner, kv_inner, kv_only=last)
         if not last:
             flops += _attention_flops(lp, lp, inner)
     return float(flops)
@@ -55,10 +64,12 @@ def prefix_flops_per_sample(config: ModelConfig) -> float:
 
 def velocity_flops_per_sample(config: ModelConfig) -> float:
     """`velocity` (one solver evaluation against a cache) forward FLOPs of one sample."""
-    c, inner = config, config.num_heads * config.head_dim
+    c = config
+    inner, kv_inner = _inner(c)
     s, keys = c.suffix_length, c.prefix_length + c.suffix_length
     flops = _suffix_embed_flops(c)
-    flops += c.depth * (_stream_flops(s, c.expert_width, c.expert_mlp_dim, inner, kv_only=False)
+    flops += c.depth * (_stream_flops(s, c.expert_width, c.expert_mlp_dim, inner, kv_inner,
+                                      kv_only=False)
                         + _attention_flops(s, keys, inner))
     return float(flops)
 
@@ -67,13 +78,16 @@ def flops_per_sample(config: ModelConfig, training: bool) -> float:
     """FLOPs of one sample through `ActionExpert.__call__` (the joint pass); x3 (forward +
     backward) when `training`. Inference with a cache: `prefix_flops_per_sample` once plus
     `velocity_flops_per_sample` per solver evaluation (per row of a doubled batch under CFG)."""
-    c, inner = config, config.num_heads * config.head_dim
+    c = config
+    inner, kv_inner = _inner(c)
     lp, s = c.prefix_length, c.suffix_length
     flops = _prefix_embed_flops(c) + _suffix_embed_flops(c)
     for i in range(c.depth):
         last = i == c.depth - 1
-        flops += _stream_flops(lp, c.width, c.mlp_dim, inner, kv_only=last)
-        flops += _stream_flops(s, c.expert_width, c.expert_mlp_dim, inner, kv_only=False)
-        # Joint attention over [prefix; suffix]; in the last layer only suffix queries remain.
+        flops += _stream_flops(lp, c.width, c.mlp_dim, inner, kv_inner, kv_only=last)
+        flops += _stream_flops(s, c.expert_width, c.expert_mlp_dim, inner, kv_inner,
+                               kv_only=False)
+        # Joint attention over [prefix; suffix] (its masked prefix -> suffix block is computed,
+        # so counted); in the last layer only suffix queries remain.
         flops += _attention_flops(s if last else lp + s, lp + s, inner)
     return float(flops * (3 if training else 1))

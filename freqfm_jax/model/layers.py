@@ -2,11 +2,20 @@
 
 Precision rule for the whole model: parameters are float32; matmuls run in the compute dtype
 (`nnx.Linear(dtype=compute, param_dtype=float32)`); norms, RoPE and softmax run in float32.
+
+Memory rule: the elementwise stages that autodiff would make keep several full-size intermediates
+for the backward pass (RMSNorm: the float32 normalised x; GeGLU: the tanh-GELU's inner values, the
+activation) are `jax.checkpoint`ed: the backward pass recomputes them from their inputs, which it
+keeps anyway (the residual stream, the gate / up matmul output), in the fusion that consumes them.
+Same values; at batch 256 it halves what the train step keeps for its backward pass (residuals by
+`jax.ad_checkpoint.print_saved_residuals`): small preset 3.1 -> 1.6 GiB, paper 58 -> 27 GiB.
 """
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 NORM_EPS = 1e-6
@@ -32,6 +41,15 @@ def _rms_normalize(x):
     return x * jax.lax.rsqrt(jnp.mean(jnp.square(x), axis=-1, keepdims=True) + NORM_EPS)
 
 
+@functools.partial(jax.checkpoint, static_argnums=(3,))
+def _modulated_rms_norm(x, scale, shift, dtype):
+    """`rms_normalize(x) * (1 + scale) (+ shift)` in float32, cast to dtype (see the memory rule)."""
+    normed = _rms_normalize(x) * (1.0 + scale)
+    if shift is not None:
+        normed = normed + shift
+    return normed.astype(dtype)
+
+
 class RMSNorm(nnx.Module):
     """Gemma's RMSNorm, `x / rms(x) * (1 + scale)` with zero-initialised scale, in float32."""
 
@@ -42,7 +60,7 @@ class RMSNorm(nnx.Module):
     def __call__(self, x, cond=None):
         """x [..., W] -> (normed [..., W] in compute dtype, gate None)."""
         del cond
-        return (_rms_normalize(x) * (1.0 + self.scale[...])).astype(self.dtype), None
+        return _modulated_rms_norm(x, self.scale[...], None, self.dtype), None
 
 
 class AdaRMSNorm(nnx.Module):
@@ -59,8 +77,14 @@ class AdaRMSNorm(nnx.Module):
     def __call__(self, x, cond):
         """x [B, T, W], cond [B, C] -> (normed [B, T, W], gate [B, 1, W] float32)."""
         scale, shift, gate = jnp.split(self.modulation(cond).astype(jnp.float32), 3, axis=-1)
-        normed = _rms_normalize(x) * (1.0 + scale[:, None]) + shift[:, None]
-        return normed.astype(self.dtype), gate[:, None]
+        return _modulated_rms_norm(x, scale[:, None], shift[:, None], self.dtype), gate[:, None]
+
+
+@jax.checkpoint
+def _geglu(gate_up):
+    """[..., 2 hidden] (gate; up) -> gelu(gate) * up [..., hidden] (see the memory rule)."""
+    gate, up = jnp.split(gate_up, 2, axis=-1)
+    return jax.nn.gelu(gate, approximate=True) * up
 
 
 class GatedMLP(nnx.Module):
@@ -71,22 +95,42 @@ class GatedMLP(nnx.Module):
         self.down = linear(hidden, width, dtype, rngs)
 
     def __call__(self, x):
-        gate, up = jnp.split(self.gate_up(x), 2, axis=-1)
-        return self.down(jax.nn.gelu(gate, approximate=True) * up)
+        return self.down(_geglu(self.gate_up(x)))
 
 
-def apply_rope(x, positions):
-    """Rotary position embedding (Gemma's half-split layout).
+def rope_table(positions, head_dim: int):
+    """RoPE angles of Gemma's half-split layout, computed once per forward pass and shared by the
+    Q and K of every layer (they depend on the positions only).
 
-    x [B, T, heads, head_dim], positions int [B, T] -> same shape and dtype as x.
+    positions int [B, T] -> (sin, cos), each float32 [B, T, 1, head_dim // 2].
     """
-    half = x.shape[-1] // 2
+    half = head_dim // 2
     inv_freq = ROPE_THETA ** (-jnp.arange(half, dtype=jnp.float32) / half)
-    angles = positions.astype(jnp.float32)[..., None, None] * inv_freq  # [B, T, 1, half]
-    sin, cos = jnp.sin(angles), jnp.cos(angles)
+    angles = positions.astype(jnp.float32)[..., None, None] * inv_freq
+    return jnp.sin(angles), jnp.cos(angles)
+
+
+def apply_rope(x, table):
+    """Rotary position embedding: x [B, T, heads, head_dim], table = rope_table(positions)
+    -> same shape and dtype as x (rotated in float32)."""
+    sin, cos = table
     x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
     out = jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
     return out.astype(x.dtype)
+
+
+def fused_projection(x, linears):
+    """Bias-free `linear`s that read the same x, as ONE matmul: their kernels are concatenated
+    along the output axis in the compute dtype (the cast to it happens anyway and XLA fuses the
+    concatenation into it; the gradient is a slice), so x is read once and the GEMM is wider.
+    Same arithmetic as calling each layer: x [..., W] -> tuple of [..., out_i].
+    """
+    dtype = linears[0].dtype
+    kernels = [lin.kernel[...].astype(dtype) for lin in linears]
+    kernel = kernels[0] if len(kernels) == 1 else jnp.concatenate(kernels, axis=1)
+    y = jax.lax.dot_general(x.astype(dtype), kernel, (((x.ndim - 1,), (0,)), ((), ())))
+    splits = np.cumsum([k.shape[1] for k in kernels])[:-1].tolist()
+    return tuple(jnp.split(y, splits, axis=-1))
 
 
 def sinusoidal_time_embedding(t, width: int):
@@ -100,14 +144,20 @@ def sinusoidal_time_embedding(t, width: int):
 
 
 def attention(q, k, v, mask):
-    """Masked multi-head attention with float32 logits and softmax.
+    """Masked grouped-query attention with float32 logits and softmax.
 
-    q [B, Tq, heads, hd], k / v [B, Tk, heads, hd], mask bool [B, Tq, Tk] -> [B, Tq, heads * hd]
-    in the compute dtype of v.
+    q [B, Tq, H, hd], k / v [B, Tk, G, hd] with G dividing H (query head h reads KV head
+    h // (H / G): G = H is multi-head, G = 1 multi-query attention), mask bool broadcastable to
+    [B, Tq, Tk] -> [B, Tq, H * hd] in the compute dtype of v.
     """
-    logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32)
-    logits = logits / math.sqrt(q.shape[-1])
-    logits = jnp.where(mask[:, None], logits, _MASKED_LOGIT)
+    b, tq, h, hd = q.shape
+    g = k.shape[2]
+    if h % g:
+        raise ValueError(f"attention: {g} KV heads do not divide {h} query heads")
+    q = q.reshape(b, tq, g, h // g, hd)  # a free reshape: heads are the minor axis
+    logits = jnp.einsum("bqgrd,bkgd->bgqrk", q, k, preferred_element_type=jnp.float32)
+    logits = logits / math.sqrt(hd)
+    logits = jnp.where(mask[:, None, :, None, :], logits, _MASKED_LOGIT)
     probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-    out = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
-    return out.reshape(*out.shape[:2], -1)
+    out = jnp.einsum("bgqrk,bkgd->bqgrd", probs, v)
+    return out.reshape(b, tq, h * hd)
