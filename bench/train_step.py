@@ -93,7 +93,10 @@ def bench_variant(variant, args, steps):
     batches = [jax.device_put(random_batch(cfg, tokenizer.vocab_size, args.batch, rng),
                               sharding.batch_sharding(mesh)) for _ in range(4)]
     compiled = step_fn.lower(state, batches[0], power).compile()
-    mem = compiled.memory_analysis()
+    try:
+        mem = compiled.memory_analysis()
+    except (NotImplementedError, RuntimeError):  # not every backend plans ahead
+        mem = None
     planned_gib = float("nan") if mem is None else (
         mem.argument_size_in_bytes + mem.output_size_in_bytes - mem.alias_size_in_bytes
         + mem.temp_size_in_bytes) / 2**30
