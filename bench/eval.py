@@ -55,16 +55,16 @@ def main():
     wall = time.perf_counter() - t0
     rows = []
     for scene in ("kitchen_table", "kitchen_goal"):
-        times = {key: t for t, m in events for key in ("compiling", "running", "done")
-                 if m.startswith(f"[eval] {scene}: {key}")}
-        reset_t = next(t for t, m in events if m.startswith(f"[eval] {scene}: reset"))
-        rows.append((scene, reset_t, times["running"], times["done"]))
+        at = {key: next(t for t, m in events if m.startswith(f"[eval] {scene}: {key}"))
+              for key in ("reset", "ready", "running", "done")}
+        rows.append((scene, at))
     summary = result["summary"]
     executed = sum(r["episodes"] * r["mean_length"] for r in summary["tasks"])
-    rollout_s = sum(done - run for _, _, run, done in rows)
-    common.print_table("evaluation by scene", ["scene", "reset + compile s", "rollout s"],
-                       [[scene, f"{run - reset:.1f}", f"{done - run:.1f}"]
-                        for scene, reset, run, done in rows])
+    rollout_s = sum(at["done"] - at["running"] for _, at in rows)
+    common.print_table("evaluation by scene (the scenes compile concurrently on a GPU)",
+                       ["scene", "reset + compile s", "rollout s"],
+                       [[scene, f"{at['ready'] - at['reset']:.1f}",
+                         f"{at['done'] - at['running']:.1f}"] for scene, at in rows])
     print(f"\n{common.device_name()}: {len(summary['tasks'])} tasks x {args.episodes} episodes "
           f"({args.guidance}), wall {wall:.1f} s including bundle load, compile and reports; "
           f"{executed:.0f} env steps executed, {executed / rollout_s:,.0f} control steps/s "

@@ -21,6 +21,7 @@ Reset is its own jitted program (one per scene and batch size, shared by every a
 rollout (agent init + lax.scan over control steps of (agent act, env step)) is one program per
 scene and agent key, with the agent's params traced, so sweeps and new weights reuse it.
 """
+import concurrent.futures
 import time
 from typing import NamedTuple, Optional
 
@@ -177,10 +178,21 @@ def _program(env, agent, horizon, num_wait, video):
     return _PROGRAMS[key][1]
 
 
-def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
-                  video: tuple = (), log=None) -> Rollouts:
-    """task_ids, seeds [B] (tasks of env's scene) -> Rollouts. max_steps: override the registry's
-    per-task max steps (short CPU tests); video: indices into B whose qpos is recorded."""
+class _Prepared(NamedTuple):
+    """A scene's batch, reset and with its compiled rollout, ready to run."""
+    env: object
+    compiled: object
+    args: tuple
+    task_ids: np.ndarray
+    seeds: np.ndarray
+    video: tuple
+    num_wait: int
+
+
+def prepare_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
+                  video: tuple = (), log=None) -> _Prepared:
+    """Checks, resets and compiles (or reuses) the rollout of one scene's batch; see
+    rollout_scene. Safe to call for several scenes from threads: XLA compiles without the GIL."""
     log = log or (lambda *_: None)
     task_ids = np.asarray(task_ids, np.int32)
     seeds = np.asarray(seeds)
@@ -205,18 +217,31 @@ def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
     if compiled_key not in _COMPILED:
         log(f"[eval] {env.scene}: compiling rollout ({len(task_ids)} episodes x {horizon} steps)")
         _COMPILED[compiled_key] = (fn, fn.lower(*args).compile())
-    compiled = _COMPILED[compiled_key][1]
+    log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s)")
+    return _Prepared(env, _COMPILED[compiled_key][1], args, task_ids, seeds, video, num_wait)
+
+
+def run_prepared(p: _Prepared, log=None) -> Rollouts:
+    log = log or (lambda *_: None)
     t1 = time.perf_counter()
-    log(f"[eval] {env.scene}: running (reset + compile {t1 - t0:.1f} s)")
-    out = jax.device_get(compiled(*args))
-    log(f"[eval] {env.scene}: done in {time.perf_counter() - t1:.1f} s; "
-        f"{int(np.sum(out['success']))}/{len(task_ids)} succeeded")
-    videos = tuple((env.scene, int(task_ids[v]), int(seeds[v]), np.asarray(out["qpos"][i]))
-                   for i, v in enumerate(video))
-    return Rollouts(task_ids, seeds, np.asarray(out["success"], bool),
+    log(f"[eval] {p.env.scene}: running")
+    out = jax.device_get(p.compiled(*p.args))
+    log(f"[eval] {p.env.scene}: done in {time.perf_counter() - t1:.1f} s; "
+        f"{int(np.sum(out['success']))}/{len(p.task_ids)} succeeded")
+    videos = tuple((p.env.scene, int(p.task_ids[v]), int(p.seeds[v]), np.asarray(out["qpos"][i]))
+                   for i, v in enumerate(p.video))
+    return Rollouts(p.task_ids, p.seeds, np.asarray(out["success"], bool),
                     np.asarray(out["diverged"], bool), np.asarray(out["length"], np.int32),
                     np.asarray(out["joint_target"], np.float32),
-                    np.asarray(out["executed"], bool), num_wait, videos)
+                    np.asarray(out["executed"], bool), p.num_wait, videos)
+
+
+def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
+                  video: tuple = (), log=None) -> Rollouts:
+    """task_ids, seeds [B] (tasks of env's scene) -> Rollouts. max_steps: override the registry's
+    per-task max steps (short CPU tests); video: indices into B whose qpos is recorded."""
+    return run_prepared(prepare_scene(env, agent, task_ids, seeds, max_steps, num_wait, video,
+                                      log), log)
 
 
 def concatenate(parts) -> Rollouts:
@@ -249,7 +274,7 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     by_scene = {}
     for t in ids:
         by_scene.setdefault(tasks_lib.get(t).scene, []).append(t)
-    parts, videos_left = [], int(videos)
+    jobs, videos_left = [], int(videos)
     for scene, scene_ids in by_scene.items():
         env = envs.get(scene)
         tids = np.repeat(np.asarray(scene_ids, np.int32), episodes)
@@ -257,6 +282,12 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         n_video = min(videos_left, len(scene_ids))
         videos_left -= n_video
         video = tuple(i * episodes for i in range(n_video))
-        parts.append(rollout_scene(env, make_agent(env), tids, seeds, max_steps, num_wait,
-                                   video, log))
-    return concatenate(parts)
+        jobs.append((env, make_agent(env), tids, seeds, max_steps, num_wait, video, log))
+    if len(jobs) > 1 and jax.default_backend() != "cpu":
+        # Compile the scenes' programs side by side (compilation dominates an evaluation on a
+        # GPU); on a CPU, XLA already uses every core for one.
+        with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
+            prepared = list(pool.map(lambda job: prepare_scene(*job), jobs))
+    else:
+        prepared = [prepare_scene(*job) for job in jobs]
+    return concatenate([run_prepared(p, log) for p in prepared])
