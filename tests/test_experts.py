@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from freqfm_jax.sim import env as env_lib
-from freqfm_jax.sim import experts, tasks
+from freqfm_jax.sim import experts, robot, tasks
 
 
 @pytest.fixture(scope="session")
@@ -18,6 +18,19 @@ def test_every_task_has_a_phase_list_ending_in_done():
         phases = experts.task_phases(t.id)
         assert phases[-1].kind == experts.DONE
         assert 2 < len(phases) <= experts.MAX_PHASES
+
+
+def test_plate_expert_pushes_and_never_grasps():
+    plate = next(t for t in tasks.TASKS if t.name == "push_the_plate_to_the_front_of_the_stove")
+    kinds = {p.kind for p in experts.task_phases(plate.id)}
+    assert experts.PUSH in kinds and not kinds & {experts.GRASP, experts.CARRY}
+
+
+def test_pad_tip_is_the_lowest_pad_corner():
+    tip = robot.PAD_HALF[2] - (robot.HAND_TCP_OFFSET - robot.PAD_CENTER_Z)
+    assert abs(experts.pad_tip(0.0)[1] + tip) < 1e-3  # vertical hand: the pads' bottom face
+    dx, dz = experts.pad_tip(experts.PULL_PITCH)
+    assert dx < 0 and dz < -tip  # pitched: the corner toward the robot, lower than the face
 
 
 def test_tables_index_by_task_id(spatial_env):
@@ -45,14 +58,9 @@ def test_action_is_clipped_and_first_phase_reaches_above_the_bowl(spatial_env):
     assert int(es2.t) == 1 and int(es2.phase) == 0
 
 
-# Expert tasks not yet at one success in ROLLOUT_SEEDS (see the commit log / bench/experts.py):
-# pushing the plate needs the TCP beyond the arm's reach on the plate's far side.
-# The bowl-on-the-stove expert succeeded in 0-1 of 2 CPU seeds at the committed physics.
-KNOWN_WEAK = {"push_the_plate_to_the_front_of_the_stove",
-              "pick_up_the_black_bowl_on_the_stove_and_place_it_on_the_plate"}
 ROLLOUT_SEEDS = 2
-# Horizon of the test rollouts: every expert success measured on CPU came by step 85 (LIBERO's
-# 220 / 300 are for policies); the shorter scan keeps the CPU suite inside its budget.
+# Horizon of the test rollouts: every expert success in them came by step 87 on CPU (2026-12-13;
+# LIBERO's 220 / 300 are for policies); the shorter scan keeps the CPU suite inside its budget.
 ROLLOUT_STEPS = 120
 
 
@@ -77,7 +85,7 @@ def test_every_expert_succeeds(expert_rollouts, scene):
     ok = np.asarray(d.success).any(axis=1)
     assert np.all(np.abs(np.asarray(d.action)) <= 1.0)
     per_task = {tasks.get(int(t)).name: ok[ids == t] for t in np.unique(ids)}
-    failed = [n for n, o in per_task.items() if not o.any() and n not in KNOWN_WEAK]
+    failed = [n for n, o in per_task.items() if not o.any()]
     assert not failed, f"experts with no success in {ROLLOUT_SEEDS} seeds: {failed}"
     assert ok.mean() >= 0.6, {n: float(o.mean()) for n, o in per_task.items()}
     # length = steps to the first success, and qpos is recorded for rendering

@@ -7,8 +7,8 @@ A task's expert is DATA: a row of at most MAX_PHASES phases, each a reusable ski
   CARRY    move the HELD object (its body origin) to a point: the TCP target is the point plus
            the live grasp offset (clipped to +-CARRY_SLIP of the recorded one); lift, carry, lower
   RELEASE  hold the previous phase's target and open the gripper
-  PUSH     slow straight motion with a fixed gripper command: pull a drawer handle, push a plate,
-           push the stove knob's fin
+  PUSH     slow straight motion at a held height with a fixed gripper command: pull a drawer
+           handle, push a plate, push the stove knob's fin
   DONE     hold still
 
 and a point is  where(mask_b, P[b], P[a]) + offset  over the scene's reference points P (live
@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from freqfm_jax.sim import controller as controller_lib
 from freqfm_jax.sim import batching, objects, robot, scenes, tasks
+from freqfm_jax.sim import controller as controller_lib
 
 REACH, GRASP, CARRY, RELEASE, PUSH, DONE = range(6)
 KINDS = ("reach", "grasp", "carry", "release", "push", "done")
@@ -111,18 +111,38 @@ def hook_pull(handle, cabinet, pull_x, hook_dx, pitch=0.0, dz=0.0):
                   timeout=30)]
 
 
-def push(obj, start_offset, dest, mask, end_offset, grip=1.0, height=0.013, speed=0.3):
-    """Lower the gripper beside `obj`, then push it: TCP to where(mask, dest, obj) + end_offset."""
-    sx, sy = start_offset
-    ex, ey = end_offset
-    return [Phase(REACH, obj, offset=(sx, sy, height + 0.09), grip=grip, speed=0.7, tol=0.015,
-                  group=1),
-            Phase(REACH, obj, offset=(sx, sy, height), grip=grip, speed=0.3, tol=0.006,
-                  timeout=40, group=1),
-            Phase(PUSH, obj, dest, tuple(mask) + (False,), (ex, ey, height), grip=grip,
-                  speed=speed, tol=0.008, timeout=60),
-            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), grip=grip, speed=0.5, tol=0.02,
-                  timeout=30)]
+def push(obj, contact, direction, dest, dest_offset=(0.0, 0.0), height=0.013, pitch=0.0,
+         yaw=0.0, grip=-1.0, approach=0.03, speed=0.2, group=1):
+    """Push `obj` along the unit (x, y) `direction` until its origin is at dest + dest_offset.
+
+    `contact`: the TCP's (x, y) offset from the object's origin when the pads touch it. Lower
+    the hand `approach` m behind that point, then move the TCP straight to where it is when the
+    object is at the destination, at a fixed height. Why the destination and not the object's
+    own position: the previous expert followed the plate's x, and the plate drifted away with
+    it; why not CARRY: its live-offset correction let the pads climb onto the plate."""
+    d = np.asarray(direction, np.float64)
+    start, end = np.asarray(contact) - approach * d, np.add(contact, dest_offset)
+    hand = {"grip": grip, "pitch": pitch, "yaw": yaw}
+    # Transit with closed fingers and no yaw, opening and turning only above the object (open
+    # fingers turning near the wine bottle's neck dragged it over).
+    return [Phase(REACH, obj, offset=(*start, height + 0.09), grip=1.0, pitch=pitch, speed=0.7,
+                  tol=0.015, group=group),
+            Phase(REACH, obj, offset=(*start, height), speed=0.3, tol=0.006, timeout=40,
+                  group=group, **hand),
+            Phase(PUSH, dest, offset=(*end, height), speed=speed, tol=0.01, timeout=60, **hand),
+            Phase(REACH, "entry", offset=(*(-approach * d), 0.08), speed=0.5, tol=0.02,
+                  timeout=30, **hand)]
+
+
+def pad_tip(pitch):
+    """(dx, dz) from the TCP to the finger pads' lowest point, the hand pitched by `pitch` (about
+    world y from the home orientation): the edge a pitched hand pushes with."""
+    rot = _rot_y(pitch) @ _home_rotation()
+    z0 = robot.PAD_CENTER_Z - robot.HAND_TCP_OFFSET
+    corners = np.array([[sx * robot.PAD_HALF[0], 0.0, z0 + sz * robot.PAD_HALF[2]]
+                        for sx in (-1, 1) for sz in (-1, 1)]) @ rot.T
+    low = corners[np.argmin(corners[:, 2])]
+    return low[0], low[2]
 
 
 # --- the 20 tasks ----------------------------------------------------------------------------
@@ -131,6 +151,12 @@ BOWL_GRASP = (0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03)  # pinch the +y 
 CHEESE_GRASP = (0.0, 0.0, objects.CREAM_CHEESE_HALF[2])
 BOTTLE_GRASP = (0.0, 0.0, 0.195)  # the neck: the palm must clear the bottle's top
 PLATE_TOP = 2 * objects.PLATE_HALF_Z
+PULL_PITCH = -0.5  # rad: fingertips toward +x, the wrist stays within reach behind them
+PLATE_PUSH_Z = objects.PLATE_HALF_Z * 0.75  # pad tip height above the table when pushing the plate
+# The left push's TCP sits this far +x of the plate's centre: its -x pad then clears the cream
+# cheese by ~2.5 cm, and both pads (8.8 cm apart) still touch the plate's edge, so the push
+# stays inside them and does not turn it.
+PLATE_PUSH_DX = 0.015
 # Handle bar centre relative to the cabinet origin in x (drawer closed).
 HANDLE_X = -objects.CABINET_HALF[0] - objects.HANDLE_OFFSET - objects.HANDLE_HALF[0]
 PULL = 0.155  # m of drawer travel asked for (Open: q > 0.14; the slide ends at 0.16)
@@ -146,6 +172,10 @@ def _spatial_phases(task):
     carry = {"fixture": 1.17, "on": 1.03}.get(start[0], 1.0)
     if start[0] == "fixture" and "top_region" in start[1]:
         carry = 1.14
+    if start[0] == "fixture" and "cook_region" in start[1]:
+        # The burner is low (4 cm): the cabinet's 1.17 m was a 23 cm lift before a 45 cm carry,
+        # over which the pinched bowl turned out of the pads (1 of 8 seeds; 8 of 8 at 1.03).
+        carry = 1.03
     return pick_place("body:akita_black_bowl_1", BOWL_GRASP, "body:plate_1",
                       (0.0, 0.0, PLATE_TOP + 0.008), carry)
 
@@ -171,12 +201,24 @@ def _goal_phases(task):
     if name == "put_the_bowl_on_top_of_the_cabinet":
         return pick_place(bowl, BOWL_GRASP, f"site:{_CAB}_top_side", (-0.03, 0.05, 0.008), 1.17)
     if name == "push_the_plate_to_the_front_of_the_stove":
-        region = "site:main_table_stove_front_region"
-        reach = objects.PLATE_HALF + 0.008  # pusher TCP to plate centre at contact
-        return (push("body:plate_1", (0.0, -reach - 0.025), region, (False, True),
-                     (0.0, -reach + 0.004))
-                + push("body:plate_1", (reach + 0.025, 0.0), region, (True, False),
-                       (reach - 0.004, 0.0)))
+        # The plate goes toward the robot (-x) and left (+y). A push from its far (+x) side
+        # needs the TCP at x ~0.12-0.15 m, beyond the vertical hand's reach at the table (0.10
+        # m at y = 0.21, 0.12 m at y = 0); a diagonal push from its -y side ends inside the
+        # cream cheese. So: push it left first (open fingers spread along x, a stable two-point
+        # push, passing the cheese on its +x side), then toward the robot with the hand pitched
+        # so that the fingertips reach the plate's far edge (reach 0.18 m at this pitch).
+        plate, region = "body:plate_1", "site:main_table_stove_front_region"
+        start_x = dict(task.layout)["plate_1"][1]
+        region_x = scenes.TABLE_REGIONS[task.scene]["stove_front_region"][0]
+        tip_dx, tip_dz = pad_tip(PULL_PITCH)
+        # First straight up: at home the open fingertips rest on the wine bottle's neck in about
+        # half the initial states, and a sideways first move tipped the bottle over.
+        lift = Phase(REACH, "entry", offset=(0.0, 0.0, 0.03), speed=0.5, tol=0.01, timeout=10)
+        return ([lift]
+                + push(plate, (PLATE_PUSH_DX, -objects.PLATE_HALF - robot.PAD_HALF[0]), (0.0, 1.0),
+                     region, (start_x - region_x, 0.0), yaw=np.pi / 2)
+                + push(plate, (objects.PLATE_HALF - tip_dx, 0.0), (-1.0, 0.0), region,
+                       height=PLATE_PUSH_Z - tip_dz, pitch=PULL_PITCH))
     if name == "put_the_cream_cheese_in_the_bowl":
         return pick_place("body:cream_cheese_1", CHEESE_GRASP, bowl, (0.0, 0.0, 0.022), 0.975)
     if name == "turn_on_the_stove":
@@ -288,13 +330,16 @@ class Expert:
         self.refs = refs
         home = _home_rotation()
         nt, npn = len(tasks.TASKS), MAX_PHASES
-        cols = dict(kind=np.full((nt, npn), DONE, np.int32), a=np.full((nt, npn), ENTRY, np.int32),
-                    b=np.zeros((nt, npn), np.int32), mask_b=np.zeros((nt, npn, 3), bool),
-                    offset=np.zeros((nt, npn, 3), np.float32), grip=-np.ones((nt, npn), np.float32),
-                    rot=np.broadcast_to(home, (nt, npn, 3, 3)).astype(np.float32).copy(),
-                    speed=np.full((nt, npn), 0.5, np.float32), tol=np.ones((nt, npn), np.float32),
-                    hold=np.ones((nt, npn), np.int32), timeout=np.full((nt, npn), 10**6, np.int32),
-                    group=np.zeros((nt, npn), np.int32), held=np.zeros((nt, npn), np.int32))
+        cols = {"kind": np.full((nt, npn), DONE, np.int32),
+                "a": np.full((nt, npn), ENTRY, np.int32),
+                "b": np.zeros((nt, npn), np.int32), "mask_b": np.zeros((nt, npn, 3), bool),
+                "offset": np.zeros((nt, npn, 3), np.float32),
+                "grip": -np.ones((nt, npn), np.float32),
+                "rot": np.broadcast_to(home, (nt, npn, 3, 3)).astype(np.float32).copy(),
+                "speed": np.full((nt, npn), 0.5, np.float32),
+                "tol": np.ones((nt, npn), np.float32), "hold": np.ones((nt, npn), np.int32),
+                "timeout": np.full((nt, npn), 10**6, np.int32),
+                "group": np.zeros((nt, npn), np.int32), "held": np.zeros((nt, npn), np.int32)}
         for tid, ps in phase_lists.items():
             for j, p in enumerate(ps):
                 cols["kind"][tid, j] = p.kind
@@ -353,7 +398,13 @@ class Expert:
         err = target - tcp
         a_pos = POS_GAIN * err / controller_lib.POS_SCALE
         limit = row.speed * es.speed_scale
-        a_pos = a_pos * jnp.minimum(1.0, limit / (jnp.linalg.norm(a_pos) + 1e-9))
+        # A PUSH limits only its travel (x, y) and holds its height at full gain: a pad a few mm
+        # below a 16 mm plate's top otherwise rose over it (the pitched arm's self-motion lifts
+        # the TCP by ~1 cm, and a speed-limited step left ~1 mm per step to correct it).
+        push = row.kind == PUSH
+        travel = jnp.linalg.norm(jnp.where(push, a_pos.at[2].set(0.0), a_pos))
+        scale = jnp.minimum(1.0, limit / (travel + 1e-9))
+        a_pos = a_pos * jnp.where(push, jnp.array([scale, scale, 1.0]), scale)
         rot_err = controller_lib.mat_to_axis_angle(row.rot @ rot.T)
         a_rot = jnp.clip(ROT_GAIN * rot_err / controller_lib.ROT_SCALE, -1.0, 1.0)
         noise = ACTION_NOISE * jax.random.normal(rng, (6,))
@@ -388,7 +439,7 @@ class Demos(NamedTuple):
     qpos: jnp.ndarray  # [B, T, nq] qpos after each step (diagnostics, rendering)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _expert_for(env):
     return Expert(env)
 
