@@ -103,6 +103,9 @@ def bench_variant(variant, args, steps):
     state, m = compiled(state, batches[0], power)
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
+    # Progress, so that a run cut short by a timeout still says how far it got.
+    print(f"{variant}: compiled and ran one step in {compile_s:.1f} s (XLA plan "
+          f"{planned_gib:.1f} GiB, peak {peak_memory_gib():.1f} GiB)", file=sys.stderr, flush=True)
     for i in range(args.warmup):
         state, m = compiled(state, batches[i % 4], power)
     jax.block_until_ready(m)
