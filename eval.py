@@ -36,6 +36,9 @@ def main(argv):
     if not _CHECKPOINT.value:
         raise app.UsageError("--checkpoint is required")
     from freqfm_jax.evaluation import pipeline, report
+    from freqfm_jax import compile_cache
+
+    compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
     result = pipeline.run(
         _CHECKPOINT.value, suites=_SUITES.value or None, tasks=_TASKS.value or None,

@@ -17,6 +17,9 @@ def main(argv):
     if not flags.FLAGS["verbosity"].present:  # orbax / tfds log every file at INFO
         logging.set_verbosity(logging.WARNING)
     from freqfm_jax.train import loop  # after flag parsing: JAX starts only for a valid run
+    from freqfm_jax import compile_cache
+
+    compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
     result = loop.train(_CONFIG.value)
     print(f"trained {result['step']} steps; workdir {result['workdir']}")

@@ -94,7 +94,7 @@ def parse_args(argv):
                         "GPU host a few workers overlap it with training")
     p.add_argument("--jax_cache", default=None,
                    help="JAX persistent compilation cache dir (default: $JAX_COMPILATION_CACHE_"
-                        "DIR or .jax_cache in the repo; '' disables)")
+                        "DIR or freqfm_jax.compile_cache.DEFAULT_DIR; '' disables)")
     return p.parse_args(argv)
 
 
@@ -575,13 +575,11 @@ def _fmt_s(s):
 
 
 def _setup_jax(cache):
-    import jax
-
-    if cache is None:
-        cache = os.environ.get("JAX_COMPILATION_CACHE_DIR", os.path.join(ROOT, ".jax_cache"))
-    if cache and not jax.config.jax_compilation_cache_dir:
-        jax.config.update("jax_compilation_cache_dir", os.path.abspath(cache))
     from absl import logging
+
+    from freqfm_jax import compile_cache
+
+    compile_cache.enable(cache)
 
     logging.set_verbosity(logging.WARNING)  # orbax / tfds log every file at INFO (as train.py)
 
