@@ -148,22 +148,25 @@ def paired_delta(summaries_a, summaries_b, group: str):
             "ci95": list(ci)}
 
 
+def _stat_cell(value, sd, ci95, fmt) -> str:
+    """fmt(value) [± fmt(sd)] [fmt(low), fmt(high)], all in percent."""
+    spread = f" ± {100 * sd:.1f}" if sd is not None else ""
+    low, high = ci95
+    return f"{fmt(value)}{spread} [{fmt(low)}, {fmt(high)}]"
+
+
 def rate_cell(stat) -> str:
     """"58.0 [44.2, 70.6]" (one seed) or "58.0 ± 3.1 [44.2, 70.6]" (mean ± sd over seeds)."""
     if stat is None:
         return "-"
-    sd = f" ± {100 * stat['sd']:.1f}" if stat.get("sd") is not None else ""
-    low, high = stat["ci95"]
-    return f"{_pct(stat['success_rate'])}{sd} [{_pct(low)}, {_pct(high)}]"
+    return _stat_cell(stat["success_rate"], stat.get("sd"), stat["ci95"], _pct)
 
 
 def delta_cell(delta) -> str:
     """Percentage points with sign: "+2.6 [-1.0, 6.0]" or "+2.6 ± 1.1 [-1.0, 6.0]"."""
     if delta is None:
         return "-"
-    sd = f" ± {100 * delta['sd']:.1f}" if delta.get("sd") is not None else ""
-    low, high = delta["ci95"]
-    return f"{100 * delta['delta']:+.1f}{sd} [{100 * low:+.1f}, {100 * high:+.1f}]"
+    return _stat_cell(delta["delta"], delta.get("sd"), delta["ci95"], lambda x: f"{100 * x:+.1f}")
 
 
 def jerk_cell(stat) -> str:
