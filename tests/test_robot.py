@@ -115,3 +115,35 @@ def test_gripper_targets_map_action_linearly():
     np.testing.assert_allclose(t[1], (robot.GRIPPER_OPEN + robot.GRIPPER_CLOSED) / 2, atol=1e-7)
     np.testing.assert_allclose(t[2], robot.GRIPPER_CLOSED, atol=1e-7)
     np.testing.assert_allclose(t[3], robot.GRIPPER_CLOSED, atol=1e-7)
+
+
+def test_closed_gripper_holds_a_bowl_by_its_wall_without_turning_it():
+    """The expert's bowl grasp (experts.BOWL_GRASP: pads on the 8 mm +y wall, the centre of mass
+    4 cm away) held in the air for 2 s. With the earlier soft finger servo (800 N / m: ~3 N of
+    squeeze) the wall pushed the pads apart and the bowl turned steadily (17 deg after 2 s), then
+    fell out of the pads during the expert's carries; the pads must also stay on their own sides
+    of the wall (a fast close drove them through it)."""
+    from freqfm_jax.sim import objects, scenes
+
+    m = world.build_model("kitchen_table")
+    d = mujoco.MjData(m)
+    idx = world.robot_indices("kitchen_table")
+    d.qpos[:] = world.home_qpos(m)
+    d.ctrl[:] = world.home_ctrl(m)
+    mujoco.mj_forward(m, d)
+    pads = [d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g)] for g in scenes.PAD_GEOMS]
+    joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "akita_black_bowl_1_free")
+    bowl = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "akita_black_bowl_1")
+    a = m.jnt_qposadr[joint]
+    d.qpos[a:a + 3] = (pads[0] + pads[1]) / 2 - [0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.025]
+    mujoco.mj_forward(m, d)
+    d.ctrl[idx.finger_actuators] = robot.gripper_targets(np.float32(1.0))
+    tilts = []
+    for _ in range(2):
+        for _ in range(round(1.0 / m.opt.timestep)):
+            mujoco.mj_step(m, d)
+        tilts.append(np.degrees(np.arccos(np.clip(d.xmat[bowl, 8], -1.0, 1.0))))
+    left, right = d.qpos[idx.finger_qpos]
+    assert left > 0.001 and right < -0.001, (left, right)  # each pad on its side of the wall
+    assert tilts[-1] < 5.0 and tilts[1] - tilts[0] < 1.0, tilts
+    assert d.xpos[bowl, 2] > physics.TABLE_HEIGHT + 0.1  # still in the hand

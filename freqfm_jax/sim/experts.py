@@ -84,19 +84,20 @@ def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None):
     return out
 
 
-def place(obj, dest, offset, carry_z, group=2, release_hold=5):
+def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6):
     """Carry the held `obj` above dest + offset (origin at carry_z), lower it there, release."""
     dx, dy, dz = offset
     return [Phase(CARRY, dest, "world", (False, False, True), (dx, dy, carry_z), grip=1.0,
-                  speed=0.6, tol=0.012, group=group, held=obj),
+                  speed=carry_speed, tol=0.012, group=group, held=obj),
             Phase(CARRY, dest, offset=(dx, dy, dz), grip=1.0, speed=0.3, tol=0.006, timeout=40,
                   group=group, held=obj),
             Phase(RELEASE, grip=-1.0, tol=1.0, hold=release_hold),
             Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), speed=0.5, tol=0.02)]
 
 
-def pick_place(obj, grasp_offset, dest, offset, carry_z):
-    return pick(obj, grasp_offset, lift_z=carry_z) + place(obj, dest, offset, carry_z)
+def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6):
+    return (pick(obj, grasp_offset, lift_z=carry_z)
+            + place(obj, dest, offset, carry_z, carry_speed=carry_speed))
 
 
 def hook_pull(handle, cabinet, pull_x, hook_dx, pitch=0.0, dz=0.0):
@@ -150,6 +151,13 @@ _CAB = scenes.CABINET
 BOWL_GRASP = (0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03)  # pinch the +y wall
 CHEESE_GRASP = (0.0, 0.0, objects.CREAM_CHEESE_HALF[2])
 BOTTLE_GRASP = (0.0, 0.0, 0.195)  # the neck: the palm must clear the bottle's top
+# Carry speed of the bottle to the cabinet top (action units; place's default 0.6 = 3 cm per
+# step). Pinched by the neck, the bottle swung about the pads during the fast carry (10-20 deg
+# near its end) and turned out of them, falling on the cabinet top or the table: with the stiff
+# finger servo 9 / 16 demo seeds failed so at 0.6, 3 / 16 at 0.3 (the bench's "final phase 8"
+# failures). A looser pinch (grip 0.7) or a 6 cm higher carry did not help (9 / 16 and 11 / 16
+# failed) (2026-12-13).
+BOTTLE_CARRY_SPEED = 0.3
 PLATE_TOP = 2 * objects.PLATE_HALF_Z
 PULL_PITCH = -0.5  # rad: fingertips toward +x, the wrist stays within reach behind them
 PLATE_PUSH_Z = objects.PLATE_HALF_Z * 0.75  # pad tip height above the table when pushing the plate
@@ -157,6 +165,11 @@ PLATE_PUSH_Z = objects.PLATE_HALF_Z * 0.75  # pad tip height above the table whe
 # cheese by ~2.5 cm, and both pads (8.8 cm apart) still touch the plate's edge, so the push
 # stays inside them and does not turn it.
 PLATE_PUSH_DX = 0.015
+# Plate push speed (action units: 0.12 = 6 mm per step). At 0.2 the pads met the plate's rim in
+# jolts that sent it sliding several cm past the TCP and turning it (10-15 deg), so it ended 2-6
+# cm off the region, more often with the stiffer finger servo (13 / 16 demo seeds, 16 / 16 with
+# the earlier soft one); at 0.12: 16 / 16 (0.1: 15 / 16) (2026-12-13).
+PLATE_PUSH_SPEED = 0.12
 # Handle bar centre relative to the cabinet origin in x (drawer closed).
 HANDLE_X = -objects.CABINET_HALF[0] - objects.HANDLE_OFFSET - objects.HANDLE_HALF[0]
 PULL = 0.155  # m of drawer travel asked for (Open: q > 0.14; the slide ends at 0.16)
@@ -192,7 +205,7 @@ def _goal_phases(task):
                           1.0)
     if name == "put_the_wine_bottle_on_top_of_the_cabinet":
         return pick_place("body:wine_bottle_1", BOTTLE_GRASP, f"site:{_CAB}_top_side",
-                          (-0.05, 0.07, 0.01), 1.14)
+                          (-0.05, 0.07, 0.01), 1.14, BOTTLE_CARRY_SPEED)
     if name == "open_the_top_drawer_and_put_the_bowl_inside":
         return (hook_pull(f"geom:{_CAB}_top_handle", cab, HANDLE_X + TOP_HOOK_DX - PULL,
                           TOP_HOOK_DX)
@@ -216,9 +229,9 @@ def _goal_phases(task):
         lift = Phase(REACH, "entry", offset=(0.0, 0.0, 0.03), speed=0.5, tol=0.01, timeout=10)
         return ([lift]
                 + push(plate, (PLATE_PUSH_DX, -objects.PLATE_HALF - robot.PAD_HALF[0]), (0.0, 1.0),
-                     region, (start_x - region_x, 0.0), yaw=np.pi / 2)
+                     region, (start_x - region_x, 0.0), yaw=np.pi / 2, speed=PLATE_PUSH_SPEED)
                 + push(plate, (objects.PLATE_HALF - tip_dx, 0.0), (-1.0, 0.0), region,
-                       height=PLATE_PUSH_Z - tip_dz, pitch=PULL_PITCH))
+                       height=PLATE_PUSH_Z - tip_dz, pitch=PULL_PITCH, speed=PLATE_PUSH_SPEED))
     if name == "put_the_cream_cheese_in_the_bowl":
         return pick_place("body:cream_cheese_1", CHEESE_GRASP, bowl, (0.0, 0.0, 0.022), 0.975)
     if name == "turn_on_the_stove":

@@ -71,8 +71,17 @@ ARM_DAMPING = 1.0
 # (Spatial 30% on 2 seeds vs 85% here). The wrist keeps 50 N m: at 25 it turned only 0.16 of a
 # commanded 0.25 rad per control step.
 ARM_FORCE_LIMIT = np.array([150.0, 150.0, 150.0, 150.0, 50.0, 50.0, 50.0])
-FINGER_KP = 800.0  # N / m
-FINGER_KV = 20.0
+# Finger servos: stiff and overdamped. At 800 N / m the pads pinched the 8 mm bowl wall (closed
+# target 0, pads stopped at +-4 mm) with ~3 N: the bowl, hanging by one wall with its centre of
+# mass 4 cm away, turned 20-40 deg in the pads while it was lowered (the pads gave way to the
+# tilting wall) and fell out of them in half the Spatial task 9 demos. At 2500 N / m the wall's
+# squeeze is ~7 N and a tilting wall meets 2500 N / m per finger: < 11 deg, 8 / 8 (2026-12-13).
+# kv sets the closing time constant kv / kp = 30 ms (closed in < 2 control steps), so the pads
+# reach a wall at < 0.3 m/s: with kv / kp = 10 ms they went through the 8 mm wall (MuJoCo's soft
+# contacts give way by ~v * timeconst), as they did with a closed target 15 mm beyond the stops
+# (~28 N). A target 4 mm beyond them (14 N) also held the bowl, but 2.4 mm deep in the wall.
+FINGER_KP = 2500.0  # N / m
+FINGER_KV = 75.0
 FINGER_FORCE_LIMIT = 40.0  # N per finger (Panda hand: 70 N continuous for both)
 
 # Approximate link masses (kg) from the Panda's published dynamics identification.
@@ -224,8 +233,8 @@ def robot_mjcf_parts() -> dict:
                    f'{FINGER_FORCE_LIMIT:g}"/>')
     # The two fingers are siblings, so MuJoCo would collide their pads with each other.
     contact = f'<exclude body1="{FINGER_JOINTS[0]}" body2="{FINGER_JOINTS[1]}"/>'
-    return dict(default=default, asset=asset, worldbody=worldbody, actuator="\n".join(act),
-                contact=contact, tendon="", equality="")
+    return {"default": default, "asset": asset, "worldbody": worldbody,
+            "actuator": "\n".join(act), "contact": contact, "tendon": "", "equality": ""}
 
 
 def gripper_targets(command):
