@@ -61,7 +61,7 @@ def main():
     summary = result["summary"]
     executed = sum(r["episodes"] * r["mean_length"] for r in summary["tasks"])
     rollout_s = sum(at["done"] - at["running"] for _, at in rows)
-    common.print_table("evaluation by scene (the scenes compile concurrently on a GPU)",
+    common.print_table("evaluation by scene",
                        ["scene", "reset + compile s", "rollout s"],
                        [[scene, f"{at['ready'] - at['reset']:.1f}",
                          f"{at['done'] - at['running']:.1f}"] for scene, at in rows])

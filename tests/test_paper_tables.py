@@ -28,7 +28,7 @@ def argv(out, data, steps=STEPS, variants="temporal,freqfm", extra=()):
             "--seeds", "0", "--steps", str(steps), "--episodes", "2", "--tasks", "0",
             "--out", out, "--set", f"data.dir={data}", "--set", "eval.max_steps=10",
             "--set", "train.log_every=10", "--set", "train.ckpt_every=30",
-            "--eval_workers", "1", *extra]
+            "--eval_workers", "0", *extra]  # XLA:CPU aborted compiling in a worker thread (CI)
 
 
 def refuse_work(monkeypatch):

@@ -21,7 +21,6 @@ Reset is its own jitted program (one per scene and batch size, shared by every a
 rollout (agent init + lax.scan over control steps of (agent act, env step)) is one program per
 scene and agent key, with the agent's params traced, so sweeps and new weights reuse it.
 """
-import concurrent.futures
 import time
 from typing import NamedTuple, Optional
 
@@ -192,7 +191,7 @@ class _Prepared(NamedTuple):
 def prepare_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
                   video: tuple = (), log=None) -> _Prepared:
     """Checks, resets and compiles (or reuses) the rollout of one scene's batch; see
-    rollout_scene. Safe to call for several scenes from threads: XLA compiles without the GIL."""
+    rollout_scene."""
     log = log or (lambda *_: None)
     task_ids = np.asarray(task_ids, np.int32)
     seeds = np.asarray(seeds)
@@ -283,11 +282,7 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         videos_left -= n_video
         video = tuple(i * episodes for i in range(n_video))
         jobs.append((env, make_agent(env), tids, seeds, max_steps, num_wait, video, log))
-    if len(jobs) > 1 and jax.default_backend() != "cpu":
-        # Compile the scenes' programs side by side (compilation dominates an evaluation on a
-        # GPU); on a CPU, XLA already uses every core for one.
-        with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
-            prepared = list(pool.map(lambda job: prepare_scene(*job), jobs))
-    else:
-        prepared = [prepare_scene(*job) for job in jobs]
+    # One scene after the other: compiling two scenes' programs from threads aborted XLA:CPU
+    # (scripts/paper_tables.py's evaluation workers, in CI), and is unmeasured on a GPU.
+    prepared = [prepare_scene(*job) for job in jobs]
     return concatenate([run_prepared(p, log) for p in prepared])
