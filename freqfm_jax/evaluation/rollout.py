@@ -177,21 +177,10 @@ def _program(env, agent, horizon, num_wait, video):
     return _PROGRAMS[key][1]
 
 
-class _Prepared(NamedTuple):
-    """A scene's batch, reset and with its compiled rollout, ready to run."""
-    env: object
-    compiled: object
-    args: tuple
-    task_ids: np.ndarray
-    seeds: np.ndarray
-    video: tuple
-    num_wait: int
-
-
-def prepare_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
-                  video: tuple = (), log=None) -> _Prepared:
-    """Checks, resets and compiles (or reuses) the rollout of one scene's batch; see
-    rollout_scene."""
+def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
+                  video: tuple = (), log=None) -> Rollouts:
+    """task_ids, seeds [B] (tasks of env's scene) -> Rollouts. max_steps: override the registry's
+    per-task max steps (short CPU tests); video: indices into B whose qpos is recorded."""
     log = log or (lambda *_: None)
     task_ids = np.asarray(task_ids, np.int32)
     seeds = np.asarray(seeds)
@@ -216,31 +205,19 @@ def prepare_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
     if compiled_key not in _COMPILED:
         log(f"[eval] {env.scene}: compiling rollout ({len(task_ids)} episodes x {horizon} steps)")
         _COMPILED[compiled_key] = (fn, fn.lower(*args).compile())
+    compiled = _COMPILED[compiled_key][1]
     log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s)")
-    return _Prepared(env, _COMPILED[compiled_key][1], args, task_ids, seeds, video, num_wait)
-
-
-def run_prepared(p: _Prepared, log=None) -> Rollouts:
-    log = log or (lambda *_: None)
     t1 = time.perf_counter()
-    log(f"[eval] {p.env.scene}: running")
-    out = jax.device_get(p.compiled(*p.args))
-    log(f"[eval] {p.env.scene}: done in {time.perf_counter() - t1:.1f} s; "
-        f"{int(np.sum(out['success']))}/{len(p.task_ids)} succeeded")
-    videos = tuple((p.env.scene, int(p.task_ids[v]), int(p.seeds[v]), np.asarray(out["qpos"][i]))
-                   for i, v in enumerate(p.video))
-    return Rollouts(p.task_ids, p.seeds, np.asarray(out["success"], bool),
+    log(f"[eval] {env.scene}: running")
+    out = jax.device_get(compiled(*args))
+    log(f"[eval] {env.scene}: done in {time.perf_counter() - t1:.1f} s; "
+        f"{int(np.sum(out['success']))}/{len(task_ids)} succeeded")
+    videos = tuple((env.scene, int(task_ids[v]), int(seeds[v]), np.asarray(out["qpos"][i]))
+                   for i, v in enumerate(video))
+    return Rollouts(task_ids, seeds, np.asarray(out["success"], bool),
                     np.asarray(out["diverged"], bool), np.asarray(out["length"], np.int32),
                     np.asarray(out["joint_target"], np.float32),
-                    np.asarray(out["executed"], bool), p.num_wait, videos)
-
-
-def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
-                  video: tuple = (), log=None) -> Rollouts:
-    """task_ids, seeds [B] (tasks of env's scene) -> Rollouts. max_steps: override the registry's
-    per-task max steps (short CPU tests); video: indices into B whose qpos is recorded."""
-    return run_prepared(prepare_scene(env, agent, task_ids, seeds, max_steps, num_wait, video,
-                                      log), log)
+                    np.asarray(out["executed"], bool), num_wait, videos)
 
 
 def concatenate(parts) -> Rollouts:
@@ -273,7 +250,7 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     by_scene = {}
     for t in ids:
         by_scene.setdefault(tasks_lib.get(t).scene, []).append(t)
-    jobs, videos_left = [], int(videos)
+    parts, videos_left = [], int(videos)
     for scene, scene_ids in by_scene.items():
         env = envs.get(scene)
         tids = np.repeat(np.asarray(scene_ids, np.int32), episodes)
@@ -281,8 +258,6 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         n_video = min(videos_left, len(scene_ids))
         videos_left -= n_video
         video = tuple(i * episodes for i in range(n_video))
-        jobs.append((env, make_agent(env), tids, seeds, max_steps, num_wait, video, log))
-    # One scene after the other: compiling two scenes' programs from threads aborted XLA:CPU
-    # (scripts/paper_tables.py's evaluation workers, in CI), and is unmeasured on a GPU.
-    prepared = [prepare_scene(*job) for job in jobs]
-    return concatenate([run_prepared(p, log) for p in prepared])
+        parts.append(rollout_scene(env, make_agent(env), tids, seeds, max_steps, num_wait,
+                                   video, log))
+    return concatenate(parts)
