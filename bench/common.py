@@ -39,3 +39,70 @@ def print_table(title, header, rows):
     print("|" + "|".join("---" for _ in header) + "|")
     for row in rows:
         print("| " + " | ".join(str(c) for c in row) + " |")
+
+
+def trace_kernels(trace_dir):
+    """GPU kernel events of the newest perfetto trace under trace_dir -> [(name, hlo_op, us)]."""
+    import glob
+    import gzip
+    import json
+    import os
+
+    files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True)
+    if not files:
+        raise FileNotFoundError(f"no perfetto trace under {trace_dir}")
+    with gzip.open(sorted(files, key=os.path.getmtime)[-1]) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    pids = {e["pid"]: e["args"]["name"] for e in events
+            if e.get("ph") == "M" and e.get("name") == "process_name"}
+    gpu = {pid for pid, name in pids.items() if "/device:GPU" in name}
+    return [(e["name"], (e.get("args") or {}).get("hlo_op", ""), e.get("dur", 0.0))
+            for e in events if e.get("ph") == "X" and e.get("pid") in gpu]
+
+
+def hlo_scopes(hlo_text, scopes):
+    """Optimised HLO text -> {instruction name (dots as underscores): the innermost of `scopes`
+    (jax.named_scope names) in its op_name, or "(other)"}."""
+    import re
+
+    out = {}
+    pattern = re.compile(r'^\s*(?:ROOT )?%?([\w.\-]+) = .*op_name="([^"]+)"')
+    for line in hlo_text.splitlines():
+        m = pattern.match(line)
+        if m:
+            parts = m.group(2).split("/")
+            inner = [p for p in parts if p in scopes]
+            out[m.group(1).replace(".", "_").replace("-", "_")] = inner[-1] if inner else "(other)"
+    return out
+
+
+def kernel_table(trace_dir, top, hlo_text=None, scopes=()):
+    """Print the top GPU kernels by total time; with hlo_text also the time per named scope of
+    the fused instruction (e.g. MJX's collision, solve)."""
+    import collections
+
+    try:
+        kernels = trace_kernels(trace_dir)
+    except FileNotFoundError as e:
+        print(e)
+        return
+    totals, counts = collections.Counter(), collections.Counter()
+    for name, _, us in kernels:
+        totals[name] += us
+        counts[name] += 1
+    total = sum(totals.values())
+    rows = [[name[:70], counts[name], f"{us / 1e3:.2f}", f"{100 * us / total:.1f}%"]
+            for name, us in totals.most_common(top)]
+    print_table(f"GPU kernels over the traced calls (total {total / 1e3:.1f} ms)",
+                ["kernel", "calls", "ms", "share"], rows)
+    if hlo_text:
+        names = hlo_scopes(hlo_text, set(scopes))
+        by_scope = collections.Counter()
+        for name, hlo_op, us in kernels:
+            key = (hlo_op or name).replace(".", "_").replace("-", "_")
+            by_scope[names.get(key, "(unmapped: library call or unnamed kernel)")] += us
+        print_table("GPU time by innermost named scope of the fused instruction",
+                    ["scope", "ms", "share"],
+                    [[f, f"{us / 1e3:.2f}", f"{100 * us / total:.1f}%"]
+                     for f, us in by_scope.most_common()])

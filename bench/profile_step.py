@@ -6,10 +6,6 @@
 Prints the top kernels by total device time and writes the raw trace under --out.
 """
 import argparse
-import collections
-import glob
-import gzip
-import json
 import os
 import sys
 
@@ -27,29 +23,6 @@ from bench.train_step import load_config, random_batch
 from freqfm_jax import embodiment, flow
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
-
-
-def kernel_table(trace_dir, top):
-    files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True)
-    if not files:
-        print("no perfetto trace found under", trace_dir)
-        return
-    with gzip.open(sorted(files)[-1]) as f:
-        trace = json.load(f)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
-    pids = {e["pid"]: e["args"]["name"] for e in events
-            if e.get("ph") == "M" and e.get("name") == "process_name"}
-    gpu = {pid for pid, name in pids.items() if "/device:GPU" in name}
-    totals, counts = collections.Counter(), collections.Counter()
-    for e in events:
-        if e.get("ph") == "X" and e.get("pid") in gpu:
-            totals[e["name"]] += e.get("dur", 0.0)
-            counts[e["name"]] += 1
-    total = sum(totals.values())
-    rows = [[name[:70], counts[name], f"{us / 1e3:.2f}", f"{100 * us / total:.1f}%"]
-            for name, us in totals.most_common(top)]
-    common.print_table(f"GPU kernels over the traced steps (total {total / 1e3:.1f} ms)",
-                       ["kernel", "calls", "ms", "share"], rows)
 
 
 def main():
@@ -88,7 +61,7 @@ def main():
         state, m = step_fn(state, batch, power)
     jax.block_until_ready(m)
     jax.profiler.stop_trace()
-    kernel_table(args.out, args.top)
+    common.kernel_table(args.out, args.top)
 
 
 if __name__ == "__main__":

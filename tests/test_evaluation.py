@@ -166,12 +166,21 @@ def envs():
 
 @pytest.mark.slow
 def test_random_agent_scores_zero(envs):
-    r = rollout_lib.evaluate(lambda env: agents.random_agent(), [0, 4], episodes=2,
-                             split="test", max_steps=SHORT, envs=envs)
+    # Both scenes, compiled and rolled out in two threads (the accelerator default), in order.
+    r = rollout_lib.evaluate(lambda env: agents.random_agent(), [0, 4, 10], episodes=2,
+                             split="test", max_steps=SHORT, envs=envs, scene_workers=2)
+    np.testing.assert_array_equal(r.task_id, [0, 0, 4, 4, 10, 10])
     assert r.success.sum() == 0
     assert np.all(r.length == SHORT + rollout_lib.NUM_WAIT_STEPS)
     s = metrics.summarize(r)
     assert s["overall"]["success_rate"] == 0.0 and s["overall"]["mean_jerk"] > 0
+    # One scene at a time reuses the compiled programs and gives the same episodes.
+    again = rollout_lib.evaluate(lambda env: agents.random_agent(), [0, 4, 10], episodes=2,
+                                 split="test", max_steps=SHORT, envs=envs, scene_workers=1)
+    np.testing.assert_array_equal(again.joint_target, r.joint_target)
+    with pytest.raises(ValueError, match="scene_workers"):
+        rollout_lib.evaluate(lambda env: agents.random_agent(), [0], episodes=1, envs=envs,
+                             scene_workers=0)
 
 
 @pytest.mark.slow

@@ -21,6 +21,7 @@ Reset is its own jitted program (one per scene and batch size, shared by every a
 rollout (agent init + lax.scan over control steps of (agent act, env step)) is one program per
 scene and agent key, with the agent's params traced, so sweeps and new weights reuse it.
 """
+import concurrent.futures
 import time
 from typing import NamedTuple, Optional
 
@@ -237,12 +238,20 @@ def concatenate(parts) -> Rollouts:
         sum((p.videos for p in parts), ()))
 
 
+def default_scene_workers(num_scenes: int) -> int:
+    """Scenes evaluated at once: all of them on an accelerator, where each scene's compile (most
+    of an evaluation's wall time, CPU-bound) overlaps the others' compiles and rollouts; one on
+    the CPU, where XLA:CPU runs the rollouts on the same cores the compiles need."""
+    return num_scenes if jax.default_backend() != "cpu" else 1
+
+
 def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps=None,
              num_wait: int = NUM_WAIT_STEPS, videos: int = 0, envs: Optional[EnvCache] = None,
-             log=None) -> Rollouts:
+             log=None, scene_workers: Optional[int] = None) -> Rollouts:
     """Evaluate `make_agent(env) -> Agent` on `episodes` fixed initial states of each task in
-    `task_ids` (split "test" or "validation"), one program per scene. videos: record qpos of the
-    first episode of the first `videos` tasks."""
+    `task_ids` (split "test" or "validation"), one program per scene, `scene_workers` scenes at
+    once in threads (default_scene_workers). videos: record qpos of the first episode of the
+    first `videos` tasks."""
     ids = check_selection(task_ids, episodes, split)
     if int(videos) < 0:
         raise ValueError(f"videos must be >= 0, got {videos}")
@@ -250,7 +259,7 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     by_scene = {}
     for t in ids:
         by_scene.setdefault(tasks_lib.get(t).scene, []).append(t)
-    parts, videos_left = [], int(videos)
+    jobs, videos_left = [], int(videos)
     for scene, scene_ids in by_scene.items():
         env = envs.get(scene)
         tids = np.repeat(np.asarray(scene_ids, np.int32), episodes)
@@ -258,6 +267,11 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         n_video = min(videos_left, len(scene_ids))
         videos_left -= n_video
         video = tuple(i * episodes for i in range(n_video))
-        parts.append(rollout_scene(env, make_agent(env), tids, seeds, max_steps, num_wait,
-                                   video, log))
-    return concatenate(parts)
+        jobs.append((env, make_agent(env), tids, seeds, max_steps, num_wait, video, log))
+    workers = default_scene_workers(len(jobs)) if scene_workers is None else int(scene_workers)
+    if workers < 1:
+        raise ValueError(f"scene_workers must be >= 1, got {workers}")
+    if workers == 1 or len(jobs) == 1:
+        return concatenate([rollout_scene(*job) for job in jobs])
+    with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:
+        return concatenate(list(pool.map(lambda job: rollout_scene(*job), jobs)))
