@@ -20,6 +20,8 @@ Protocol (openpi's LIBERO example, examples/libero/main.py):
 Reset is its own jitted program (one per scene and batch size, shared by every agent); the
 rollout (agent init + lax.scan over control steps of (agent act, env step)) is one program per
 scene and agent key, with the agent's params traced, so sweeps and new weights reuse it.
+On an accelerator the scenes run in threads (`scene_workers`): a scene's compile, CPU-bound and
+most of an evaluation's wall time, overlaps the other scenes' compiles and rollouts.
 """
 import concurrent.futures
 import time
