@@ -26,8 +26,15 @@ INTEGRATOR = "implicitfast"  # stable with stiff position actuators at 5 ms
 SOLVER = "Newton"
 # Few: Newton converges fast. Under a GPU vmap every env runs all line-search iterations, so
 # 8 -> 4 trims the solver there (on the CPU the gain is within noise; experts unchanged). Fewer
-# solver iterations hurt the bowl grasps (4 / 5: task 6 5 / 8; 3 / 4: tasks 7, 9 1 / 8), and a
-# 10 ms step (5 substeps) broke every grasp: the pads squeeze through the 8 mm wall (2026-12-13).
+# solver iterations hurt the bowl grasps (4 / 5: task 6 5 / 8; 3 / 4: tasks 7, 9 1 / 8).
+# Longer steps break grasps (2026-12-13, 4 seeds per task on the CPU): at 10 ms every bowl task
+# fails and 6.25 / 8.33 ms drop task 12 (bottle pinched by the neck) to 0 / 4. Cause found: the
+# contact solver predicts with explicit damping while implicitfast integrates it implicitly, so on
+# the light, damped fingers (0.01 s x 77 / 0.07 kg ~ 11x what one step carries) it predicts the
+# pad stopping and applies ~0-1 N: the pads sink 5-6 mm into the wall and through; actuators at
+# their force limit lose implicit damping and ring. Arm armature ~robosuite's ([1.5, 1, 1.5, 0.6,
+# 0.2, 0.2, 0.2]) plus finger armature 0.3 / damping 50 / no kv reached 68 / 80 at 10 ms; task 12
+# (the neck slides along the pads during the carry) and task 6 stayed unsolved.
 SOLVER_ITERATIONS = 5
 LS_ITERATIONS = 4  # line-search iterations
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper
