@@ -92,6 +92,9 @@ def kernel_table(trace_dir, top, hlo_text=None, scopes=()):
         totals[name] += us
         counts[name] += 1
     total = sum(totals.values())
+    if not total:
+        print(f"no GPU kernel events in the trace under {trace_dir} (a CPU run?)")
+        return
     rows = [[name[:70], counts[name], f"{us / 1e3:.2f}", f"{100 * us / total:.1f}%"]
             for name, us in totals.most_common(top)]
     print_table(f"GPU kernels over the traced calls (total {total / 1e3:.1f} ms)",
