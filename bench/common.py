@@ -51,7 +51,7 @@ def trace_kernels(trace_dir):
     files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True)
     if not files:
         raise FileNotFoundError(f"no perfetto trace under {trace_dir}")
-    with gzip.open(sorted(files, key=os.path.getmtime)[-1]) as f:
+    with gzip.open(max(files, key=os.path.getmtime)) as f:
         trace = json.load(f)
     events = trace["traceEvents"] if isinstance(trace, dict) else trace
     pids = {e["pid"]: e["args"]["name"] for e in events

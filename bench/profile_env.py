@@ -16,11 +16,11 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from bench import jax_compat  # noqa: F401  (before flax)
 import jax
 import jax.numpy as jnp
+from mujoco.mjx._src import collision_driver, constraint, smooth
 
 from bench import common
 from freqfm_jax import embodiment
 from freqfm_jax.sim import batching, env as env_lib, physics
-from mujoco.mjx._src import collision_driver, constraint, smooth
 
 # MJX names its forward stages (fwd_position, ..., solve); name the costly parts of fwd_position
 # too, so the table splits collision from kinematics and the mass matrix.
