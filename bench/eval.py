@@ -68,7 +68,12 @@ def main():
         rows.append((scene, at))
     summary = result["summary"]
     executed = sum(r["episodes"] * r["mean_length"] for r in summary["tasks"])
-    rollout_s = sum(at["done"] - at["running"] for _, at in rows)
+    # The time any rollout was running: scenes run in threads on a GPU, so their rollout
+    # intervals may overlap and a plain sum would count the overlap twice.
+    rollout_s, covered_to = 0.0, float("-inf")
+    for start, end in sorted((at["running"], at["done"]) for _, at in rows):
+        rollout_s += max(0.0, end - max(start, covered_to))
+        covered_to = max(covered_to, end)
     common.print_table("evaluation by scene",
                        ["scene", "reset + compile s", "rollout s"],
                        [[scene, f"{at['ready'] - at['reset']:.1f}",
