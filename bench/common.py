@@ -63,18 +63,41 @@ def trace_kernels(trace_dir):
 
 def hlo_scopes(hlo_text, scopes):
     """Optimised HLO text -> {instruction name (dots as underscores): the innermost of `scopes`
-    (jax.named_scope names) in its op_name, or "(other)"}."""
+    (jax.named_scope names) in its op_name, or "(other)"}. An instruction without an op_name
+    (GPU fusions often carry none) takes the most common scope of the computation it calls."""
+    import collections
     import re
 
-    out = {}
-    pattern = re.compile(r'^\s*(?:ROOT )?%?([\w.\-]+) = .*op_name="([^"]+)"')
+    def key(name):
+        return name.replace(".", "_").replace("-", "_")
+
+    def innermost(op_name):
+        inner = [p for p in op_name.split("/") if p in scopes]
+        return inner[-1] if inner else "(other)"
+
+    instr = re.compile(r'^\s*(?:ROOT )?%?([\w.\-]+) = ')
+    header = re.compile(r'^\s*(?:ENTRY )?%?([\w.\-]+) .*\{\s*$')
+    by_comp = collections.defaultdict(collections.Counter)  # computation -> scope counts
+    named, calls, comp = {}, {}, None
     for line in hlo_text.splitlines():
-        m = pattern.match(line)
-        if m:
-            parts = m.group(2).split("/")
-            inner = [p for p in parts if p in scopes]
-            out[m.group(1).replace(".", "_").replace("-", "_")] = inner[-1] if inner else "(other)"
-    return out
+        m = instr.match(line)
+        if not m:
+            h = header.match(line)
+            comp = h.group(1) if h else comp
+            continue
+        op = re.search(r'op_name="([^"]+)"', line)
+        if op:
+            named[key(m.group(1))] = innermost(op.group(1))
+            by_comp[comp][named[key(m.group(1))]] += 1
+        else:
+            called = re.search(r'calls=%?([\w.\-]+)', line)
+            if called:
+                calls[key(m.group(1))] = called.group(1)
+    for name, called in calls.items():
+        counts = by_comp.get(called)
+        if counts:
+            named[name] = counts.most_common(1)[0][0]
+    return named
 
 
 def kernel_table(trace_dir, top, hlo_text=None, scopes=()):
@@ -101,11 +124,18 @@ def kernel_table(trace_dir, top, hlo_text=None, scopes=()):
                 ["kernel", "calls", "ms", "share"], rows)
     if hlo_text:
         names = hlo_scopes(hlo_text, set(scopes))
-        by_scope = collections.Counter()
+        by_scope, unmapped = collections.Counter(), collections.Counter()
         for name, hlo_op, us in kernels:
-            key = (hlo_op or name).replace(".", "_").replace("-", "_")
-            by_scope[names.get(key, "(unmapped: library call or unnamed kernel)")] += us
+            keys = [k.replace(".", "_").replace("-", "_") for k in (hlo_op, name) if k]
+            scope = next((names[k] for k in keys if k in names), None)
+            if scope is None:
+                scope = "(unmapped: library call or unnamed kernel)"
+                unmapped[f"{name[:50]} [{hlo_op}]"] += us
+            by_scope[scope] += us
         print_table("GPU time by innermost named scope of the fused instruction",
                     ["scope", "ms", "share"],
                     [[f, f"{us / 1e3:.2f}", f"{100 * us / total:.1f}%"]
                      for f, us in by_scope.most_common()])
+        if unmapped:  # says why a kernel found no instruction (names, library calls)
+            print_table("largest unmapped kernels [their hlo_op]", ["kernel", "ms"],
+                        [[k, f"{us / 1e3:.2f}"] for k, us in unmapped.most_common(8)])

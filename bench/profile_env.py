@@ -72,7 +72,10 @@ def main():
         s = compiled(s, action)
     jax.block_until_ready(s)
     jax.profiler.stop_trace()
-    common.kernel_table(args.out, args.top, compiled.as_text(), SCOPES)
+    hlo = compiled.as_text()
+    with open(os.path.join(args.out, "step.hlo.txt"), "w") as f:  # to re-map kernels offline
+        f.write(hlo)
+    common.kernel_table(args.out, args.top, hlo, SCOPES)
 
 
 if __name__ == "__main__":
