@@ -34,7 +34,13 @@ SOLVER = "Newton"
 # pad stopping and applies ~0-1 N: the pads sink 5-6 mm into the wall and through; actuators at
 # their force limit lose implicit damping and ring. Arm armature ~robosuite's ([1.5, 1, 1.5, 0.6,
 # 0.2, 0.2, 0.2]) plus finger armature 0.3 / damping 50 / no kv reached 68 / 80 at 10 ms; task 12
-# (the neck slides along the pads during the carry) and task 6 stayed unsolved.
+# (the neck slides along the pads during the carry) and task 6 stayed unsolved. Then finger
+# armature 1.0 / damping 100, pads 26 mm wide (PAD_HALF x 0.013: the 24 mm neck crept to the 18 mm
+# pads' edge), the bottle lifted at 0.2 / carried at 0.15, the task-6 descent at 0.15 and the knob
+# pushed 8 mm above its origin gave >= 3 / 4 on every task at 10 ms (76 / 80); a rate-limited
+# finger target did not help. Not adopted: with that armature the arm tracks 17.9 of a 25 mm
+# step per control step and the fingers close slower (tests/test_robot.py, test_env.py), so the
+# arm gains need retuning and the expert table a rerun first.
 SOLVER_ITERATIONS = 5
 LS_ITERATIONS = 4  # line-search iterations
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper
