@@ -61,15 +61,17 @@ def trace_kernels(trace_dir):
             for e in events if e.get("ph") == "X" and e.get("pid") in gpu]
 
 
+def hlo_key(name):
+    """An HLO instruction name as GPU kernels and trace events spell it (dots, dashes -> _)."""
+    return name.replace(".", "_").replace("-", "_")
+
+
 def hlo_scopes(hlo_text, scopes):
     """Optimised HLO text -> {instruction name (dots as underscores): the innermost of `scopes`
     (jax.named_scope names) in its op_name, or "(other)"}. An instruction without an op_name
     (GPU fusions often carry none) takes the most common scope of the computation it calls."""
     import collections
     import re
-
-    def key(name):
-        return name.replace(".", "_").replace("-", "_")
 
     def innermost(op_name):
         inner = [p for p in op_name.split("/") if p in scopes]
@@ -87,12 +89,12 @@ def hlo_scopes(hlo_text, scopes):
             continue
         op = re.search(r'op_name="([^"]+)"', line)
         if op:
-            named[key(m.group(1))] = innermost(op.group(1))
-            by_comp[comp][named[key(m.group(1))]] += 1
+            scope = named[hlo_key(m.group(1))] = innermost(op.group(1))
+            by_comp[comp][scope] += 1
         else:
             called = re.search(r'calls=%?([\w.\-]+)', line)
             if called:
-                calls[key(m.group(1))] = called.group(1)
+                calls[hlo_key(m.group(1))] = called.group(1)
     for name, called in calls.items():
         counts = by_comp.get(called)
         if counts:
@@ -126,7 +128,7 @@ def kernel_table(trace_dir, top, hlo_text=None, scopes=()):
         names = hlo_scopes(hlo_text, set(scopes))
         by_scope, unmapped = collections.Counter(), collections.Counter()
         for name, hlo_op, us in kernels:
-            keys = [k.replace(".", "_").replace("-", "_") for k in (hlo_op, name) if k]
+            keys = [hlo_key(k) for k in (hlo_op, name) if k]
             scope = next((names[k] for k in keys if k in names), None)
             if scope is None:
                 scope = "(unmapped: library call or unnamed kernel)"

@@ -1,5 +1,5 @@
 """Where the MJX env step's GPU time goes: one batched control step traced, kernels aggregated by
-the MJX source file of the fused instruction (collision, solver, smooth dynamics, ...).
+the innermost MJX stage (jax.named_scope) of their HLO instruction: collision, solve, crb, ...
 
     python bench/profile_env.py [--envs 4096] [--scene kitchen_table] [--calls 3]
 
