@@ -41,8 +41,8 @@ def print_table(title, header, rows):
         print("| " + " | ".join(str(c) for c in row) + " |")
 
 
-def trace_kernels(trace_dir):
-    """GPU kernel events of the newest perfetto trace under trace_dir -> [(name, hlo_op, us)]."""
+def trace_events(trace_dir):
+    """The events of the newest perfetto trace under trace_dir (a jax.profiler.trace directory)."""
     import glob
     import gzip
     import json
@@ -53,7 +53,12 @@ def trace_kernels(trace_dir):
         raise FileNotFoundError(f"no perfetto trace under {trace_dir}")
     with gzip.open(max(files, key=os.path.getmtime)) as f:
         trace = json.load(f)
-    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    return trace["traceEvents"] if isinstance(trace, dict) else trace
+
+
+def trace_kernels(trace_dir):
+    """GPU kernel events of the newest perfetto trace under trace_dir -> [(name, hlo_op, us)]."""
+    events = trace_events(trace_dir)
     pids = {e["pid"]: e["args"]["name"] for e in events
             if e.get("ph") == "M" and e.get("name") == "process_name"}
     gpu = {pid for pid, name in pids.items() if "/device:GPU" in name}

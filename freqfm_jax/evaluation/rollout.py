@@ -19,7 +19,8 @@ Protocol (openpi's LIBERO example, examples/libero/main.py):
 
 Reset is its own jitted program (one per scene and batch size, shared by every agent); the
 rollout (agent init + lax.scan over control steps of (agent act, env step)) is one program per
-scene and agent key, with the agent's params traced, so sweeps and new weights reuse it.
+scene and agent key, with the agent's params traced, so sweeps and new weights reuse it; it
+compiles from the reset's output shapes while the reset compiles and runs.
 On an accelerator the scenes run in threads (`scene_workers`): a scene's compile, CPU-bound and
 most of an evaluation's wall time, overlaps the other scenes' compiles and rollouts.
 """
@@ -201,14 +202,23 @@ def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
     ids = jnp.asarray(task_ids)
     t0 = time.perf_counter()
     log(f"[eval] {env.scene}: reset {len(task_ids)} episodes")
-    states = _reset_fn(env)(jax.random.wrap_key_data(keys), ids)
+    reset, rngs, limits = _reset_fn(env), jax.random.wrap_key_data(keys), jnp.asarray(limits)
     fn = _program(env, agent, horizon, num_wait, video)
-    args = (agent.params, states, ids, jax.random.wrap_key_data(keys), jnp.asarray(limits))
     compiled_key = (id(fn), len(task_ids))
     if compiled_key not in _COMPILED:
         log(f"[eval] {env.scene}: compiling rollout ({len(task_ids)} episodes x {horizon} steps)")
-        _COMPILED[compiled_key] = (fn, fn.lower(*args).compile())
+        # The rollout compiles from the reset's output shapes in a thread while the reset compiles
+        # and runs here: both compiles are XLA work outside the GIL, and the reset's (seconds)
+        # then no longer adds to the scene's critical path.
+        abstract = jax.eval_shape(reset, rngs, ids)
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            job = pool.submit(lambda: fn.lower(agent.params, abstract, ids, rngs, limits).compile())
+            states = reset(rngs, ids)
+            _COMPILED[compiled_key] = (fn, job.result())
+    else:
+        states = reset(rngs, ids)
     compiled = _COMPILED[compiled_key][1]
+    args = (agent.params, states, ids, rngs, limits)
     log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s)")
     t1 = time.perf_counter()
     log(f"[eval] {env.scene}: running")
