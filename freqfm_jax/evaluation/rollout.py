@@ -273,17 +273,21 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         by_scene.setdefault(tasks_lib.get(t).scene, []).append(t)
     jobs, videos_left = [], int(videos)
     for scene, scene_ids in by_scene.items():
-        env = envs.get(scene)
         tids = np.repeat(np.asarray(scene_ids, np.int32), episodes)
         seeds = np.concatenate([tasks_lib.seeds(t, split, episodes) for t in scene_ids])
         n_video = min(videos_left, len(scene_ids))
         videos_left -= n_video
         video = tuple(i * episodes for i in range(n_video))
-        jobs.append((env, make_agent(env), tids, seeds, max_steps, num_wait, video, log))
+        jobs.append((scene, tids, seeds, video))
     workers = default_scene_workers(len(jobs)) if scene_workers is None else int(scene_workers)
     if workers < 1:
         raise ValueError(f"scene_workers must be >= 1, got {workers}")
+
+    def run(job):  # the env is built in the scene's thread too (seconds of model compile)
+        scene, tids, seeds, video = job
+        env = envs.get(scene)
+        return rollout_scene(env, make_agent(env), tids, seeds, max_steps, num_wait, video, log)
     if workers == 1 or len(jobs) == 1:
-        return concatenate([rollout_scene(*job) for job in jobs])
+        return concatenate([run(job) for job in jobs])
     with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:
-        return concatenate(list(pool.map(lambda job: rollout_scene(*job), jobs)))
+        return concatenate(list(pool.map(run, jobs)))
