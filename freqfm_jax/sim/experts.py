@@ -70,17 +70,22 @@ class Phase:
 
 
 # --- skills (phase lists) ---------------------------------------------------------------------
-def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None):
-    """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z)."""
+def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5,
+         descend_speed=0.35, held=None):
+    """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z).
+
+    `held`: the body that is carried (default `obj`); `obj` may then be a part of it (a geom) that
+    the approach and the grasp aim at."""
+    held = held or obj
     gx, gy, gz = grasp_offset
     out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), speed=0.8, tol=0.015, group=group),
-           Phase(REACH, obj, offset=(gx, gy, gz), speed=0.35, tol=0.005, timeout=40,
+           Phase(REACH, obj, offset=(gx, gy, gz), speed=descend_speed, tol=0.005, timeout=40,
                  group=group),
            Phase(GRASP, obj, offset=(gx, gy, gz), grip=1.0, speed=0.2, tol=1.0, hold=7,
-                 group=group, held=obj)]
+                 group=group, held=held)]
     if lift_z is not None:
-        out.append(Phase(CARRY, obj, "world", (False, False, True), (0.0, 0.0, lift_z), grip=1.0,
-                         speed=0.5, tol=0.015, held=obj))
+        out.append(Phase(CARRY, held, "world", (False, False, True), (0.0, 0.0, lift_z), grip=1.0,
+                         speed=lift_speed, tol=0.015, held=held))
     return out
 
 
@@ -95,8 +100,12 @@ def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6):
             Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), speed=0.5, tol=0.02)]
 
 
-def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6):
-    return (pick(obj, grasp_offset, lift_z=carry_z)
+def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_speed=0.5,
+               descend_speed=0.35, grasp_at=None):
+    """pick + place; `grasp_at`: a part of `obj` (a geom reference) the grasp aims at, with
+    grasp_offset relative to it."""
+    return (pick(grasp_at or obj, grasp_offset, lift_z=carry_z, lift_speed=lift_speed,
+                 descend_speed=descend_speed, held=obj)
             + place(obj, dest, offset, carry_z, carry_speed=carry_speed))
 
 
@@ -151,13 +160,22 @@ _CAB = scenes.CABINET
 BOWL_GRASP = (0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03)  # pinch the +y wall
 CHEESE_GRASP = (0.0, 0.0, objects.CREAM_CHEESE_HALF[2])
 BOTTLE_GRASP = (0.0, 0.0, 0.195)  # the neck: the palm must clear the bottle's top
+# The same point relative to the neck capsule's centre, which the bottle tasks' approach and grasp
+# aim at: aimed at the body origin (its base), the GRASP phase chased the base when the freshly
+# pinched bottle swung about the pads (10 ms step, task 19: the base swung 14 mm in one control
+# step, the hand followed it and slid the neck out over the pads' edge) (2026-12-13).
+BOTTLE_NECK_REF = "geom:wine_bottle_1_neck"
+BOTTLE_NECK_GRASP = (0.0, 0.0,
+                     BOTTLE_GRASP[2] - (objects.BOTTLE_NECK[0] + objects.BOTTLE_NECK[1]) / 2)
 # Carry speed of the bottle to the cabinet top (action units; place's default 0.6 = 3 cm per
 # step). Pinched by the neck, the bottle swung about the pads during the fast carry (10-20 deg
 # near its end) and turned out of them, falling on the cabinet top or the table: with the stiff
 # finger servo 9 / 16 demo seeds failed so at 0.6, 3 / 16 at 0.3 (the bench's "final phase 8"
 # failures). A looser pinch (grip 0.7) or a 6 cm higher carry did not help (9 / 16 and 11 / 16
-# failed) (2026-12-13).
-BOTTLE_CARRY_SPEED = 0.3
+# failed) (2026-12-13). At the 10 ms physics step 0.3 still lost it in 2 / 4 seeds (the neck crept
+# to the pads' edge); 0.15 with a 0.2 lift (BOTTLE_LIFT_SPEED): 4 / 4 (2026-12-13).
+BOTTLE_CARRY_SPEED = 0.15
+BOTTLE_LIFT_SPEED = 0.2
 PLATE_TOP = 2 * objects.PLATE_HALF_Z
 PULL_PITCH = -0.5  # rad: fingertips toward +x, the wrist stays within reach behind them
 PLATE_PUSH_Z = objects.PLATE_HALF_Z * 0.75  # pad tip height above the table when pushing the plate
@@ -180,6 +198,14 @@ TOP_HOOK_DX = objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.003
 MID_HOOK_DX = objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.005
 
 
+# First straight up (Goal scene): at home the open fingertips rest on the wine bottle's neck in
+# about half the initial states (a pad ~1 mm into its top), and a sideways first move tipped the
+# bottle over. Task 19 at the 10 ms step: its first reach (5 cm sideways to above the bottle)
+# knocked the bottle over in 2 / 4 seeds before the grasp (every phase then ran to DONE); with
+# this lift and the neck-aimed grasp (BOTTLE_NECK_REF): 8 / 8 (2026-12-13).
+LIFT_OFF_NECK = Phase(REACH, "entry", offset=(0.0, 0.0, 0.03), speed=0.5, tol=0.01, timeout=10)
+
+
 def _spatial_phases(task):
     start = dict(task.layout)["akita_black_bowl_1"]
     carry = {"fixture": 1.17, "on": 1.03}.get(start[0], 1.0)
@@ -189,8 +215,15 @@ def _spatial_phases(task):
         # The burner is low (4 cm): the cabinet's 1.17 m was a 23 cm lift before a 45 cm carry,
         # over which the pinched bowl turned out of the pads (1 of 8 seeds; 8 of 8 at 1.03).
         carry = 1.03
+    # Next to the cookie box the open pad descending onto the bowl's wall tipped the bowl over in
+    # 3 / 4 seeds at the 10 ms step, descending at 0.15: 1 / 4. Why (task 6, 10 ms): the fast
+    # reach to above this far bowl overshoots (joint 4 by ~0.6 rad), the wrist pitch then rings
+    # at the control rate (joint 6 +-0.15 rad a step) and the descent starts 3-5 cm off in x, so
+    # the inner pad lands on the bowl's -x wall. A slower reach (0.6 for every Spatial task) was
+    # worse (67 / 80 vs 71 / 80, 8 seeds) (2026-12-13).
+    slow = task.name == "pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate"
     return pick_place("body:akita_black_bowl_1", BOWL_GRASP, "body:plate_1",
-                      (0.0, 0.0, PLATE_TOP + 0.008), carry)
+                      (0.0, 0.0, PLATE_TOP + 0.008), carry, descend_speed=0.15 if slow else 0.35)
 
 
 def _goal_phases(task):
@@ -204,8 +237,10 @@ def _goal_phases(task):
                           (0.0, 0.0, objects.BURNER_HALF[2] + 0.008),
                           1.0)
     if name == "put_the_wine_bottle_on_top_of_the_cabinet":
-        return pick_place("body:wine_bottle_1", BOTTLE_GRASP, f"site:{_CAB}_top_side",
-                          (-0.05, 0.07, 0.01), 1.14, BOTTLE_CARRY_SPEED)
+        return [LIFT_OFF_NECK] + pick_place("body:wine_bottle_1", BOTTLE_NECK_GRASP,
+                                            f"site:{_CAB}_top_side", (-0.05, 0.07, 0.01), 1.14,
+                                            BOTTLE_CARRY_SPEED, BOTTLE_LIFT_SPEED,
+                                            grasp_at=BOTTLE_NECK_REF)
     if name == "open_the_top_drawer_and_put_the_bowl_inside":
         return (hook_pull(f"geom:{_CAB}_top_handle", cab, HANDLE_X + TOP_HOOK_DX - PULL,
                           TOP_HOOK_DX)
@@ -224,10 +259,7 @@ def _goal_phases(task):
         start_x = dict(task.layout)["plate_1"][1]
         region_x = scenes.TABLE_REGIONS[task.scene]["stove_front_region"][0]
         tip_dx, tip_dz = pad_tip(PULL_PITCH)
-        # First straight up: at home the open fingertips rest on the wine bottle's neck in about
-        # half the initial states, and a sideways first move tipped the bottle over.
-        lift = Phase(REACH, "entry", offset=(0.0, 0.0, 0.03), speed=0.5, tol=0.01, timeout=10)
-        return ([lift]
+        return ([LIFT_OFF_NECK]
                 + push(plate, (PLATE_PUSH_DX, -objects.PLATE_HALF - robot.PAD_HALF[0]), (0.0, 1.0),
                      region, (start_x - region_x, 0.0), yaw=np.pi / 2, speed=PLATE_PUSH_SPEED)
                 + push(plate, (objects.PLATE_HALF - tip_dx, 0.0), (-1.0, 0.0), region,
@@ -236,19 +268,23 @@ def _goal_phases(task):
         return pick_place("body:cream_cheese_1", CHEESE_GRASP, bowl, (0.0, 0.0, 0.022), 0.975)
     if name == "turn_on_the_stove":
         knob = f"body:{scenes.STOVE}_knob"
-        fin_dx = objects.KNOB_FIN_HALF[0] + robot.PAD_HALF[0] + 0.006
+        # Pads 2 mm behind the fin and 8 mm above the knob's origin (6 mm / 15 mm with the 18 mm
+        # pads): at the 10 ms step the higher push turned the knob too little in 2 / 4 seeds.
+        fin_dx = objects.KNOB_FIN_HALF[0] + robot.PAD_HALF[0] + 0.002
         return [Phase(REACH, knob, offset=(fin_dx, 0.017, 0.1), grip=1.0, speed=0.7, tol=0.012,
                       group=1),
-                Phase(REACH, knob, offset=(fin_dx, 0.017, 0.015), grip=1.0, speed=0.3,
+                Phase(REACH, knob, offset=(fin_dx, 0.017, 0.008), grip=1.0, speed=0.3,
                       tol=0.005, timeout=40, group=1),
-                Phase(PUSH, knob, offset=(-0.025, 0.017, 0.015), grip=1.0, speed=0.2, tol=0.006,
+                Phase(PUSH, knob, offset=(-0.025, 0.017, 0.008), grip=1.0, speed=0.2, tol=0.006,
                       timeout=50),
                 Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), grip=1.0, speed=0.5, tol=0.02)]
     if name == "put_the_bowl_on_the_plate":
         return pick_place(bowl, BOWL_GRASP, "body:plate_1", (0.0, 0.0, PLATE_TOP + 0.008), 1.0)
     if name == "put_the_wine_bottle_on_the_rack":
-        return pick_place("body:wine_bottle_1", BOTTLE_GRASP, f"site:{scenes.RACK}_top_region",
-                          (0.0, 0.0, 0.008), 1.0)
+        return [LIFT_OFF_NECK] + pick_place("body:wine_bottle_1", BOTTLE_NECK_GRASP,
+                                            f"site:{scenes.RACK}_top_region", (0.0, 0.0, 0.008),
+                                            1.0, lift_speed=BOTTLE_LIFT_SPEED,
+                                            grasp_at=BOTTLE_NECK_REF)
     raise ValueError(f"no scripted expert for task {name!r}")
 
 

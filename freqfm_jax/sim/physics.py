@@ -16,13 +16,13 @@ ROBOT_BASE_POS = (TABLE_CENTER[0] + ROBOT_BASE_X_OFFSET, TABLE_CENTER[1],
                   TABLE_HEIGHT + ROBOT_BASE_Z_OFFSET)
 
 # --- Simulation rates --------------------------------------------------------------------------
-TIMESTEP = 0.005  # s, physics step
+TIMESTEP = 0.01  # s, physics step (5 ms until 2026-12-13; see the Solver notes)
 CONTROL_HZ = 20.0  # LIBERO's control frequency
-SUBSTEPS = int(round(1.0 / (CONTROL_HZ * TIMESTEP)))  # physics steps per control step (10)
+SUBSTEPS = int(round(1.0 / (CONTROL_HZ * TIMESTEP)))  # physics steps per control step (5)
 CONTROL_DT = SUBSTEPS * TIMESTEP  # s, 0.05
 
 # --- Solver ------------------------------------------------------------------------------------
-INTEGRATOR = "implicitfast"  # stable with stiff position actuators at 5 ms
+INTEGRATOR = "implicitfast"  # stable with stiff position actuators at 5 and 10 ms
 SOLVER = "Newton"
 # Few: Newton converges fast. Under a GPU vmap every env runs all line-search iterations, so
 # 8 -> 4 trims the solver there (on the CPU the gain is within noise; experts unchanged). Fewer
@@ -38,9 +38,14 @@ SOLVER = "Newton"
 # armature 1.0 / damping 100, pads 26 mm wide (PAD_HALF x 0.013: the 24 mm neck crept to the 18 mm
 # pads' edge), the bottle lifted at 0.2 / carried at 0.15, the task-6 descent at 0.15 and the knob
 # pushed 8 mm above its origin gave >= 3 / 4 on every task at 10 ms (76 / 80); a rate-limited
-# finger target did not help. Not adopted: with that armature the arm tracks 17.9 of a 25 mm
-# step per control step and the fingers close slower (tests/test_robot.py, test_env.py), so the
-# arm gains need retuning and the expert table a rerun first.
+# finger target did not help. With that armature the arm tracked 17.9 of a 25 mm step per
+# control step and the fingers closed slower (tests/test_robot.py, test_env.py). Adopted with the
+# arm's force limits raised to 300 / 150 N m and its kv retuned, finger kp 3000 / 80 N / damping
+# 90 (robot.py), and the wine-bottle experts lifting straight up first and aiming the grasp at the
+# neck (experts.py): 10 ms, 8 demo seeds per task on the CPU (bench/experts.py): Spatial 71 / 80
+# (task 6: 5 / 8, task 4: 6 / 8), Goal 78 / 80 (the 5 ms step: Spatial 80 / 80, Goal 79 / 80, as
+# recorded with the ls_iterations change).
+# Half the physics steps per control step: ~2x env throughput.
 SOLVER_ITERATIONS = 5
 LS_ITERATIONS = 4  # line-search iterations
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper

@@ -58,19 +58,27 @@ HAND_BODY = f"{PREFIX}hand"
 COLLISION_GEOMS = (f"{PREFIX}hand_palm", f"{PREFIX}pad_left", f"{PREFIX}pad_right")
 
 # --- Actuation --------------------------------------------------------------------------------
-# Stiff, near-critically damped position servos: with armature 0.1 and gravity compensation the
-# arm settles on a joint target within about one 50 ms control step (tests/test_robot.py).
+# Stiff, near-critically damped position servos: with the armature below and gravity compensation
+# the arm settles on a joint target within about one 50 ms control step (tests/test_robot.py).
 ARM_KP = np.array([15000.0, 15000.0, 12000.0, 12000.0, 2000.0, 2000.0, 1500.0])  # N m / rad
-ARM_KV = np.array([300.0, 300.0, 250.0, 250.0, 30.0, 30.0, 25.0])  # N m s / rad
-ARM_ARMATURE = 0.1  # kg m^2, reflected rotor inertia (also stabilises the 5 ms step)
+# N m s / rad: ~critical damping of kp with the heavier armature (was 300, 300, 250, 250, 30, 30,
+# 25 with 0.1 everywhere at the 5 ms step)
+ARM_KV = np.array([390.0, 400.0, 355.0, 295.0, 42.0, 44.0, 35.0])
+# kg m^2, reflected rotor inertia per joint (~robosuite's Panda): 0.1 on every joint rang and
+# dropped grasps at the 10 ms step (physics.py)
+ARM_ARMATURE = np.array([1.5, 1.0, 1.5, 0.6, 0.2, 0.2, 0.2])
 ARM_DAMPING = 1.0
 # ~1.7x / 4x the Panda's rated 87 / 12 N m. Free-space tracking barely uses more (a 2.5 cm step:
 # 22.3 mm in one control step vs 23.6 mm at 300 N m), but a hand that presses an object into the
 # table squeezes it with the full limit of the big joints: at 300 N m light objects were shot out
 # at up to 600 rad/s (tests/test_stability.py) and the scripted pick-and-place experts failed
 # (Spatial 30% on 2 seeds vs 85% here). The wrist keeps 50 N m: at 25 it turned only 0.16 of a
-# commanded 0.25 rad per control step.
-ARM_FORCE_LIMIT = np.array([150.0, 150.0, 150.0, 150.0, 50.0, 50.0, 50.0])
+# commanded 0.25 rad per control step. (That was the 5 ms step with armature 0.1.) At the 10 ms
+# step with the heavy armature above, 150 / 50 left the arm 17.9 mm of a 25 mm step per control
+# step in an earlier trial (tests/test_env.py); 300 / 150 pass it. MJX's implicitfast keeps the kv
+# term even while an actuator sits at its force limit, so the limit, not kp, sets how far the arm
+# gets per control step (2026-12-13).
+ARM_FORCE_LIMIT = np.array([300.0, 300.0, 300.0, 300.0, 150.0, 150.0, 150.0])
 # Finger servos: stiff and overdamped. At 800 N / m the pads pinched the 8 mm bowl wall (closed
 # target 0, pads stopped at +-4 mm) with ~3 N: the bowl, hanging by one wall with its centre of
 # mass 4 cm away, turned 20-40 deg in the pads while it was lowered (the pads gave way to the
@@ -80,16 +88,26 @@ ARM_FORCE_LIMIT = np.array([150.0, 150.0, 150.0, 150.0, 50.0, 50.0, 50.0])
 # reach a wall at < 0.3 m/s: with kv / kp = 10 ms they went through the 8 mm wall (MuJoCo's soft
 # contacts give way by ~v * timeconst), as they did with a closed target 15 mm beyond the stops
 # (~28 N). A target 4 mm beyond them (14 N) also held the bowl, but 2.4 mm deep in the wall.
-FINGER_KP = 2500.0  # N / m
-FINGER_KV = 75.0
-FINGER_FORCE_LIMIT = 40.0  # N per finger (Panda hand: 70 N continuous for both)
+# At the 10 ms step: kp 3000, force limit 80 N, no kv (damping is the joint's FINGER_DAMPING,
+# with FINGER_ARMATURE below), which closes the fingers within the control steps tests/test_env.py
+# allows (2026-12-13).
+FINGER_KP = 3000.0  # N / m
+FINGER_KV = 0.0  # damping comes from FINGER_DAMPING (see below)
+FINGER_FORCE_LIMIT = 80.0  # N per finger
+# At the 10 ms step (physics.py) the light fingers (0.01 kg m^2 / 2 N s / m, kv 75) were pressed
+# through objects: the contact solver predicts their damping explicitly while implicitfast
+# integrates it implicitly. Heavy, damped slides without kv keep the contact force (2026-12-13).
+FINGER_ARMATURE = 1.0  # kg, reflected inertia of each finger slide
+FINGER_DAMPING = 90.0  # N s / m (100 in the first 10 ms trial)
 
 # Approximate link masses (kg) from the Panda's published dynamics identification.
 LINK_MASS = np.array([2.9, 2.7, 2.7, 2.4, 2.4, 2.7, 1.5, 0.55])  # link0..link7
 HAND_MASS = 0.73
 FINGER_MASS = 0.05
 
-PAD_HALF = (0.009, 0.004, 0.016)  # m, finger pad box half extents (x, y-thickness, z)
+# m, finger pad box half extents (x, y-thickness, z). 26 mm wide: with 18 mm the 24 mm wine bottle
+# neck crept along x to the pad edge during the carry and was squeezed out there (10 ms step).
+PAD_HALF = (0.013, 0.004, 0.016)
 PAD_CENTER_Z = HAND_TCP_OFFSET - 0.005  # pads span the TCP height
 PALM_HALF = (0.03, 0.1, 0.022)  # m, the hand body box
 PAD_FRICTION = "1.5 0.01 0.0001"
@@ -155,7 +173,7 @@ def robot_mjcf_parts() -> dict:
     """
     default = f"""
 <default class="robot">
-  <joint armature="{ARM_ARMATURE:g}" damping="{ARM_DAMPING:g}"/>
+  <joint damping="{ARM_DAMPING:g}"/>
   <default class="robot_visual">
     <geom contype="0" conaffinity="0" group="1" density="0"/>
   </default>
@@ -164,7 +182,7 @@ def robot_mjcf_parts() -> dict:
           solref="0.01 1" solimp="0.95 0.99 0.001"/>
   </default>
   <default class="robot_finger">
-    <joint type="slide" axis="0 1 0" armature="0.01" damping="2"/>
+    <joint type="slide" axis="0 1 0" armature="{FINGER_ARMATURE:g}" damping="{FINGER_DAMPING:g}"/>
   </default>
 </default>"""
     asset = """
@@ -192,7 +210,8 @@ def robot_mjcf_parts() -> dict:
             f'<body name="{PREFIX}link{link}" pos="{_vec(pos[i])}" quat="{_quat_str(rot[i])}" '
             f'gravcomp="1">\n'
             f'  <joint name="{ARM_JOINTS[i]}" type="hinge" axis="0 0 1" '
-            f'range="{lo:g} {hi:g}" limited="true"/>\n  ' + "\n  ".join(geoms))
+            f'range="{lo:g} {hi:g}" limited="true" armature="{ARM_ARMATURE[i]:g}"/>\n  '
+            + "\n  ".join(geoms))
 
     hand = f"""
 <body name="{HAND_BODY}" pos="0 0 {FLANGE_D:g}" quat="{_quat_str(_rot_z(HAND_YAW))}" gravcomp="1">
