@@ -45,7 +45,8 @@ SOLVER = "Newton"
 # neck (experts.py): 10 ms, 8 demo seeds per task on the CPU (bench/experts.py): Spatial 71 / 80
 # (task 6: 5 / 8, task 4: 6 / 8), Goal 78 / 80 (the 5 ms step: Spatial 80 / 80, Goal 79 / 80, as
 # recorded with the ls_iterations change).
-# Half the physics steps per control step: ~2x env throughput.
+# Half the physics steps per control step: 2.0x env throughput (H100, kitchen_table at 4096 envs:
+# 40.3k -> 80.5k control steps/s, bench/RESULTS.md).
 SOLVER_ITERATIONS = 5
 LS_ITERATIONS = 4  # line-search iterations
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper
