@@ -41,8 +41,9 @@ def print_table(title, header, rows):
         print("| " + " | ".join(str(c) for c in row) + " |")
 
 
-def trace_events(trace_dir):
-    """The events of the newest perfetto trace under trace_dir (a jax.profiler.trace directory)."""
+def trace_events(trace_dir, device: bool):
+    """Complete ("X") events of the newest perfetto trace under trace_dir (a jax.profiler.trace
+    directory): those of GPU processes (device=True) or of host processes (device=False)."""
     import glob
     import gzip
     import json
@@ -53,17 +54,18 @@ def trace_events(trace_dir):
         raise FileNotFoundError(f"no perfetto trace under {trace_dir}")
     with gzip.open(max(files, key=os.path.getmtime)) as f:
         trace = json.load(f)
-    return trace["traceEvents"] if isinstance(trace, dict) else trace
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    names = {e["pid"]: e["args"]["name"] for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    wanted = {pid for pid, name in names.items()
+              if ("/device:GPU" in name if device else "/device:" not in name)}
+    return [e for e in events if e.get("ph") == "X" and e.get("pid") in wanted]
 
 
 def trace_kernels(trace_dir):
     """GPU kernel events of the newest perfetto trace under trace_dir -> [(name, hlo_op, us)]."""
-    events = trace_events(trace_dir)
-    pids = {e["pid"]: e["args"]["name"] for e in events
-            if e.get("ph") == "M" and e.get("name") == "process_name"}
-    gpu = {pid for pid, name in pids.items() if "/device:GPU" in name}
     return [(e["name"], (e.get("args") or {}).get("hlo_op", ""), e.get("dur", 0.0))
-            for e in events if e.get("ph") == "X" and e.get("pid") in gpu]
+            for e in trace_events(trace_dir, device=True)]
 
 
 def hlo_key(name):

@@ -33,28 +33,21 @@ from freqfm_jax.sim import batching, env as env_lib
 
 def host_events(trace_dir):
     """Host-side complete events of the newest trace under trace_dir -> [(name, us)]."""
-    events = common.trace_events(trace_dir)
-    pids = {e["pid"]: e["args"]["name"] for e in events
-            if e.get("ph") == "M" and e.get("name") == "process_name"}
-    host = {pid for pid, name in pids.items() if "/device:" not in name}
     # "$file:line fn" events are JAX's Python frames around the call, not compiler work.
-    return [(e["name"], e.get("dur", 0.0)) for e in events
-            if e.get("ph") == "X" and e.get("pid") in host and not e["name"].startswith("$")]
+    return [(e["name"], e.get("dur", 0.0)) for e in common.trace_events(trace_dir, device=False)
+            if not e["name"].startswith("$")]
 
 
 def eval_program(env, states, ids, rngs):
     """The scene's evaluation program and its arguments, as rollout.rollout_scene builds them."""
-    import tempfile as tmp
-
     from bench.eval import untrained_bundle
     from freqfm_jax import policy as policy_lib
     from freqfm_jax.evaluation import agents, rollout
-    from freqfm_jax.sim import tasks
 
-    agent = agents.policy_agent(policy_lib.load(untrained_bundle(tmp.mkdtemp())), "stb")
-    limits = jnp.asarray([tasks.get(int(t)).max_steps + rollout.NUM_WAIT_STEPS for t in ids])
+    agent = agents.policy_agent(policy_lib.load(untrained_bundle(tempfile.mkdtemp())), "stb")
+    limits = rollout.episode_limits(ids, None, rollout.NUM_WAIT_STEPS)
     fn = rollout.make_program(env, agent, int(limits.max()), rollout.NUM_WAIT_STEPS, ())
-    return fn, (agent.params, states, ids, rngs, limits)
+    return fn, (agent.params, states, ids, rngs, jnp.asarray(limits))
 
 
 def main():

@@ -181,6 +181,13 @@ def _program(env, agent, horizon, num_wait, video):
     return _PROGRAMS[key][1]
 
 
+def episode_limits(task_ids, max_steps, num_wait: int) -> np.ndarray:
+    """[B] int32 env steps each episode may run: its task's max steps (or `max_steps`) plus the
+    wait steps (openpi's `max_steps + num_steps_wait`)."""
+    return np.array([int(max_steps) if max_steps else tasks_lib.get(int(t)).max_steps
+                     for t in np.asarray(task_ids)], np.int32) + num_wait
+
+
 def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
                   video: tuple = (), log=None) -> Rollouts:
     """task_ids, seeds [B] (tasks of env's scene) -> Rollouts. max_steps: override the registry's
@@ -193,9 +200,7 @@ def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
         raise ValueError(f"tasks {wrong} are not tasks of env scene {env.scene!r}")
     if max_steps is not None and int(max_steps) < 1:
         raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
-    steps = np.array([int(max_steps) if max_steps else tasks_lib.get(t).max_steps
-                      for t in task_ids], np.int32)
-    limits = steps + num_wait
+    limits = episode_limits(task_ids, max_steps, num_wait)
     horizon = int(limits.max())
     video = tuple(int(v) for v in video)
     keys = jax.vmap(lambda s: jax.random.key_data(jax.random.key(s)))(jnp.asarray(seeds))
