@@ -92,6 +92,9 @@ def parse_args(argv):
                    help="evaluate in this many threads while the next runs train (0: evaluate "
                         "each run right after its training). Compilation is CPU-bound, so on a "
                         "GPU host a few workers overlap it with training")
+    p.add_argument("--tables_only", action="store_true",
+                   help="write the tables from the runs already finished under OUT/runs (of "
+                        "this plan, e.g. made by several calls); train and evaluate nothing")
     p.add_argument("--jax_cache", default=None,
                    help="JAX persistent compilation cache dir (default: $JAX_COMPILATION_CACHE_"
                         "DIR or freqfm_jax.compile_cache.DEFAULT_DIR; '' disables)")
@@ -380,10 +383,10 @@ def evaluate_run(run, guidance, log):
             "wall_s": result["settings"].get("wall_s")}
 
 
-def run_record(run, train, evals):
+def run_record(run, train, evals, made_by):
     return {"name": run.name, "variant": run.variant, "backbone": run.backbone,
             "seed": run.seed, "dir": run.dir, "main_guidance": run.main_guidance,
-            "spec": run.spec, "train": train, "evals": evals}
+            "spec": run.spec, "train": train, "evals": evals, "made_by": made_by}
 
 
 # --- tables ----------------------------------------------------------------------------------
@@ -454,7 +457,14 @@ def _header(record, title):
     done = sum(1 for r in record["runs"].values() if r.get("evals"))
     git = record["git"]
     max_steps = f" (at most {sel['max_steps']} agent steps)" if sel["max_steps"] else ""
-    lines = [f"`{record['command']}`", "",
+    # Runs finished by other commands (earlier calls, or all of them under --tables_only).
+    others = {json.dumps(m, sort_keys=True): m for r in record["runs"].values()
+              if (m := r.get("made_by")) and m["command"] != record["command"]}
+    made = [f"runs made by `{m['command']}` (commit {m['commit'][:12]}, {m['date']})"
+            for m in others.values()]
+    if any(not r.get("made_by") for r in record["runs"].values()):
+        made.append("some runs record no command (finished before runs recorded theirs)")
+    lines = [f"`{record['command']}`", "", *[f"- {m}" for m in made], *([""] if made else []),
              (f"commit {git['commit'][:12]}{' (uncommitted changes)' if git['dirty'] else ''} · "
              f"{record['date']} · seeds {', '.join(map(str, plan['seeds']))} · "
              f"{plan['steps']} train steps · {sel['split']} split, "
@@ -619,6 +629,13 @@ def main(argv=None) -> dict:
             record["runs"][r.name] = finished[r.name]
             record["skipped"].append(r.name)
     write_outputs(out, record)
+    if args.tables_only:
+        missing = [r.name for r in todo]
+        log(f"tables of {len(runs) - len(todo)} finished runs written to {out}"
+            + (f"; not finished (left out): {', '.join(missing)}" if missing else ""))
+        return record
+    made_by = {"command": record["command"], "commit": record["git"]["commit"],
+               "date": record["date"]}
 
     pool = (concurrent.futures.ThreadPoolExecutor(args.eval_workers)
             if args.eval_workers and todo else None)
@@ -626,7 +643,7 @@ def main(argv=None) -> dict:
     t_start, done = time.perf_counter(), 0
 
     def finish(run, train, evals, t0):
-        result = run_record(run, train, evals)
+        result = run_record(run, train, evals, made_by)
         result["wall_s"] = time.perf_counter() - t0
         with open(run.path("result.json"), "w") as f:
             json.dump(report.json_plain(result), f, indent=2)

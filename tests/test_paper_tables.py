@@ -5,6 +5,7 @@ settings fail before any training."""
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -150,6 +151,25 @@ def test_no_budget_reuses_the_freqfm_policy_and_its_cfg_evaluation(produced, mon
     assert run["evals"]["cfg"]["summary"] == saved["runs"]["freqfm_pi0_s0"]["evals"]["cfg"][
         "summary"]
     assert run["train"] == saved["runs"]["freqfm_pi0_s0"]["train"]
+
+
+@pytest.mark.slow
+def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_path,
+                                                                 monkeypatch):
+    out, data, _, saved = produced
+    copy = str(tmp_path / "results")
+    shutil.copytree(out, copy)
+    refuse_work(monkeypatch)  # no_source is planned but not finished: left out, not trained
+    again = paper_tables.main(argv(copy, data, variants="temporal,freqfm,no_source",
+                                   extra=("--tables_only",)))
+    assert sorted(again["runs"]) == sorted(RUNS)
+    assert again["runs"]["freqfm_pi0_s0"]["made_by"]["command"] == saved["command"]
+    text = _md(copy, "ablations.md")
+    assert "· 2/3 runs finished" in text
+    assert f"- runs made by `{saved['command']}` (commit {saved['git']['commit'][:12]}" in text
+    assert _row(text, "&emsp;w/o Matched Source")[2:] == ["-"] * 4
+    assert _row(text, "FreqFM")[2] == _row(_md(out, "ablations.md"), "FreqFM")[2]
+    assert not os.path.exists(os.path.join(copy, "runs", "no_source_pi0_s0"))
 
 
 @pytest.mark.slow
