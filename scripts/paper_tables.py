@@ -4,13 +4,17 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
     python scripts/paper_tables.py --config configs/libero.py --out results \\
         [--variants temporal,freqfm,time_components,no_source,no_objective,no_budget] \\
         [--backbones pi0,pi05] [--seeds 0,1] [--steps 2000] [--episodes 50] \\
-        [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4]
+        [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4] \\
+        [--sweep [--lambda0s 0,0.5,1,2,3] [--betas 0.25,0.5,1,2,4]] [--tables_only]
 
 For every (variant, backbone, seed) the run trains with `freqfm_jax.train.loop.train` into
 OUT/runs/<variant>_<backbone>_s<seed>/ (checkpoints, export/, metrics.jsonl) and evaluates the
 exported policy with `freqfm_jax.evaluation.pipeline.run` under the guidance its variant's config
 sets (freqfm: stb, temporal: none, ...; flow.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm
 policy is also evaluated with standard CFG at the same lambda0 (eval_cfg/) for the jerk table.
+The guidance scales are the config's sampling.lambda0 / beta, or with --sweep (the paper's
+protocol) selected per guided policy on the validation split: lambda0 first, at beta = inf, then
+beta (freqfm_jax/evaluation/sweep.py, inside eval_stb/); standard CFG reuses that lambda0.
 A run is done when its result.json exists: a rerun of the same command skips finished runs,
 resumes a killed training from its last checkpoint and re-evaluates only missing evaluations.
 Training settings that differ from a run already on disk fail before anything is trained;
@@ -19,8 +23,10 @@ their eval_<guidance>/).
 
 Writes OUT/main.md (temporal vs FreqFM per backbone, success per suite and overall, delta over
 the paired temporal baseline), OUT/ablations.md, OUT/jerk.md (standard CFG vs STB-CFG at equal
-lambda0 for the FreqFM policy) and OUT/results.json (every raw number, the command, the commit,
-seeds, steps, date); the tables are rewritten after every finished run.
+lambda0 for the FreqFM policy), with --sweep OUT/sweep.md (validation success over the grids),
+and OUT/results.json (every raw number, the command, the commit, seeds, steps, date); the tables
+are rewritten after every finished run. --tables_only writes them from the finished runs of the
+plan (e.g. made by several commands) and trains nothing.
 """
 import argparse
 import ast
@@ -41,6 +47,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (as 
 
 from freqfm_jax import config as config_lib
 from freqfm_jax.evaluation import report
+from freqfm_jax.evaluation.sweep import DEFAULT_BETAS, DEFAULT_LAMBDA0S
 
 BACKBONES = ("pi0", "pi05")
 BACKBONE_LABELS = {"pi0": "π0", "pi05": "π0.5"}
@@ -92,6 +99,15 @@ def parse_args(argv):
                    help="evaluate in this many threads while the next runs train (0: evaluate "
                         "each run right after its training). Compilation is CPU-bound, so on a "
                         "GPU host a few workers overlap it with training")
+    p.add_argument("--sweep", action="store_true",
+                   help="the paper's protocol: for each guided policy select lambda0, then beta, "
+                        "on the validation split (eval.py --sweep) before its test evaluations; "
+                        "standard CFG uses the lambda0 STB-CFG's sweep selected")
+    p.add_argument("--lambda0s", default=None,
+                   help="--sweep's lambda0 grid, comma list (default: "
+                        f"{','.join(f'{x:g}' for x in DEFAULT_LAMBDA0S)})")
+    p.add_argument("--betas", default=None,
+                   help=f"--sweep's beta grid (default: {','.join(f'{x:g}' for x in DEFAULT_BETAS)})")
     p.add_argument("--tables_only", action="store_true",
                    help="write the tables from the runs already finished under OUT/runs (of "
                         "this plan, e.g. made by several calls); train and evaluate nothing")
@@ -124,6 +140,19 @@ def _ints(flag, text):
         raise UsageError(f"{flag}: expected integers separated by commas, got {text!r}") from None
     if not values or len(set(values)) != len(values):
         raise UsageError(f"{flag}: expected distinct integers, got {text!r}")
+    return values
+
+
+def _scales(flag, text, default):
+    """A --sweep grid: distinct floats >= 0 (inf allowed for beta)."""
+    if text is None:
+        return [float(x) for x in default]
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{flag}: expected numbers separated by commas, got {text!r}") from None
+    if not values or len(set(values)) != len(values) or any(not v >= 0 for v in values):
+        raise UsageError(f"{flag}: expected distinct numbers >= 0, got {text!r}")
     return values
 
 
@@ -196,8 +225,9 @@ def load_config_module(path):
 
 # --- the plan: one Run per (variant, backbone, seed), all checked before training ----------------
 class Run:
-    def __init__(self, variant, backbone, seed, cfg, directory, selection):
+    def __init__(self, variant, backbone, seed, cfg, directory, selection, sweep=None):
         self.variant, self.backbone, self.seed, self.cfg = variant, backbone, seed, cfg
+        self.sweep = sweep  # None, or {"lambda0s", "betas"}: guidance scales chosen on validation
         self.name = f"{variant}_{backbone}_s{seed}"
         self.dir = directory
         self.main_guidance = cfg.sampling.guidance
@@ -217,9 +247,27 @@ class Run:
         self.spec = _json({"train_config": train_cfg})
 
     def eval_settings(self, guidance):
+        """The settings an evaluation under `guidance` must have (its saved settings are
+        compared); None while it waits for the sweep that chooses its lambda0."""
         s = self.cfg.sampling
-        return _json({**self.selection, "guidance": guidance, "lambda0": float(s.lambda0),
-                      "beta": float(s.beta), "num_steps": int(s.num_steps)})
+        base = {**self.selection, "guidance": guidance, "num_steps": int(s.num_steps)}
+        if self.sweep is None or guidance == "none":
+            return _json({**base, "lambda0": float(s.lambda0), "beta": float(s.beta)})
+        if guidance == "stb":  # lambda0 and beta are the sweep's outcome, not settings
+            return _json({**base, "sweep": self.sweep})
+        selected = self.selected_scales()  # cfg: STB-CFG's lambda0 (the sweep's stage 1 is CFG)
+        return None if selected is None else _json({**base, "lambda0": selected["lambda0"]})
+
+    def selected_scales(self):
+        """{"lambda0", "beta"} the sweep of this run's policy selected, or None before it ran."""
+        source = self.trained_by or self
+        saved = source.path("eval_stb", "results.json")
+        if not os.path.exists(saved):
+            return None
+        result = _read(saved)
+        if not _settings_match(result["settings"], source.eval_settings("stb")):
+            return None
+        return result["sweep"]["selected"]
 
     def path(self, *parts):
         return os.path.join(self.dir, *parts)
@@ -233,6 +281,13 @@ def _json(x):
 def _read(path):
     with open(path) as f:
         return json.load(f)
+
+
+def _settings_match(saved, wanted):
+    """An evaluation's saved settings (pipeline.run's, a superset) against the wanted ones; a
+    sweep's grids must match too, so a swept evaluation never stands in for an unswept one."""
+    return wanted is not None and saved.get("sweep") == wanted.get("sweep") and all(
+        saved.get(k) == v for k, v in wanted.items())
 
 
 def _diff(a, b, prefix=""):
@@ -255,6 +310,20 @@ def make_plan(args):
         raise UsageError(f"--steps must be a positive integer, got {args.steps}")
     if args.eval_workers < 0:
         raise UsageError(f"--eval_workers must be >= 0, got {args.eval_workers}")
+    if not args.sweep and (args.lambda0s is not None or args.betas is not None):
+        raise UsageError("--lambda0s / --betas are --sweep's grids; add --sweep")
+    sweep = ({"lambda0s": _scales("--lambda0s", args.lambda0s, DEFAULT_LAMBDA0S),
+              "betas": _scales("--betas", args.betas, DEFAULT_BETAS)} if args.sweep else None)
+    if sweep:
+        from freqfm_jax.evaluation import agents
+
+        try:
+            for lam in sweep["lambda0s"]:
+                agents.check_guidance_scales(lam, 0.0)
+            for beta in sweep["betas"]:
+                agents.check_guidance_scales(0.0, beta)
+        except ValueError as e:
+            raise UsageError(f"--lambda0s / --betas: {e}") from None
     module = load_config_module(args.config)
     from freqfm_jax.evaluation import pipeline
     from freqfm_jax.evaluation import rollout as rollout_lib
@@ -296,7 +365,7 @@ def make_plan(args):
                     raise UsageError(f"the evaluation selection differs between runs ({sel} vs "
                                      f"{selection}); give --tasks / --suites explicitly")
                 selection = sel
-                runs.append(Run(variant, backbone, seed, cfg, run_dir, sel))
+                runs.append(Run(variant, backbone, seed, cfg, run_dir, sel, _json(sweep)))
     for run in runs:  # a different run already on disk under the same name: refuse, lose nothing
         for name in ("spec.json", "result.json"):
             if os.path.exists(run.path(name)):
@@ -321,7 +390,7 @@ def make_plan(args):
             run.trained_by = None
     runs.sort(key=lambda r: r.trained_by is not None)  # stable: shared runs after their source
     return runs, {"variants": variants, "backbones": backbones, "seeds": seeds,
-                  "selection": selection}
+                  "selection": selection, "sweep": _json(sweep)}
 
 
 # --- one run: train (or resume / skip), then its evaluations -----------------------------------
@@ -362,25 +431,43 @@ def evaluate_run(run, guidance, log):
     its settings match. -> {"dir", "settings", "summary", "wall_s"} as read back from JSON."""
     if run.trained_by is not None:  # the source's policy; its eval_<g>/ if already there
         return evaluate_run(run.trained_by, guidance, log)
+    if run.sweep is not None and guidance == "cfg":
+        evaluate_run(run, "stb", log)  # its sweep selects the lambda0 standard CFG runs at
     out = run.path(f"eval_{guidance}")
     wanted = run.eval_settings(guidance)
     saved = os.path.join(out, "results.json")
-    if os.path.exists(saved):
-        result = _read(saved)
-        if {k: result["settings"].get(k) for k in wanted} == wanted:
-            log(f"{run.name}: {guidance} evaluation already done ({saved})")
-            return {"dir": out, "settings": wanted, "summary": result["summary"],
-                    "wall_s": result["settings"].get("wall_s")}
+
+    def record(result):
+        rec = {"dir": out, "settings": wanted, "summary": result["summary"],
+               "wall_s": result["settings"].get("wall_s"),
+               "scales": {k: result["settings"][k] for k in ("lambda0", "beta")}}
+        if "sweep" in result:
+            rec["sweep"] = result["sweep"]
+        return rec
+
+    if os.path.exists(saved) and _settings_match(_read(saved)["settings"], wanted):
+        log(f"{run.name}: {guidance} evaluation already done ({saved})")
+        return record(_read(saved))
     from freqfm_jax.evaluation import pipeline
 
     sel, s = run.selection, run.cfg.sampling
+    scales = ({"do_sweep": True, "lambda0s": [float(x) for x in run.sweep["lambda0s"]],
+               "betas": [float(x) for x in run.sweep["betas"]]}  # "inf" as JSON writes it
+              if "sweep" in wanted else
+              {"lambda0": float(wanted["lambda0"]), "beta": float(s.beta)})
     pipeline.run(run.dir, tasks=sel["task_ids"], episodes=sel["episodes_per_task"],
-                 guidance=guidance, lambda0=float(s.lambda0), beta=float(s.beta),
-                 num_steps=int(s.num_steps), split=sel["split"], max_steps=sel["max_steps"],
-                 out=out, log=lambda m: log(f"{run.name} [{guidance}] {m}"))
-    result = _read(saved)  # the summary exactly as written (nan -> None), for every consumer
-    return {"dir": out, "settings": wanted, "summary": result["summary"],
-            "wall_s": result["settings"].get("wall_s")}
+                 guidance=guidance, num_steps=int(s.num_steps), split=sel["split"],
+                 max_steps=sel["max_steps"], out=out,
+                 log=lambda m: log(f"{run.name} [{guidance}] {m}"), **scales)
+    return record(_read(saved))  # the summary exactly as written (nan -> None), for every reader
+
+
+def submit_evaluations(pool, run, log):
+    """[future of {guidance: evaluation}]: one per guidance, or under --sweep one for all of
+    them in turn (standard CFG waits for STB-CFG's sweep; no two writers of one eval dir)."""
+    if run.sweep is None:
+        return [pool.submit(lambda g=g: {g: evaluate_run(run, g, log)}) for g in run.guidances]
+    return [pool.submit(lambda: {g: evaluate_run(run, g, log) for g in run.guidances})]
 
 
 def run_record(run, train, evals, made_by):
@@ -448,8 +535,32 @@ def compute_tables(record):
         if c and b and c["mean_jerk"] and b["mean_jerk"] is not None:
             jerk["stb_vs_cfg_jerk"] = b["mean_jerk"] / c["mean_jerk"] - 1
         jerk["stb_minus_cfg_success"] = report.paired_delta(stb_s, cfg_s, "overall")
+        jerk["scales"] = _scales_used(record, METHOD, bb, "stb")
         tables["jerk"][bb] = jerk
     return tables
+
+
+def _scales_used(record, variant, backbone, guidance):
+    """[{"seed", "lambda0", "beta"}] the variant's evaluations under `guidance` ran at (chosen by
+    --sweep, or the config's)."""
+    out = []
+    for seed in record["plan"]["seeds"]:
+        r = record["runs"].get(f"{variant}_{backbone}_s{seed}")
+        ev = r and r["evals"].get(guidance)
+        if ev:
+            scales = ev.get("scales") or record["sampling_of"][variant]  # older records: config
+            out.append({"seed": seed, "lambda0": scales["lambda0"], "beta": scales["beta"]})
+    return out
+
+
+def _scale_text(scales, key):
+    """'1' or '1, 2 (seeds 0, 1)' for one of lambda0 / beta."""
+    values = [f"{s[key]:g}" if isinstance(s[key], (int, float)) else str(s[key]) for s in scales]
+    if not values:
+        return "?"
+    if len(set(values)) == 1:
+        return values[0]
+    return f"{', '.join(values)} (seeds {', '.join(str(s['seed']) for s in scales)})"
 
 
 def _header(record, title):
@@ -483,7 +594,15 @@ MAIN_LEGEND = (
     "the mean ± sample sd over seeds. Δ: {method} − {ref} in percentage points, paired seed by "
     "seed, [95% Newcombe interval of the pooled episodes]. † the paired temporal Flow Matching "
     "baseline: same architecture, data, optimizer, training budget and evaluation protocol. "
-    "Each policy is evaluated with its variant's own guidance (in parentheses).\n")
+    "Each policy is evaluated with its variant's own guidance (in parentheses); {scales}.\n")
+
+
+def _scales_legend(record):
+    if record["plan"].get("sweep"):
+        return ("guided policies at the λ0, then β, each selected on the validation split "
+                "(sweep.md)")
+    s = record["sampling_of"].get(METHOD) or next(iter(record["sampling_of"].values()))
+    return f"guidance scales λ0 = {s['lambda0']:g}, β = {s['beta']:g} as configured (no sweep)"
 
 
 def main_markdown(record, tables):
@@ -500,7 +619,7 @@ def main_markdown(record, tables):
                 ["**Δ**"] + [report.delta_cell(m["delta"][g]) for g in groups]]
         text += f"## {label}\n\n" + report.markdown_table(
             ["Method"] + [_group_label(g) for g in groups], rows) + "\n"
-    return text + MAIN_LEGEND.format(method=METHOD, ref=REFERENCE)
+    return text + MAIN_LEGEND.format(method=METHOD, ref=REFERENCE, scales=_scales_legend(record))
 
 
 def ablations_markdown(record, tables):
@@ -535,15 +654,16 @@ def jerk_markdown(record, tables):
     groups = tables["groups"]
     for bb in record["plan"]["backbones"]:
         j, label = tables["jerk"][bb], BACKBONE_LABELS[bb]
-        s = record["sampling_of"].get(METHOD, {})
+        lam, beta = _scale_text(j["scales"], "lambda0"), _scale_text(j["scales"], "beta")
+        chosen = " (selected on the validation split)" if record["plan"].get("sweep") else ""
         rel = j["stb_vs_cfg_jerk"]
         rows = [["Standard CFG (β → ∞)"] + [report.rate_cell(j["cfg"][g]) for g in groups]
                 + [report.jerk_cell(j["cfg"]["overall"]), "—"],
-                [f"STB-CFG (β = {s.get('beta', '?')})"]
+                [f"STB-CFG (β = {beta})"]
                 + [report.rate_cell(j["stb"][g]) for g in groups]
                 + [report.jerk_cell(j["stb"]["overall"]),
                    "-" if rel is None else f"{100 * rel:+.1f}%"]]
-        text += (f"## FreqFM ({label}), λ0 = {s.get('lambda0', '?')}\n\n" + report.markdown_table(
+        text += (f"## FreqFM ({label}), λ0 = {lam}{chosen}\n\n" + report.markdown_table(
             ["Guidance"] + [f"{_group_label(g)} success %" for g in groups]
             + ["Mean abs. jerk (rad/s³)", "Jerk vs CFG"], rows) + "\n")
     return text + (
@@ -553,11 +673,46 @@ def jerk_markdown(record, tables):
         "mean ± sd over seeds when several. Success: % [95% Wilson interval].\n")
 
 
+def sweep_markdown(record, tables):
+    """Validation success (%) of every swept policy at each lambda0 (stage 1, beta = inf) and
+    each beta (stage 2, at the chosen lambda0); * marks the choice."""
+    grids = record["plan"]["sweep"]
+    text = _header(record, "Guidance scales selected on the validation split")
+    head = (["Variant", "seed"] + [f"λ0 = {x:g}" for x in grids["lambda0s"]]
+            + [f"β = {x}" if isinstance(x, str) else f"β = {x:g}" for x in grids["betas"]])
+    for bb in record["plan"]["backbones"]:
+        rows = []
+        for v in record["plan"]["variants"]:
+            for seed in record["plan"]["seeds"]:
+                r = record["runs"].get(f"{v}_{bb}_s{seed}")
+                ev = r and r["evals"].get("stb")
+                if not ev or "sweep" not in ev:
+                    continue
+                sw, cells = ev["sweep"], []
+                for stage, key in (("lambda0", "lambda0"), ("beta", "beta")):
+                    for row in sw[stage]:
+                        mark = "*" if row[key] == sw["selected"][key] else ""
+                        cells.append(f"{100 * row['success_rate']:.1f}{mark}")
+                rows.append([ABLATION_LABELS.get(v, v).format(bb=BACKBONE_LABELS[bb])
+                             .replace("&emsp;", ""), str(seed)] + cells)
+        text += f"## {BACKBONE_LABELS[bb]}\n\n" + (
+            report.markdown_table(head, rows) if rows else "no swept run finished yet\n") + "\n"
+    return text + (
+        "Stage 1 runs STB-CFG at β = ∞ (standard CFG) over the λ0 grid; stage 2 freezes the best "
+        "λ0 and runs the β grid (freqfm_jax/evaluation/sweep.py; ties go to the smaller value). "
+        "Standard CFG evaluations (jerk.md, w/o Transport Budget) use the same λ0. "
+        f"Validation split, {record['plan']['selection']['episodes_per_task']} episodes per "
+        "task.\n")
+
+
 def write_outputs(out, record):
     record["tables"] = compute_tables(record)
     os.makedirs(out, exist_ok=True)
-    for name, fn in (("main.md", main_markdown), ("ablations.md", ablations_markdown),
-                     ("jerk.md", jerk_markdown)):
+    writers = [("main.md", main_markdown), ("ablations.md", ablations_markdown),
+               ("jerk.md", jerk_markdown)]
+    if record["plan"].get("sweep"):
+        writers.append(("sweep.md", sweep_markdown))
+    for name, fn in writers:
         with open(os.path.join(out, name), "w") as f:
             f.write(fn(record, record["tables"]))
     tmp = os.path.join(out, ".results.json.tmp")
@@ -639,7 +794,7 @@ def main(argv=None) -> dict:
 
     pool = (concurrent.futures.ThreadPoolExecutor(args.eval_workers)
             if args.eval_workers and todo else None)
-    pending = {}  # name -> (run, train record, {guidance: future}, t0)
+    pending = {}  # name -> (run, train record, [future of {guidance: evaluation}], t0)
     t_start, done = time.perf_counter(), 0
 
     def finish(run, train, evals, t0):
@@ -654,8 +809,11 @@ def main(argv=None) -> dict:
     def collect(wait=False):
         for name in list(pending):
             run, train, futures, t0 = pending[name]
-            if wait or all(f.done() for f in futures.values()):
-                evals = {g: f.result() for g, f in futures.items()}  # re-raises a failure
+            if wait or all(f.done() for f in futures):
+                evals = {}
+                for f in futures:
+                    evals.update(f.result())  # re-raises a failure
+                evals = {g: evals[g] for g in run.guidances}
                 del pending[name]
                 finish(run, train, evals, t0)
 
@@ -675,8 +833,7 @@ def main(argv=None) -> dict:
                 evals = {g: evaluate_run(run, g, log) for g in run.guidances}
                 finish(run, train, evals, t0)
             else:
-                pending[run.name] = (run, train, {g: pool.submit(evaluate_run, run, g, log)
-                                                  for g in run.guidances}, t0)
+                pending[run.name] = (run, train, submit_evaluations(pool, run, log), t0)
                 collect()
             done += 1
         collect(wait=True)

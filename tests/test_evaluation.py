@@ -12,6 +12,7 @@ from flax import struct
 from configs import debug
 from freqfm_jax.evaluation import agents, metrics, pipeline, report
 from freqfm_jax.evaluation import rollout as rollout_lib
+from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import tasks
 from freqfm_jax.train import logging as log_lib
@@ -243,6 +244,14 @@ def test_trained_policy_end_to_end(trained_with_eval, tmp_path):
     assert saved["summary"]["tasks"][0]["instruction"] == tasks.instruction(0)
     with open(os.path.join(out, "results.md")) as f:
         assert "**overall**" in f.read()
+
+
+def test_sweep_ties_go_to_the_smaller_value_in_any_grid_order():
+    rows = [{"lambda0": 2.0, "success_rate": 0.5}, {"lambda0": 0.5, "success_rate": 0.5},
+            {"lambda0": 1.0, "success_rate": 0.4}]
+    assert sweep_lib._best(rows, "lambda0") == 0.5
+    rows[2]["success_rate"] = 0.6
+    assert sweep_lib._best(rows, "lambda0") == 1.0
 
 
 @pytest.mark.slow

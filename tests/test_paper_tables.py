@@ -173,6 +173,49 @@ def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_p
 
 
 @pytest.mark.slow
+def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
+        produced, tmp_path, monkeypatch):
+    out, data, _, saved = produced
+    copy = str(tmp_path / "results")
+    shutil.copytree(out, copy)
+    monkeypatch.setattr(loop, "train", lambda *a, **k: pytest.fail("trained a finished run"))
+    sweep_argv = argv(copy, data, extra=("--sweep", "--lambda0s", "1,0", "--betas", "0.5,inf"))
+    record = paper_tables.main(sweep_argv)
+    evals = record["runs"]["freqfm_pi0_s0"]["evals"]
+    sw = evals["stb"]["sweep"]
+    # Stage 1: each lambda0 at beta = inf (standard CFG); the best, ties to the smaller one.
+    assert [(r["lambda0"], r["beta"]) for r in sw["lambda0"]] == [(1.0, "inf"), (0.0, "inf")]
+    rates = {r["lambda0"]: r["success_rate"] for r in sw["lambda0"]}
+    best = min(rates, key=lambda lam: (-rates[lam], lam))
+    assert sw["selected"]["lambda0"] == best
+    # Stage 2: each beta at the frozen lambda0; the test run and standard CFG at the choice.
+    assert [(r["lambda0"], r["beta"]) for r in sw["beta"]] == [(best, 0.5), (best, "inf")]
+    assert all(r["summary"]["overall"]["episodes"] == 2 for r in sw["lambda0"] + sw["beta"])
+    assert evals["stb"]["scales"] == sw["selected"]
+    assert evals["cfg"]["scales"]["lambda0"] == best
+    assert evals["stb"]["settings"]["sweep"] == {"lambda0s": [1.0, 0.0], "betas": [0.5, "inf"]}
+    # The unguided temporal policy is not swept and keeps its evaluation.
+    assert (record["runs"]["temporal_pi0_s0"]["evals"]["none"]["summary"]
+            == saved["runs"]["temporal_pi0_s0"]["evals"]["none"]["summary"])
+    cells = _row(_md(copy, "sweep.md"), "FreqFM")
+    assert cells[:2] == ["FreqFM", "0"] and len(cells) == 6
+    assert [c.endswith("*") for c in cells[2:4]] == [best == 1.0, best == 0.0]
+    assert sum(c.endswith("*") for c in cells[4:]) == 1
+    assert f"λ0 = {best:g} (selected on the validation split)" in _md(copy, "jerk.md")
+    assert "selected on the validation split (sweep.md)" in _md(copy, "main.md")
+    # A rerun does nothing; without --sweep the swept evaluations do not stand in.
+    refuse_work(monkeypatch)
+    assert sorted(paper_tables.main(sweep_argv)["skipped"]) == sorted(RUNS)
+    runs, _ = paper_tables.make_plan(paper_tables.parse_args(argv(copy, data)))
+    freqfm = next(r for r in runs if r.name == "freqfm_pi0_s0")
+    assert paper_tables.finished_result(freqfm) is None
+    with pytest.raises(paper_tables.UsageError, match="add --sweep"):
+        paper_tables.main(argv(copy, data, extra=("--lambda0s", "1")))
+    with pytest.raises(paper_tables.UsageError, match="lambda0 must be a finite number"):
+        paper_tables.main(argv(copy, data, extra=("--sweep", "--lambda0s", "inf")))
+
+
+@pytest.mark.slow
 def test_changed_training_settings_fail_before_training(produced, monkeypatch):
     out, data, _, _ = produced
     refuse_work(monkeypatch)

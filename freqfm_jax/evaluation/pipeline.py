@@ -88,7 +88,10 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
                 "beta": float(sampling.beta if beta is None else beta),
                 "num_steps": int(num_steps or sampling.num_steps),
                 "max_steps": max_steps, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
-                "replan_every": int(replan_every)}
+                "replan_every": int(replan_every),
+                # the grids the validation sweep chose lambda0 and beta from (None: given)
+                "sweep": ({"lambda0s": [float(x) for x in lambda0s],
+                           "betas": [float(x) for x in betas]} if do_sweep else None)}
     summary, rollouts = evaluate_policy(
         policy, task_ids, episodes, split, guidance, settings["lambda0"], settings["beta"],
         settings["num_steps"], max_steps, videos, replan_every=replan_every, envs=envs, log=log)

@@ -42,9 +42,14 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
         return {"lambda0": lam, "beta": beta, "success_rate": rate, "summary": summary}
 
     stage1 = [score(lam, float("inf")) for lam in lambda0s]
-    best_lam = stage1[int(np.argmax([r["success_rate"] for r in stage1]))]["lambda0"]
+    best_lam = _best(stage1, "lambda0")
     stage2 = [score(best_lam, b) for b in betas]
-    best_beta = stage2[int(np.argmax([r["success_rate"] for r in stage2]))]["beta"]
+    best_beta = _best(stage2, "beta")
     return {"lambda0": stage1, "beta": stage2,
             "selected": {"lambda0": best_lam, "beta": best_beta}}
 
+
+def _best(rows, key):
+    """The row value of the highest success rate; ties to the smaller value, whatever the grid's
+    order (less guidance)."""
+    return min(rows, key=lambda r: (-r["success_rate"], r[key]))[key]
