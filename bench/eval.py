@@ -12,6 +12,7 @@ figure a user sees from the second evaluation on (eval.py keeps the cache by def
 """
 import argparse
 import os
+import re
 import sys
 import tempfile
 import time
@@ -74,10 +75,20 @@ def main():
     for start, end in sorted((at["running"], at["done"]) for _, at in rows):
         rollout_s += max(0.0, end - max(start, covered_to))
         covered_to = max(covered_to, end)
-    common.print_table("evaluation by scene",
-                       ["scene", "reset + compile s", "rollout s"],
-                       [[scene, f"{at['ready'] - at['reset']:.1f}",
-                         f"{at['done'] - at['running']:.1f}"] for scene, at in rows])
+    def seconds(scene, pattern):  # a figure rollout's log line states, or "-"
+        for _, m in events:
+            found = m.startswith(f"[eval] {scene}:") and re.search(pattern, m)
+            if found:
+                return found.group(1)
+        return "-"
+    common.print_table(
+        "evaluation by scene (trace + lower and XLA compile run in a thread while the reset runs)",
+        ["scene", "env build s", "reset + compile s", "trace + lower s", "XLA compile s",
+         "reset s", "rollout s"],
+        [[scene, seconds(scene, r"env built in ([\d.]+) s"), f"{at['ready'] - at['reset']:.1f}",
+          seconds(scene, r"trace \+ lower ([\d.]+) s"), seconds(scene, r"XLA compile ([\d.]+) s"),
+          seconds(scene, r"reset ([\d.]+) s alongside"), f"{at['done'] - at['running']:.1f}"]
+         for scene, at in rows])
     print(f"\n{common.device_name()}: {len(summary['tasks'])} tasks x {args.episodes} episodes "
           f"({args.guidance}), wall {wall:.1f} s including bundle load, compile and reports; "
           f"{executed:.0f} env steps executed, {executed / rollout_s:,.0f} control steps/s "

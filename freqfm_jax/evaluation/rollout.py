@@ -216,15 +216,28 @@ def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
         # and runs here: both compiles are XLA work outside the GIL, and the reset's (seconds)
         # then no longer adds to the scene's critical path.
         abstract = jax.eval_shape(reset, rngs, ids)
+        split = {}  # where the compile's seconds go: Python tracing + lowering vs XLA
+
+        def build():
+            t = time.perf_counter()
+            lowered = fn.lower(agent.params, abstract, ids, rngs, limits)
+            split["lower"], t = time.perf_counter() - t, time.perf_counter()
+            compiled = lowered.compile()
+            split["compile"] = time.perf_counter() - t
+            return compiled
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            job = pool.submit(lambda: fn.lower(agent.params, abstract, ids, rngs, limits).compile())
-            states = reset(rngs, ids)
+            job = pool.submit(build)
+            t = time.perf_counter()
+            states = jax.block_until_ready(reset(rngs, ids))
+            split["reset"] = time.perf_counter() - t
             _COMPILED[compiled_key] = (fn, job.result())
+        detail = (f": trace + lower {split['lower']:.1f} s, XLA compile {split['compile']:.1f} s "
+                  f"(persistent cache hits included), reset {split['reset']:.1f} s alongside")
     else:
-        states = reset(rngs, ids)
+        states, detail = reset(rngs, ids), ""
     compiled = _COMPILED[compiled_key][1]
     args = (agent.params, states, ids, rngs, limits)
-    log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s)")
+    log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s{detail})")
     t1 = time.perf_counter()
     log(f"[eval] {env.scene}: running")
     out = jax.device_get(compiled(*args))
@@ -290,7 +303,10 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
 
     def run(job):  # the env is built in the scene's thread too (seconds of model compile)
         scene, tids, seeds, video = job
+        t = time.perf_counter()
         env = envs.get(scene)
+        if log and time.perf_counter() - t > 0.5:
+            log(f"[eval] {scene}: env built in {time.perf_counter() - t:.1f} s")
         return rollout_scene(env, make_agent(env), tids, seeds, max_steps, num_wait, video, log)
     if workers == 1 or len(jobs) == 1:
         return concatenate([run(job) for job in jobs])
