@@ -1,6 +1,7 @@
 """Where a scene's compile time goes: Python tracing, lowering, and XLA's own trace scopes.
 
     python bench/compile.py [--program step|eval] [--scene kitchen_goal] [--envs 500] [--top 30]
+        [--option xla_gpu_autotune_level=0 ...] [--run]
 
 `--program step` (default): the batched `Env.step` (IK, SUBSTEPS MJX steps, predicates), most of
 an evaluation program (bench/RESULTS.md, "Where a scene's compile goes"). `--program eval`: the
@@ -11,7 +12,10 @@ envs (episodes), the compile under `jax.profiler.trace`; the script prints the c
 host-side trace events (HLO passes, LLVM / PTX code generation, autotuning: whatever XLA
 annotates) by total time. Events nest, so shares of
 different rows overlap; a row's "calls" says how often the scope ran. Set XLA_FLAGS to compare
-compiler settings, one fresh process per setting (no compilation cache is used here).
+compiler settings, one fresh process per setting (no compilation cache is used here), or
+`--option NAME=VALUE` to pass XLA options to this one compile (`Lowered.compile(compiler_options)`,
+what an evaluation-only setting would use). `--run` then runs the compiled program once on reset
+states and times it, so a setting's compile saving can be weighed against its run time.
 """
 import argparse
 import collections
@@ -50,6 +54,21 @@ def eval_program(env, states, ids, rngs):
     return fn, (agent.params, states, ids, rngs, jnp.asarray(limits))
 
 
+def parse_option(text):
+    """NAME=VALUE -> (name, bool / int / float / str value) for compiler_options."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise SystemExit(f"--option expects NAME=VALUE, got {text!r}")
+    if value.lower() in ("true", "false"):
+        return name, value.lower() == "true"
+    for kind in (int, float):
+        try:
+            return name, kind(value)
+        except ValueError:
+            pass
+    return name, value
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--program", default="step", choices=["step", "eval"])
@@ -57,7 +76,12 @@ def main():
     p.add_argument("--envs", type=int, default=500)
     p.add_argument("--top", type=int, default=30)
     p.add_argument("--trace", default="", help="trace directory (default: a temporary one)")
+    p.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                   help="XLA compiler option for this compile (repeatable)")
+    p.add_argument("--run", action="store_true",
+                   help="run the compiled program once on reset states and time it")
     args = p.parse_args()
+    options = dict(parse_option(o) for o in args.option)
     env = env_lib.Env(args.scene)
     ids = jnp.resize(jnp.asarray(env.task_ids, jnp.int32), (args.envs,))
     rngs = jax.random.split(jax.random.key(0), args.envs)
@@ -76,7 +100,7 @@ def main():
     trace_dir = args.trace or tempfile.mkdtemp(prefix="compile_trace_")
     with jax.profiler.trace(trace_dir):
         t1 = time.perf_counter()
-        compiled = lowered.compile()
+        compiled = lowered.compile(compiler_options=options or None)
         compile_s = time.perf_counter() - t1
     hlo_lines = compiled.as_text().count("\n")
     totals, counts = collections.Counter(), collections.Counter()
@@ -88,10 +112,23 @@ def main():
     common.print_table(f"host trace scopes during the compile (nested; share of {compile_s:.1f} s)",
                        ["scope", "calls", "s", "share"], rows)
     what = "batched Env.step" if args.program == "step" else "evaluation program"
+    ran = ""
+    if args.run:
+        real = jax.block_until_ready(reset(rngs, ids))
+        if args.program == "step":
+            run_args, steps = (real, jnp.zeros(fn_args[1].shape, fn_args[1].dtype)), 1
+        else:
+            run_args, steps = (fn_args[0], real) + fn_args[2:], int(fn_args[-1].max())
+        jax.block_until_ready(compiled(*run_args))  # first run: buffers, autotuned kernels loaded
+        t2 = time.perf_counter()
+        jax.block_until_ready(compiled(*run_args))
+        run_s = time.perf_counter() - t2
+        ran = (f"; run {run_s:.2f} s = {args.envs * steps / run_s:,.0f} control steps/s "
+               f"({steps} steps x {args.envs} envs)")
     print(f"\n{common.device_name()}: {args.scene} {what} x {args.envs} envs, "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}: trace {trace_s:.1f} s, "
-          f"lower {lower_s:.1f} s, compile "
-          f"{compile_s:.1f} s, {hlo_lines} optimised HLO lines; trace in {trace_dir}")
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}, options {options}: trace "
+          f"{trace_s:.1f} s, lower {lower_s:.1f} s, compile {compile_s:.1f} s, {hlo_lines} "
+          f"optimised HLO lines{ran}; trace in {trace_dir}")
 
 
 if __name__ == "__main__":

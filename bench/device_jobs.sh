@@ -1,0 +1,72 @@
+#!/bin/bash
+# The queued GPU measurements, several in one device call under one deadline (the device tool
+# runs at most 600 s per command and a machine is often taken back between calls):
+#
+#   JOBS="paper_sweep eval_cold" LIMIT=570 [PAPER_ARGS="--variants temporal,freqfm --backbones pi0"] \
+#       bench/device_jobs.sh
+#
+# Run from a checkout (or a snapshot of one with a REV file) on the device machine; WHEELS is the
+# wheelhouse `../shared/tools/device-wheels` built (default: .whl or ../.whl). Each job's log goes
+# to $OUT/logs/<job>.log with its tail printed; the paper jobs re-pack their tables and per-run
+# JSON into $OUT/paper.tar every 20 s, so a call that is cut off still returns its finished runs.
+# Runs and the dataset live under /tmp/fq: later calls on the same warm machine resume them.
+cd "$(dirname "$0")/.." || exit 1
+START=$(date +%s); LIMIT=${LIMIT:-570}; OUT=${OUT:-/tmp/out}
+left() { echo $(( LIMIT - ($(date +%s) - START) )); }
+WHEELS=${WHEELS:-$( [ -d .whl ] && echo .whl || echo ../.whl )}
+python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+    --target /tmp/site "$WHEELS"/*.whl >/dev/null 2>&1
+export PYTHONPATH=/tmp/site:$PWD:$PYTHONPATH MUJOCO_GL=egl
+mkdir -p /tmp/fq "$OUT/logs"
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
+echo "rev $(cat REV 2>/dev/null || git rev-parse --short HEAD) install +$(( $(date +%s) - START )) s"
+
+run() { # name, timeout s, command...: skipped when too little of LIMIT is left
+  local name=$1 t=$2; shift 2
+  local l; l=$(left); [ "$l" -lt 20 ] && { echo "SKIP $name (left $l s)"; return; }
+  [ "$t" -gt "$l" ] && t=$l
+  echo "=== $name (timeout $t s) at +$(( $(date +%s) - START )) s"
+  timeout "$t" "$@" > "$OUT/logs/$name.log" 2>&1; echo "rc $? after +$(( $(date +%s) - START )) s"
+  grep -v -i "warp\|Warning\|warn(\|DEBUG\|jax._src" "$OUT/logs/$name.log" | tail -"${TAILN:-14}"
+}
+# The device's jax is newer than flax expects: bench/jax_compat first, as every bench script does.
+PAPER="import sys, runpy; sys.path.insert(0, '.'); import bench.jax_compat; \
+sys.argv = ['scripts/paper_tables.py'] + sys.argv[1:]; \
+runpy.run_path('scripts/paper_tables.py', run_name='__main__')"
+PAPER_COMMON="--config configs/libero.py --seeds 0 --steps 3000 --episodes 20 --eval_workers 4 \
+--set data.dir=/tmp/fq/data --jax_cache /tmp/fq/xla"
+pack() { # the paper dirs' tables and per-run JSON (no checkpoints) -> $OUT/paper.tar, atomically
+  (cd /tmp/fq && { find paper* -maxdepth 1 -type f; find paper* -path '*/runs/*' \( -name \
+    '*.json' -o -name metrics.jsonl -o -name 'results.*' \); find data -name expert_success.json
+  } 2>/dev/null | tar -cf "$OUT/.paper.tmp" -T - 2>/dev/null && mv "$OUT/.paper.tmp" "$OUT/paper.tar")
+}
+paper() { # out dir, extra args...
+  local out=$1; shift
+  (while sleep 20; do pack; done) & local packer=$!
+  # shellcheck disable=SC2086
+  TAILN=14 run "$(basename "$out")" 600 python -c "$PAPER" $PAPER_COMMON --out "$out" "$@" $PAPER_ARGS
+  kill $packer; pack
+}
+DBG=jax._src.compiler,jax._src.compilation_cache
+for job in $JOBS; do case $job in
+paper) paper /tmp/fq/paper ;;
+paper_sweep) paper /tmp/fq/paper_sweep --sweep ;;
+eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 200 \
+    python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval
+  grep -i "jit_program" "$OUT/logs/$job.log" | cut -c1-200 | head -6 ;;
+compile_opts) # XLA options for the evaluation program: compile saving vs run time, 500 episodes
+  for opts in "" "xla_gpu_autotune_level=0" "xla_llvm_disable_expensive_passes=true" \
+      "xla_backend_optimization_level=0"; do
+    TAILN=2 run "compile_eval_${opts%%=*}" 150 python bench/compile.py --program eval \
+        --scene kitchen_goal --envs 500 --top 3 --run ${opts:+--option $opts}
+  done ;;
+env) TAILN=8 run env 200 python bench/env.py --envs 4096 --steps 30 ;;
+env1024) TAILN=8 run env1024 140 python bench/env.py --envs 1024 --steps 30 ;;
+profile_env) TAILN=40 run profile_env 150 python bench/profile_env.py --envs 4096 ;;
+step) TAILN=8 run step_k1 100 python bench/train_step.py --batch 256 --variants freqfm \
+    --passes 2 --steps_per_call 1
+  TAILN=8 run step_k10 100 python bench/train_step.py --batch 256 --variants freqfm \
+    --passes 2 --steps_per_call 10 ;;
+*) echo "unknown job $job" ;;
+esac; done
+ls -la "$OUT"
