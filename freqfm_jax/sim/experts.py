@@ -71,42 +71,43 @@ class Phase:
 
 # --- skills (phase lists) ---------------------------------------------------------------------
 def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5,
-         descend_speed=0.35, held=None):
+         descend_speed=0.35, held=None, pitch=0.0):
     """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z).
 
     `held`: the body that is carried (default `obj`); `obj` may then be a part of it (a geom) that
-    the approach and the grasp aim at."""
+    the approach and the grasp aim at. `pitch`: the hand's pitch in every phase (Phase.pitch)."""
     held = held or obj
     gx, gy, gz = grasp_offset
-    out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), speed=0.8, tol=0.015, group=group),
-           Phase(REACH, obj, offset=(gx, gy, gz), speed=descend_speed, tol=0.005, timeout=40,
+    out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), pitch=pitch, speed=0.8, tol=0.015,
                  group=group),
-           Phase(GRASP, obj, offset=(gx, gy, gz), grip=1.0, speed=0.2, tol=1.0, hold=7,
-                 group=group, held=held)]
+           Phase(REACH, obj, offset=(gx, gy, gz), pitch=pitch, speed=descend_speed, tol=0.005,
+                 timeout=40, group=group),
+           Phase(GRASP, obj, offset=(gx, gy, gz), grip=1.0, pitch=pitch, speed=0.2, tol=1.0,
+                 hold=7, group=group, held=held)]
     if lift_z is not None:
         out.append(Phase(CARRY, held, "world", (False, False, True), (0.0, 0.0, lift_z), grip=1.0,
-                         speed=lift_speed, tol=0.015, held=held))
+                         pitch=pitch, speed=lift_speed, tol=0.015, held=held))
     return out
 
 
-def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6):
+def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6, pitch=0.0):
     """Carry the held `obj` above dest + offset (origin at carry_z), lower it there, release."""
     dx, dy, dz = offset
     return [Phase(CARRY, dest, "world", (False, False, True), (dx, dy, carry_z), grip=1.0,
-                  speed=carry_speed, tol=0.012, group=group, held=obj),
-            Phase(CARRY, dest, offset=(dx, dy, dz), grip=1.0, speed=0.3, tol=0.006, timeout=40,
-                  group=group, held=obj),
-            Phase(RELEASE, grip=-1.0, tol=1.0, hold=release_hold),
-            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), speed=0.5, tol=0.02)]
+                  pitch=pitch, speed=carry_speed, tol=0.012, group=group, held=obj),
+            Phase(CARRY, dest, offset=(dx, dy, dz), grip=1.0, pitch=pitch, speed=0.3, tol=0.006,
+                  timeout=40, group=group, held=obj),
+            Phase(RELEASE, grip=-1.0, pitch=pitch, tol=1.0, hold=release_hold),
+            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), pitch=pitch, speed=0.5, tol=0.02)]
 
 
 def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_speed=0.5,
-               descend_speed=0.35, grasp_at=None):
+               descend_speed=0.35, grasp_at=None, pitch=0.0):
     """pick + place; `grasp_at`: a part of `obj` (a geom reference) the grasp aims at, with
-    grasp_offset relative to it."""
+    grasp_offset relative to it; `pitch`: the hand's pitch throughout."""
     return (pick(grasp_at or obj, grasp_offset, lift_z=carry_z, lift_speed=lift_speed,
-                 descend_speed=descend_speed, held=obj)
-            + place(obj, dest, offset, carry_z, carry_speed=carry_speed))
+                 descend_speed=descend_speed, held=obj, pitch=pitch)
+            + place(obj, dest, offset, carry_z, carry_speed=carry_speed, pitch=pitch))
 
 
 def hook_pull(handle, cabinet, pull_x, hook_dx, pitch=0.0, dz=0.0):
@@ -178,6 +179,10 @@ BOTTLE_CARRY_SPEED = 0.15
 BOTTLE_LIFT_SPEED = 0.2
 PLATE_TOP = 2 * objects.PLATE_HALF_Z
 PULL_PITCH = -0.5  # rad: fingertips toward +x, the wrist stays within reach behind them
+# Table bowls beyond this x (m, the table centre at 0) are grasped with the hand pitched by
+# FAR_BOWL_PITCH (rad): the vertical hand is at its reach limit there (_spatial_phases).
+FAR_BOWL_X = 0.10
+FAR_BOWL_PITCH = -0.3
 PLATE_PUSH_Z = objects.PLATE_HALF_Z * 0.75  # pad tip height above the table when pushing the plate
 # The left push's TCP sits this far +x of the plate's centre: its -x pad then clears the cream
 # cheese by ~2.5 cm, and both pads (8.8 cm apart) still touch the plate's edge, so the push
@@ -215,15 +220,21 @@ def _spatial_phases(task):
         # The burner is low (4 cm): the cabinet's 1.17 m was a 23 cm lift before a 45 cm carry,
         # over which the pinched bowl turned out of the pads (1 of 8 seeds; 8 of 8 at 1.03).
         carry = 1.03
-    # Next to the cookie box the open pad descending onto the bowl's wall tipped the bowl over in
-    # 3 / 4 seeds at the 10 ms step, descending at 0.15: 1 / 4. Why (task 6, 10 ms): the fast
-    # reach to above this far bowl overshoots (joint 4 by ~0.6 rad), the wrist pitch then rings
-    # at the control rate (joint 6 +-0.15 rad a step) and the descent starts 3-5 cm off in x, so
-    # the inner pad lands on the bowl's -x wall. A slower reach (0.6 for every Spatial task) was
-    # worse (67 / 80 vs 71 / 80, 8 seeds) (2026-12-13).
-    slow = task.name == "pick_up_the_black_bowl_next_to_the_cookie_box_and_place_it_on_the_plate"
+    # Next to the cookie box (task 6) the bowl sits 0.81 m from the robot base, at the edge of the
+    # vertical hand's workspace: the elbow (joint 4) is almost straight there (the IK, converged,
+    # ends at q4 -0.40 of its -0.07 limit and still 1.5 cm short of the bowl's x). At the 10 ms
+    # step the fast reach overshot joint 4 toward the stop (to -0.15), the wrist rang (joint 6
+    # +-0.15 rad a step) and the descent stayed 2-5 cm short in x, so the inner pad landed on the
+    # bowl's -x wall and tipped it (9 / 16 CPU demo seeds, with a 0.15 descent that did not fix
+    # it). Pitching the hand (fingertips toward +x) moves the wrist back toward the base: at
+    # -0.3 rad the IK is exact there with q4 -1.14, the descent stays within 4 mm in x and the
+    # joints do not ring: 31 / 32 seeds (descent 0.35; 30 / 32 at 0.15, 31 / 32 at pitch -0.2). The
+    # pitch is kept to the release: the pads pinch along y, so it leaves the wall grip alike. (A
+    # slower reach, 0.6 for every Spatial task, had been worse: 67 / 80 vs 71 / 80, 8 seeds.)
+    # (2026-12-13)
+    pitch = FAR_BOWL_PITCH if start[0] == "table" and start[1] > FAR_BOWL_X else 0.0
     return pick_place("body:akita_black_bowl_1", BOWL_GRASP, "body:plate_1",
-                      (0.0, 0.0, PLATE_TOP + 0.008), carry, descend_speed=0.15 if slow else 0.35)
+                      (0.0, 0.0, PLATE_TOP + 0.008), carry, pitch=pitch)
 
 
 def _goal_phases(task):
