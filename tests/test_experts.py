@@ -53,7 +53,7 @@ def test_action_is_clipped_and_first_phase_reaches_above_the_bowl(spatial_env):
     bowl = np.asarray(state.data.xpos[ex.body_ids[0]])  # sorted refs: bowl_1 first
     tcp = np.asarray(state.obs["state"][:3])
     # the commanded motion points toward the grasp waypoint above the bowl
-    goal = bowl + np.array(experts.BOWL_GRASP) + [0, 0, 0.08]
+    goal = bowl + np.array(experts.SPATIAL_BOWL_GRASP) + [0, 0, 0.08]
     assert np.dot(np.asarray(action[:3]), goal - tcp) > 0
     assert int(es2.t) == 1 and int(es2.phase) == 0
 

@@ -159,6 +159,14 @@ def pad_tip(pitch):
 # --- the 20 tasks ----------------------------------------------------------------------------
 _CAB = scenes.CABINET
 BOWL_GRASP = (0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03)  # pinch the +y wall
+# The Spatial experts pinch it 9 mm lower, the TCP 21 mm above the bowl's origin (its bottom face):
+# the pads' lower edge is then at the bowl's floor (10 mm) and they hold the wall along 36 of its
+# 45 mm, nearer the bowl's centre of mass. At 30 mm (the pads over its top 26 mm) the bowl slipped
+# and turned in the pinch while carried and lowered at the 10 ms step, and landed > 3 cm off the
+# plate or fell: Spatial 142 / 160 CPU demo seeds at 30 mm, 154 / 160 at 21 mm (147 at 23 mm, 151
+# at 25 mm; tasks 4 and 7 12 -> 13 and 14 -> 16 / 16). The Goal bowl tasks (11, 13, 14, 18) were
+# 63 / 64 at 30 mm and 61 / 64 at 21 mm, so they keep BOWL_GRASP (2026-12-13).
+SPATIAL_BOWL_GRASP = BOWL_GRASP[:2] + (0.021,)
 CHEESE_GRASP = (0.0, 0.0, objects.CREAM_CHEESE_HALF[2])
 BOTTLE_GRASP = (0.0, 0.0, 0.195)  # the neck: the palm must clear the bottle's top
 # The same point relative to the neck capsule's centre, which the bottle tasks' approach and grasp
@@ -233,7 +241,7 @@ def _spatial_phases(task):
     # slower reach, 0.6 for every Spatial task, had been worse: 67 / 80 vs 71 / 80, 8 seeds.)
     # (2026-12-13)
     pitch = FAR_BOWL_PITCH if start[0] == "table" and start[1] > FAR_BOWL_X else 0.0
-    return pick_place("body:akita_black_bowl_1", BOWL_GRASP, "body:plate_1",
+    return pick_place("body:akita_black_bowl_1", SPATIAL_BOWL_GRASP, "body:plate_1",
                       (0.0, 0.0, PLATE_TOP + 0.008), carry, pitch=pitch)
 
 
