@@ -44,7 +44,9 @@ SOLVER = "Newton"
 # 90 (robot.py), and the wine-bottle experts lifting straight up first and aiming the grasp at the
 # neck (experts.py): 10 ms, 8 demo seeds per task on the CPU (bench/experts.py): Spatial 71 / 80
 # (task 6: 5 / 8, task 4: 6 / 8), Goal 78 / 80 (the 5 ms step: Spatial 80 / 80, Goal 79 / 80, as
-# recorded with the ls_iterations change).
+# recorded with the ls_iterations change). Task 6's slow descent later gave way to a pitched
+# grasp (experts.FAR_BOWL_PITCH) and the Spatial bowl grasp moved 9 mm lower: 154 / 160 and
+# 152 / 160 with 16 seeds per task.
 # Half the physics steps per control step: 2.0x env throughput (H100, kitchen_table at 4096 envs:
 # 40.3k -> 80.5k control steps/s, bench/RESULTS.md).
 SOLVER_ITERATIONS = 5
