@@ -144,15 +144,15 @@ def _ints(flag, text):
 
 
 def _scales(flag, text, default):
-    """A --sweep grid: distinct floats >= 0 (inf allowed for beta)."""
+    """A --sweep grid: distinct numbers (their ranges: agents.check_guidance_scales)."""
     if text is None:
         return [float(x) for x in default]
     try:
         values = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
         raise UsageError(f"{flag}: expected numbers separated by commas, got {text!r}") from None
-    if not values or len(set(values)) != len(values) or any(not v >= 0 for v in values):
-        raise UsageError(f"{flag}: expected distinct numbers >= 0, got {text!r}")
+    if not values or len(set(values)) != len(values):
+        raise UsageError(f"{flag}: expected distinct numbers, got {text!r}")
     return values
 
 
@@ -445,9 +445,11 @@ def evaluate_run(run, guidance, log):
             rec["sweep"] = result["sweep"]
         return rec
 
-    if os.path.exists(saved) and _settings_match(_read(saved)["settings"], wanted):
-        log(f"{run.name}: {guidance} evaluation already done ({saved})")
-        return record(_read(saved))
+    if os.path.exists(saved):
+        result = _read(saved)
+        if _settings_match(result["settings"], wanted):
+            log(f"{run.name}: {guidance} evaluation already done ({saved})")
+            return record(result)
     from freqfm_jax.evaluation import pipeline
 
     sel, s = run.selection, run.cfg.sampling

@@ -70,8 +70,8 @@ class Phase:
 
 
 # --- skills (phase lists) ---------------------------------------------------------------------
-def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5,
-         descend_speed=0.35, held=None, pitch=0.0):
+def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5, held=None,
+         pitch=0.0):
     """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z).
 
     `held`: the body that is carried (default `obj`); `obj` may then be a part of it (a geom) that
@@ -80,7 +80,7 @@ def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5,
     gx, gy, gz = grasp_offset
     out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), pitch=pitch, speed=0.8, tol=0.015,
                  group=group),
-           Phase(REACH, obj, offset=(gx, gy, gz), pitch=pitch, speed=descend_speed, tol=0.005,
+           Phase(REACH, obj, offset=(gx, gy, gz), pitch=pitch, speed=0.35, tol=0.005,
                  timeout=40, group=group),
            Phase(GRASP, obj, offset=(gx, gy, gz), grip=1.0, pitch=pitch, speed=0.2, tol=1.0,
                  hold=7, group=group, held=held)]
@@ -102,11 +102,11 @@ def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6, 
 
 
 def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_speed=0.5,
-               descend_speed=0.35, grasp_at=None, pitch=0.0):
+               grasp_at=None, pitch=0.0):
     """pick + place; `grasp_at`: a part of `obj` (a geom reference) the grasp aims at, with
     grasp_offset relative to it; `pitch`: the hand's pitch throughout."""
     return (pick(grasp_at or obj, grasp_offset, lift_z=carry_z, lift_speed=lift_speed,
-                 descend_speed=descend_speed, held=obj, pitch=pitch)
+                 held=obj, pitch=pitch)
             + place(obj, dest, offset, carry_z, carry_speed=carry_speed, pitch=pitch))
 
 
