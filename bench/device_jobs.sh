@@ -55,10 +55,12 @@ eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 200 \
     python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval
   grep -i "jit_program" "$OUT/logs/$job.log" | cut -c1-200 | head -6 ;;
 compile_opts) # XLA options for the evaluation program: compile saving vs run time, 500 episodes
-  for opts in "" "xla_gpu_autotune_level=0" "xla_llvm_disable_expensive_passes=true" \
-      "xla_backend_optimization_level=0"; do
-    TAILN=2 run "compile_eval_${opts%%=*}" 150 python bench/compile.py --program eval \
-        --scene kitchen_goal --envs 500 --top 3 --run ${opts:+--option $opts}
+  # (several options of one setting joined by "+")
+  for opts in "" "xla_gpu_autotune_level=0" \
+      "xla_gpu_enable_llvm_module_compilation_parallelism=true+xla_gpu_force_compilation_parallelism=16" \
+      "xla_llvm_disable_expensive_passes=true"; do
+    TAILN=9 run "compile_eval_${opts%%=*}" 150 python bench/compile.py --program eval \
+        --scene kitchen_goal --envs 500 --top 6 --run $(for o in ${opts//+/ }; do echo --option "$o"; done)
   done ;;
 env) TAILN=8 run env 200 python bench/env.py --envs 4096 --steps 30 ;;
 env1024) TAILN=8 run env1024 140 python bench/env.py --envs 1024 --steps 30 ;;
