@@ -148,3 +148,18 @@ def kernel_table(trace_dir, top, hlo_text=None, scopes=()):
         if unmapped:  # says why a kernel found no instruction (names, library calls)
             print_table("largest unmapped kernels [their hlo_op]", ["kernel", "ms"],
                         [[k, f"{us / 1e3:.2f}"] for k, us in unmapped.most_common(8)])
+
+
+def parse_option(text):
+    """NAME=VALUE -> (name, bool / int / float / str value) for compiler_options."""
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise SystemExit(f"--option expects NAME=VALUE, got {text!r}")
+    if value.lower() in ("true", "false"):
+        return name, value.lower() == "true"
+    for kind in (int, float):
+        try:
+            return name, kind(value)
+        except ValueError:
+            pass
+    return name, value

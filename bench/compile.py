@@ -54,21 +54,6 @@ def eval_program(env, states, ids, rngs):
     return fn, (agent.params, states, ids, rngs, jnp.asarray(limits))
 
 
-def parse_option(text):
-    """NAME=VALUE -> (name, bool / int / float / str value) for compiler_options."""
-    name, sep, value = text.partition("=")
-    if not sep or not name:
-        raise SystemExit(f"--option expects NAME=VALUE, got {text!r}")
-    if value.lower() in ("true", "false"):
-        return name, value.lower() == "true"
-    for kind in (int, float):
-        try:
-            return name, kind(value)
-        except ValueError:
-            pass
-    return name, value
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--program", default="step", choices=["step", "eval"])
@@ -81,7 +66,7 @@ def main():
     p.add_argument("--run", action="store_true",
                    help="run the compiled program once on reset states and time it")
     args = p.parse_args()
-    options = dict(parse_option(o) for o in args.option)
+    options = dict(common.parse_option(o) for o in args.option)
     env = env_lib.Env(args.scene)
     ids = jnp.resize(jnp.asarray(env.task_ids, jnp.int32), (args.envs,))
     rngs = jax.random.split(jax.random.key(0), args.envs)

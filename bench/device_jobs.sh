@@ -54,13 +54,19 @@ paper_sweep) paper /tmp/fq/paper_sweep --sweep ;;
 eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 200 \
     python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval
   grep -i "jit_program" "$OUT/logs/$job.log" | cut -c1-200 | head -6 ;;
+eval_cold_none) TAILN=10 run "$job" 200 \
+    python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval_none --option none ;;
+data) # the 1000-demonstration dataset: expert success per task before filtering, wall time
+  TAILN=32 run data 300 python -c "import sys, runpy; sys.path.insert(0, '.'); \
+import bench.jax_compat; runpy.run_module('freqfm_jax.data.generate', run_name='__main__')" \
+    --data_dir /tmp/fq/data --demos_per_task 50
+  find /tmp/fq/data -name expert_success.json -exec cp {} "$OUT/" \; ;;
 compile_opts) # XLA options for the evaluation program: compile saving vs run time, 500 episodes
-  # (several options of one setting joined by "+")
-  for opts in "" "xla_gpu_autotune_level=0" \
-      "xla_gpu_enable_llvm_module_compilation_parallelism=true+xla_gpu_force_compilation_parallelism=16" \
-      "xla_llvm_disable_expensive_passes=true"; do
+  # (COMPILE_OPTS: settings separated by spaces, a setting's options joined by "+"; none: none)
+  for opts in ${COMPILE_OPTS:-none xla_gpu_autotune_level=0 xla_llvm_disable_expensive_passes=true}; do
+    args=(); [ "$opts" != none ] && for o in ${opts//+/ }; do args+=(--option "$o"); done
     TAILN=9 run "compile_eval_${opts%%=*}" 150 python bench/compile.py --program eval \
-        --scene kitchen_goal --envs 500 --top 6 --run $(for o in ${opts//+/ }; do echo --option "$o"; done)
+        --scene kitchen_goal --envs 500 --top 6 --run "${args[@]}"
   done ;;
 env) TAILN=8 run env 200 python bench/env.py --envs 4096 --steps 30 ;;
 env1024) TAILN=8 run env1024 140 python bench/env.py --envs 1024 --steps 30 ;;

@@ -1,6 +1,7 @@
 """Evaluation wall time: every task of both suites x N episodes, policy in the loop, compile included.
 
     python bench/eval.py [--episodes 50] [--guidance stb] [--bundle DIR] [--compile_cache DIR]
+        [--option NAME=VALUE ... | --option none]
 
 Without --bundle, the default model of configs/libero.py is trained for 2 steps on the synthetic
 dataset and exported, so the figure is the evaluation's, not a policy's: an untrained policy
@@ -9,6 +10,8 @@ reset + compile time and the rollout time, and control steps per second with the
 a 10-step chunk every 5 steps (executed env steps / rollout seconds). Without --compile_cache
 every program compiles (the cold figure); run twice with the same --compile_cache DIR for the
 figure a user sees from the second evaluation on (eval.py keeps the cache by default).
+`--option` compiles the rollout programs with these XLA options instead of the backend's
+`rollout.COMPILER_OPTIONS` (`none`: with none).
 """
 import argparse
 import os
@@ -20,6 +23,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from bench import jax_compat  # noqa: F401  (before flax)
+import jax
 from bench import common
 from bench.train_step import load_config
 
@@ -45,12 +49,20 @@ def main():
     p.add_argument("--bundle", default=None)
     p.add_argument("--compile_cache", default="",
                    help="JAX persistent compilation cache directory ('' : off, a cold run)")
+    p.add_argument("--option", action="append", default=None, metavar="NAME=VALUE",
+                   help="XLA option for the rollout programs instead of rollout.COMPILER_OPTIONS "
+                        "(repeatable; 'none': no options)")
     args = p.parse_args()
     if args.compile_cache:
         from freqfm_jax import compile_cache
 
         compile_cache.enable(args.compile_cache)
-    from freqfm_jax.evaluation import pipeline
+    from freqfm_jax.evaluation import pipeline, rollout
+
+    if args.option is not None:
+        rollout.COMPILER_OPTIONS[jax.default_backend()] = dict(
+            common.parse_option(o) for o in args.option if o != "none")
+    print(f"rollout compiler options: {rollout.compiler_options()}")
 
     bundle = args.bundle or untrained_bundle(tempfile.mkdtemp())
     events = []
@@ -83,10 +95,11 @@ def main():
         return "-"
     common.print_table(
         "evaluation by scene (trace + lower and XLA compile run in a thread while the reset runs)",
-        ["scene", "env build s", "reset + compile s", "trace + lower s", "XLA compile s",
-         "reset s", "rollout s"],
+        ["scene", "env build s", "reset + compile s", "waited to trace s", "trace + lower s",
+         "XLA compile s", "reset s", "rollout s"],
         [[scene, seconds(scene, r"env built in ([\d.]+) s"), f"{at['ready'] - at['reset']:.1f}",
-          seconds(scene, r"trace \+ lower ([\d.]+) s"), seconds(scene, r"XLA compile ([\d.]+) s"),
+          seconds(scene, r"waited ([\d.]+) s to trace"), seconds(scene, r"trace \+ lower ([\d.]+) s"),
+          seconds(scene, r"XLA compile ([\d.]+) s"),
           seconds(scene, r"reset ([\d.]+) s alongside"), f"{at['done'] - at['running']:.1f}"]
          for scene, at in rows])
     print(f"\n{common.device_name()}: {len(summary['tasks'])} tasks x {args.episodes} episodes "

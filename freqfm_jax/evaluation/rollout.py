@@ -22,9 +22,12 @@ rollout (agent init + lax.scan over control steps of (agent act, env step)) is o
 scene and agent key, with the agent's params traced, so sweeps and new weights reuse it; it
 compiles from the reset's output shapes while the reset compiles and runs.
 On an accelerator the scenes run in threads (`scene_workers`): a scene's compile, CPU-bound and
-most of an evaluation's wall time, overlaps the other scenes' compiles and rollouts.
+most of an evaluation's wall time, overlaps the other scenes' compiles and rollouts. Their
+tracing (Python, under the GIL) takes turns, so the first scene's XLA compile starts as soon as
+its own trace is done instead of after both.
 """
 import concurrent.futures
+import threading
 import time
 from typing import NamedTuple, Optional
 
@@ -39,6 +42,11 @@ from freqfm_jax.sim import tasks as tasks_lib
 NUM_WAIT_STEPS = 10  # openpi's num_steps_wait
 NOOP_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # zero delta pose, gripper open
 REPLAN_EVERY = 5  # openpi's replan_steps
+# XLA options for the rollout programs alone, by backend (`compiler_options`). bench/compile.py
+# --program eval --option, NVIDIA H100, kitchen_goal x 500 episodes (bench/RESULTS.md, session 8):
+# LLVM's expensive passes off cut the compile 43.3 -> 33.9 s and left the run at 6.19 -> 6.20 s;
+# autotuning off (xla_gpu_autotune_level=0) cut it to 35.2 s but ran 3x slower.
+COMPILER_OPTIONS = {"gpu": {"xla_llvm_disable_expensive_passes": True}}
 
 
 class Rollouts(NamedTuple):
@@ -114,7 +122,13 @@ def select_tasks(suites=None, tasks=None) -> list:
 
 _RESETS = {}
 _PROGRAMS = {}
+_TRACE_LOCK = threading.Lock()  # one scene traces at a time (see the module docstring)
 _COMPILED = {}  # (id(program), B) -> (program, compiled): sweeps reuse one executable
+
+
+def compiler_options() -> dict:
+    """The XLA options a rollout program compiles with on the default backend (COMPILER_OPTIONS)."""
+    return dict(COMPILER_OPTIONS.get(jax.default_backend(), {}))
 
 
 def _reset_fn(env):
@@ -220,9 +234,11 @@ def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
 
         def build():
             t = time.perf_counter()
-            lowered = fn.lower(agent.params, abstract, ids, rngs, limits)
+            with _TRACE_LOCK:
+                split["wait"], t = time.perf_counter() - t, time.perf_counter()
+                lowered = fn.lower(agent.params, abstract, ids, rngs, limits)
             split["lower"], t = time.perf_counter() - t, time.perf_counter()
-            compiled = lowered.compile()
+            compiled = lowered.compile(compiler_options=compiler_options() or None)
             split["compile"] = time.perf_counter() - t
             return compiled
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
@@ -231,7 +247,8 @@ def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
             states = jax.block_until_ready(reset(rngs, ids))
             split["reset"] = time.perf_counter() - t
             _COMPILED[compiled_key] = (fn, job.result())
-        detail = (f": trace + lower {split['lower']:.1f} s, XLA compile {split['compile']:.1f} s "
+        detail = (f": waited {split['wait']:.1f} s to trace, trace + lower {split['lower']:.1f} s, "
+                  f"XLA compile {split['compile']:.1f} s "
                   f"(persistent cache hits included), reset {split['reset']:.1f} s alongside")
     else:
         states, detail = reset(rngs, ids), ""
