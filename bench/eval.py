@@ -98,7 +98,8 @@ def main():
         ["scene", "env build s", "reset + compile s", "waited to trace s", "trace + lower s",
          "XLA compile s", "reset s", "rollout s"],
         [[scene, seconds(scene, r"env built in ([\d.]+) s"), f"{at['ready'] - at['reset']:.1f}",
-          seconds(scene, r"waited ([\d.]+) s to trace"), seconds(scene, r"trace \+ lower ([\d.]+) s"),
+          seconds(scene, r"waited ([\d.]+) s to trace"),
+          seconds(scene, r"trace \+ lower ([\d.]+) s"),
           seconds(scene, r"XLA compile ([\d.]+) s"),
           seconds(scene, r"reset ([\d.]+) s alongside"), f"{at['done'] - at['running']:.1f}"]
          for scene, at in rows])

@@ -96,6 +96,21 @@ def test_wait_steps_then_stop_at_first_success(counter_rollouts):
     np.testing.assert_array_equal(r.videos[0][3][-1], [5])
 
 
+def test_rollout_programs_compile_with_the_backends_options(monkeypatch):
+    # The CPU compiles with none (no gain measured there); options set for the backend reach the
+    # rollout program's XLA compile: an unknown one fails there, naming itself.
+    backend = jax.default_backend()
+    if backend == "cpu":
+        assert rollout_lib.compiler_options() == {}
+    monkeypatch.setitem(rollout_lib.COMPILER_OPTIONS, backend, {"xla_no_such_option": True})
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        rollout_lib.rollout_scene(CounterEnv(), constant_agent(), [0], [1], max_steps=2)
+    monkeypatch.setitem(rollout_lib.COMPILER_OPTIONS, backend,
+                        {"xla_llvm_disable_expensive_passes": True})
+    r = rollout_lib.rollout_scene(CounterEnv(), constant_agent(), [0], [1], max_steps=2)
+    assert r.length.tolist() == [2 + rollout_lib.NUM_WAIT_STEPS]
+
+
 def test_summary_rows(counter_rollouts):
     s = metrics.summarize(counter_rollouts)
     assert [row["task_id"] for row in s["tasks"]] == [0, 1]

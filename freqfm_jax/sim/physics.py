@@ -23,7 +23,7 @@ CONTROL_DT = SUBSTEPS * TIMESTEP  # s, 0.05
 
 # --- Solver ------------------------------------------------------------------------------------
 INTEGRATOR = "implicitfast"  # stable with stiff position actuators at 5 and 10 ms
-SOLVER = "Newton"
+SOLVER = "Newton"  # CG at these 5 iterations drops every grasp (bench/RESULTS.md, session 8)
 # Few: Newton converges fast. Under a GPU vmap every env runs all line-search iterations, so
 # 8 -> 4 trims the solver there (on the CPU the gain is within noise; experts unchanged). Fewer
 # solver iterations hurt the bowl grasps (4 / 5: task 6 5 / 8; 3 / 4: tasks 7, 9 1 / 8).
