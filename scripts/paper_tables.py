@@ -12,6 +12,8 @@ OUT/runs/<variant>_<backbone>_s<seed>/ (checkpoints, export/, metrics.jsonl) and
 exported policy with `freqfm_jax.evaluation.pipeline.run` under the guidance its variant's config
 sets (freqfm: stb, temporal: none, ...; flow.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm
 policy is also evaluated with standard CFG at the same lambda0 (eval_cfg/) for the jerk table.
+Variants that train identical weights share one policy: no_budget (FreqFM sampled with standard
+CFG) reads freqfm's runs/freqfm_<backbone>_s<seed>/, trained there if no earlier command did.
 The guidance scales are the config's sampling.lambda0 / beta, or with --sweep (the paper's
 protocol) selected per guided policy on the validation split: lambda0 first, at beta = inf, then
 beta (freqfm_jax/evaluation/sweep.py, inside eval_stb/); standard CFG reuses that lambda0.
@@ -329,45 +331,59 @@ def make_plan(args):
     from freqfm_jax.evaluation import rollout as rollout_lib
 
     out = os.path.abspath(args.out)
-    runs, selection = [], None
-    for variant in variants:
-        for backbone in backbones:
-            for seed in seeds:
-                cfg = module.get_config(f"{variant},{backbone}")
-                apply_overrides(cfg, args.overrides)
-                cfg.seed = seed
-                if args.steps is not None:
-                    cfg.train.steps = args.steps
-                cfg.resume = True  # start fresh, or continue a killed run from its checkpoint
-                cfg.eval.final_episodes = 0  # not the loop's own test run: ours, per guidance
-                run_dir = os.path.join(out, "runs", f"{variant}_{backbone}_s{seed}")
-                cfg.train.workdir = run_dir
-                try:
-                    config_lib.validate(cfg)
-                    suites = (_list(args.suites) if args.suites is not None
-                              else list(cfg.eval.suites))
-                    tasks = (_list(args.tasks) if args.tasks is not None
-                             else list(cfg.eval.tasks))
-                    task_ids = rollout_lib.select_tasks(suites or None, tasks or None)
-                    rollout_lib.check_selection(task_ids, args.episodes, args.split)
-                    pipeline.check_settings(cfg.sampling.guidance, cfg.sampling.lambda0,
-                                            cfg.sampling.beta, cfg.sampling.num_steps,
-                                            cfg.eval.max_steps or None, 0,
-                                            rollout_lib.REPLAN_EVERY)
-                    if not cfg.train.export:
-                        raise ValueError("config field 'train.export': the evaluations read "
-                                         "the exported bundle; keep it True")
-                except ValueError as e:
-                    raise UsageError(str(e)) from None
-                sel = {"task_ids": task_ids, "episodes_per_task": args.episodes,
-                       "split": args.split, "max_steps": int(cfg.eval.max_steps) or None}
-                if selection is not None and sel != selection:
-                    raise UsageError(f"the evaluation selection differs between runs ({sel} vs "
-                                     f"{selection}); give --tasks / --suites explicitly")
-                selection = sel
-                runs.append(Run(variant, backbone, seed, cfg, run_dir, sel, _json(sweep)))
-    for run in runs:  # a different run already on disk under the same name: refuse, lose nothing
-        for name in ("spec.json", "result.json"):
+    selection = None
+
+    def build(variant, backbone, seed):
+        nonlocal selection
+        cfg = module.get_config(f"{variant},{backbone}")
+        apply_overrides(cfg, args.overrides)
+        cfg.seed = seed
+        if args.steps is not None:
+            cfg.train.steps = args.steps
+        cfg.resume = True  # start fresh, or continue a killed run from its checkpoint
+        cfg.eval.final_episodes = 0  # not the loop's own test run: ours, per guidance
+        run_dir = os.path.join(out, "runs", f"{variant}_{backbone}_s{seed}")
+        cfg.train.workdir = run_dir
+        try:
+            config_lib.validate(cfg)
+            suites = _list(args.suites) if args.suites is not None else list(cfg.eval.suites)
+            tasks = _list(args.tasks) if args.tasks is not None else list(cfg.eval.tasks)
+            task_ids = rollout_lib.select_tasks(suites or None, tasks or None)
+            rollout_lib.check_selection(task_ids, args.episodes, args.split)
+            pipeline.check_settings(cfg.sampling.guidance, cfg.sampling.lambda0,
+                                    cfg.sampling.beta, cfg.sampling.num_steps,
+                                    cfg.eval.max_steps or None, 0, rollout_lib.REPLAN_EVERY)
+            if not cfg.train.export:
+                raise ValueError("config field 'train.export': the evaluations read "
+                                 "the exported bundle; keep it True")
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        sel = {"task_ids": task_ids, "episodes_per_task": args.episodes,
+               "split": args.split, "max_steps": int(cfg.eval.max_steps) or None}
+        if selection is not None and sel != selection:
+            raise UsageError(f"the evaluation selection differs between runs ({sel} vs "
+                             f"{selection}); give --tasks / --suites explicitly")
+        selection = sel
+        return Run(variant, backbone, seed, cfg, run_dir, sel, _json(sweep))
+
+    runs = [build(v, b, s) for v in variants for b in backbones for s in seeds]
+    # Variants that differ only in inference switches (no_budget is freqfm sampled with plain
+    # CFG) train identical weights: one policy, trained in the directory of the first variant in
+    # config_lib.VARIANTS order that trains them, whether or not this plan names it (so plans of
+    # separate calls share it too), and evaluated under each guidance.
+    def training(run):
+        return json.dumps({k: v for k, v in run.spec["train_config"].items() if k != "variant"},
+                          sort_keys=True)
+    by_name = {run.name: run for run in runs}
+    for run in runs:
+        for variant in config_lib.VARIANTS[:config_lib.VARIANTS.index(run.variant)]:
+            name = f"{variant}_{run.backbone}_s{run.seed}"
+            source = by_name.get(name) or build(variant, run.backbone, run.seed)
+            if training(source) == training(run):
+                run.trained_by = by_name.setdefault(name, source)
+                break
+    for run in by_name.values():  # a different run already on disk under the same name: refuse,
+        for name in ("spec.json", "result.json"):  # lose nothing
             if os.path.exists(run.path(name)):
                 saved = _read(run.path(name))
                 saved = saved["spec"] if name == "result.json" else saved
@@ -379,15 +395,6 @@ def make_plan(args):
     order = {v: i for i, v in enumerate(variants)}
     runs.sort(key=lambda r: (r.variant not in MAIN_VARIANTS, seeds.index(r.seed),
                              backbones.index(r.backbone), order[r.variant]))
-    # Variants that differ only in inference switches (no_budget is freqfm sampled with plain
-    # CFG) train identical weights: train once, evaluate that policy under each guidance.
-    first_of = {}
-    for run in runs:
-        train_cfg = {k: v for k, v in run.spec["train_config"].items() if k != "variant"}
-        key = json.dumps(train_cfg, sort_keys=True)
-        run.trained_by = first_of.setdefault(key, run)
-        if run.trained_by is run:
-            run.trained_by = None
     runs.sort(key=lambda r: r.trained_by is not None)  # stable: shared runs after their source
     return runs, {"variants": variants, "backbones": backbones, "seeds": seeds,
                   "selection": selection, "sweep": _json(sweep)}

@@ -154,6 +154,22 @@ def test_no_budget_reuses_the_freqfm_policy_and_its_cfg_evaluation(produced, mon
 
 
 @pytest.mark.slow
+def test_a_plan_without_freqfm_still_reuses_its_policy_for_no_budget(produced, tmp_path,
+                                                                     monkeypatch):
+    out, data, _, saved = produced
+    copy = str(tmp_path / "results")
+    shutil.copytree(out, copy)
+    shutil.rmtree(os.path.join(copy, "runs", "no_budget_pi0_s0"), ignore_errors=True)
+    refuse_work(monkeypatch)  # freqfm's policy and its CFG evaluation are on disk under its name
+    again = paper_tables.main(argv(copy, data, variants="temporal,no_budget"))
+    assert sorted(again["runs"]) == ["no_budget_pi0_s0", "temporal_pi0_s0"]
+    run, source = again["runs"]["no_budget_pi0_s0"], saved["runs"]["freqfm_pi0_s0"]
+    assert run["train"] == source["train"]
+    assert run["evals"]["cfg"]["summary"] == source["evals"]["cfg"]["summary"]
+    assert not os.path.exists(os.path.join(copy, "runs", "no_budget_pi0_s0", "export"))
+
+
+@pytest.mark.slow
 def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_path,
                                                                  monkeypatch):
     out, data, _, saved = produced
