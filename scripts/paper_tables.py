@@ -135,27 +135,26 @@ def _list(text):
     return [x.strip() for x in text.split(",") if x.strip()]
 
 
-def _ints(flag, text):
+def _distinct(flag, text, kind, what):
+    """A comma list of distinct `kind` values (`what`: their name in the error)."""
     try:
-        values = [int(x) for x in text.split(",") if x.strip()]
+        values = [kind(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise UsageError(f"{flag}: expected integers separated by commas, got {text!r}") from None
+        raise UsageError(f"{flag}: expected {what} separated by commas, got {text!r}") from None
     if not values or len(set(values)) != len(values):
-        raise UsageError(f"{flag}: expected distinct integers, got {text!r}")
+        raise UsageError(f"{flag}: expected distinct {what}, got {text!r}")
     return values
+
+
+def _ints(flag, text):
+    return _distinct(flag, text, int, "integers")
 
 
 def _scales(flag, text, default):
     """A --sweep grid: distinct numbers (their ranges: agents.check_guidance_scales)."""
     if text is None:
         return [float(x) for x in default]
-    try:
-        values = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise UsageError(f"{flag}: expected numbers separated by commas, got {text!r}") from None
-    if not values or len(set(values)) != len(values):
-        raise UsageError(f"{flag}: expected distinct numbers, got {text!r}")
-    return values
+    return _distinct(flag, text, float, "numbers")
 
 
 def parse_value(field, text, old):

@@ -32,6 +32,13 @@ def argv(out, data, steps=STEPS, variants="temporal,freqfm", extra=()):
             "--eval_workers", "0", *extra]  # XLA:CPU aborted compiling in a worker thread (CI)
 
 
+def copy_results(out, tmp_path):
+    """A copy of the fixture's results dir that a test may change."""
+    copy = str(tmp_path / "results")
+    shutil.copytree(out, copy)
+    return copy
+
+
 def refuse_work(monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("trained or evaluated although nothing was to do")
@@ -157,8 +164,7 @@ def test_no_budget_reuses_the_freqfm_policy_and_its_cfg_evaluation(produced, mon
 def test_a_plan_without_freqfm_still_reuses_its_policy_for_no_budget(produced, tmp_path,
                                                                      monkeypatch):
     out, data, _, saved = produced
-    copy = str(tmp_path / "results")
-    shutil.copytree(out, copy)
+    copy = copy_results(out, tmp_path)
     shutil.rmtree(os.path.join(copy, "runs", "no_budget_pi0_s0"), ignore_errors=True)
     refuse_work(monkeypatch)  # freqfm's policy and its CFG evaluation are on disk under its name
     again = paper_tables.main(argv(copy, data, variants="temporal,no_budget"))
@@ -173,8 +179,7 @@ def test_a_plan_without_freqfm_still_reuses_its_policy_for_no_budget(produced, t
 def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_path,
                                                                  monkeypatch):
     out, data, _, saved = produced
-    copy = str(tmp_path / "results")
-    shutil.copytree(out, copy)
+    copy = copy_results(out, tmp_path)
     refuse_work(monkeypatch)  # no_source is planned but not finished: left out, not trained
     again = paper_tables.main(argv(copy, data, variants="temporal,freqfm,no_source",
                                    extra=("--tables_only",)))
@@ -192,8 +197,7 @@ def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_p
 def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
         produced, tmp_path, monkeypatch):
     out, data, _, saved = produced
-    copy = str(tmp_path / "results")
-    shutil.copytree(out, copy)
+    copy = copy_results(out, tmp_path)
     monkeypatch.setattr(loop, "train", lambda *a, **k: pytest.fail("trained a finished run"))
     sweep_argv = argv(copy, data, extra=("--sweep", "--lambda0s", "1,0", "--betas", "0.5,inf"))
     record = paper_tables.main(sweep_argv)
