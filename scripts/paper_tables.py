@@ -25,7 +25,8 @@ their eval_<guidance>/).
 
 Writes OUT/main.md (temporal vs FreqFM per backbone, success per suite and overall, delta over
 the paired temporal baseline), OUT/ablations.md, OUT/jerk.md (standard CFG vs STB-CFG at equal
-lambda0 for the FreqFM policy), with --sweep OUT/sweep.md (validation success over the grids),
+lambda0 for the FreqFM policy), with --sweep OUT/sweep.md and OUT/sweep.png (validation success
+over the grids),
 and OUT/results.json (every raw number, the command, the commit, seeds, steps, date); the tables
 are rewritten after every finished run. --tables_only writes them from the finished runs of the
 plan (e.g. made by several commands) and trains nothing.
@@ -681,6 +682,21 @@ def jerk_markdown(record, tables):
         "mean ± sd over seeds when several. Success: % [95% Wilson interval].\n")
 
 
+def _swept_policies(record, backbone):
+    """(variant, seed, sweep) of every finished swept policy of one backbone, in plan order."""
+    for v in record["plan"]["variants"]:
+        for seed in record["plan"]["seeds"]:
+            r = record["runs"].get(f"{v}_{backbone}_s{seed}")
+            ev = r and r["evals"].get("stb")
+            if ev and "sweep" in ev:
+                yield v, seed, ev["sweep"]
+
+
+def _variant_label(variant, backbone):
+    return (ABLATION_LABELS.get(variant, variant).format(bb=BACKBONE_LABELS[backbone])
+            .replace("&emsp;", ""))
+
+
 def sweep_markdown(record, tables):
     """Validation success (%) of every swept policy at each lambda0 (stage 1, beta = inf) and
     each beta (stage 2, at the chosen lambda0); * marks the choice."""
@@ -690,19 +706,13 @@ def sweep_markdown(record, tables):
             + [f"β = {x}" if isinstance(x, str) else f"β = {x:g}" for x in grids["betas"]])
     for bb in record["plan"]["backbones"]:
         rows = []
-        for v in record["plan"]["variants"]:
-            for seed in record["plan"]["seeds"]:
-                r = record["runs"].get(f"{v}_{bb}_s{seed}")
-                ev = r and r["evals"].get("stb")
-                if not ev or "sweep" not in ev:
-                    continue
-                sw, cells = ev["sweep"], []
-                for stage, key in (("lambda0", "lambda0"), ("beta", "beta")):
-                    for row in sw[stage]:
-                        mark = "*" if row[key] == sw["selected"][key] else ""
-                        cells.append(f"{100 * row['success_rate']:.1f}{mark}")
-                rows.append([ABLATION_LABELS.get(v, v).format(bb=BACKBONE_LABELS[bb])
-                             .replace("&emsp;", ""), str(seed)] + cells)
+        for v, seed, sw in _swept_policies(record, bb):
+            cells = []
+            for stage, key in (("lambda0", "lambda0"), ("beta", "beta")):
+                for row in sw[stage]:
+                    mark = "*" if row[key] == sw["selected"][key] else ""
+                    cells.append(f"{100 * row['success_rate']:.1f}{mark}")
+            rows.append([_variant_label(v, bb), str(seed)] + cells)
         text += f"## {BACKBONE_LABELS[bb]}\n\n" + (
             report.markdown_table(head, rows) if rows else "no swept run finished yet\n") + "\n"
     return text + (
@@ -711,6 +721,55 @@ def sweep_markdown(record, tables):
         "Standard CFG evaluations (jerk.md, w/o Transport Budget) use the same λ0. "
         f"Validation split, {record['plan']['selection']['episodes_per_task']} episodes per "
         "task.\n")
+
+
+def _scale_order(scale):
+    return float("inf") if scale == "inf" else float(scale)  # beta = inf (standard CFG) last
+
+
+def sweep_figure(record, path):
+    """sweep.md as a PNG: validation success against lambda0 (stage 1, beta = inf) and against
+    beta at the chosen lambda0 (stage 2), one line per swept policy, each choice ringed. Returns
+    the matplotlib Figure, or None when no swept policy has finished. The two stages of a backbone
+    share their y axis, so a flat beta row looks flat."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    backbones = [bb for bb in record["plan"]["backbones"] if any(_swept_policies(record, bb))]
+    if not backbones:
+        return None
+    betas = sorted({r["beta"] for bb in backbones for _, _, sw in _swept_policies(record, bb)
+                    for r in sw["beta"]}, key=_scale_order)
+    several_seeds = len(record["plan"]["seeds"]) > 1
+    fig = Figure(figsize=(11.0, 3.8 * len(backbones)))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(backbones), 2, squeeze=False, sharey="row")
+    for (lam_ax, beta_ax), bb in zip(axes, backbones):
+        for i, (v, seed, sw) in enumerate(_swept_policies(record, bb)):
+            style = {"color": f"C{i % 10}"}
+            label = _variant_label(v, bb) + (f", seed {seed}" if several_seeds else "")
+            for ax, stage, x_of in ((lam_ax, "lambda0", float),
+                                    (beta_ax, "beta", betas.index)):
+                rows = sorted(sw[stage], key=lambda r: _scale_order(r[stage]))
+                ax.plot([x_of(r[stage]) for r in rows], [100 * r["success_rate"] for r in rows],
+                        "o-", label=label, **style)
+                chosen = next(r for r in rows if r[stage] == sw["selected"][stage])
+                ax.plot([x_of(chosen[stage])], [100 * chosen["success_rate"]], "o", ms=13,
+                        mfc="none", mew=1.5, **style)
+        lam_ax.set(xlabel="λ0 (stage 1, β = ∞)", ylabel="validation success %",
+                   title=f"{BACKBONE_LABELS[bb]}: guidance strength")
+        beta_ax.set(xlabel="β (stage 2, at the chosen λ0)", ylabel="validation success %",
+                    title=f"{BACKBONE_LABELS[bb]}: transport budget")
+        beta_ax.set_xticks(range(len(betas)),
+                           ["∞ (CFG)" if b == "inf" else f"{b:g}" for b in betas])
+        beta_ax.legend(fontsize=7)
+        for ax in (lam_ax, beta_ax):
+            ax.grid(True, alpha=0.3)
+    fig.suptitle(f"Guidance scales selected on the validation split (ringed; "
+                 f"{record['plan']['selection']['episodes_per_task']} episodes per task)")
+    fig.tight_layout()
+    fig.savefig(os.fspath(path), format="png", dpi=100)
+    return fig
 
 
 def write_outputs(out, record):
@@ -723,6 +782,12 @@ def write_outputs(out, record):
     for name, fn in writers:
         with open(os.path.join(out, name), "w") as f:
             f.write(fn(record, record["tables"]))
+    if record["plan"].get("sweep"):
+        try:
+            sweep_figure(record, os.path.join(out, "sweep.png"))
+        except ImportError:
+            print("[paper_tables] no matplotlib: sweep.png not drawn "
+                  "(pip install 'freqfm-jax[plot]')", flush=True)
     tmp = os.path.join(out, ".results.json.tmp")
     with open(tmp, "w") as f:
         json.dump(report.json_plain(record), f, indent=2)

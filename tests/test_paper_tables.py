@@ -222,6 +222,17 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
     assert [c.endswith("*") for c in cells[2:4]] == [best == 1.0, best == 0.0]
     assert sum(c.endswith("*") for c in cells[4:]) == 1
     assert f"λ0 = {best:g} (selected on the validation split)" in _md(copy, "jerk.md")
+    # sweep.png draws the same numbers: stage 1 by lambda0, stage 2 by beta with inf last.
+    with open(os.path.join(copy, "sweep.png"), "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+    lam_ax, beta_ax = paper_tables.sweep_figure(record, tmp_path / "sweep.png").axes
+    (lam_x, lam_y), (ring_x, ring_y) = [(list(ln.get_xdata()), list(ln.get_ydata()))
+                                        for ln in lam_ax.lines]
+    assert lam_x == [0.0, 1.0] and lam_y == [100 * rates[0.0], 100 * rates[1.0]]
+    assert ring_x == [best] and ring_y == [100 * rates[best]]
+    beta_rates = [100 * r["success_rate"] for r in sw["beta"]]  # grid 0.5, inf
+    assert list(beta_ax.lines[0].get_ydata()) == beta_rates
+    assert [t.get_text() for t in beta_ax.get_xticklabels()] == ["0.5", "∞ (CFG)"]
     assert "selected on the validation split (sweep.md)" in _md(copy, "main.md")
     # A rerun does nothing; without --sweep the swept evaluations do not stand in.
     refuse_work(monkeypatch)
