@@ -150,11 +150,12 @@ def kernel_table(trace_dir, top, hlo_text=None, scopes=()):
                         [[k, f"{us / 1e3:.2f}"] for k, us in unmapped.most_common(8)])
 
 
-def parse_option(text):
-    """NAME=VALUE -> (name, bool / int / float / str value) for compiler_options."""
+def parse_option(text, flag="--option"):
+    """NAME=VALUE -> (name, bool / int / float / str value): XLA compiler_options (--option),
+    MjOption fields (--opt)."""
     name, sep, value = text.partition("=")
     if not sep or not name:
-        raise SystemExit(f"--option expects NAME=VALUE, got {text!r}")
+        raise SystemExit(f"{flag} expects NAME=VALUE, got {text!r}")
     if value.lower() in ("true", "false"):
         return name, value.lower() == "true"
     for kind in (int, float):

@@ -69,6 +69,15 @@ compile_opts) # XLA options for the evaluation program: compile saving vs run ti
         --scene kitchen_goal --envs 500 --top 6 --run "${args[@]}"
   done ;;
 env) TAILN=8 run env 200 python bench/env.py --envs 4096 --steps 30 ;;
+env_opts|experts_opts) # MuJoCo solver options (ENV_OPTS as COMPILE_OPTS; default none and
+  # ls_iterations=2): env throughput at 4096 envs on kitchen_table, or the experts' success
+  for opts in ${ENV_OPTS:-none ls_iterations=2}; do
+    args=(); [ "$opts" != none ] && for o in ${opts//+/ }; do args+=(--opt "$o"); done
+    if [ "$job" = env_opts ]; then TAILN=5 run "env_${opts//[=+]/_}" 120 python bench/env.py \
+        --envs 4096 --steps 30 --scenes kitchen_table "${args[@]}"
+    else TAILN=24 run "experts_${opts//[=+]/_}" 150 python bench/experts.py --seeds 16 "${args[@]}"
+    fi
+  done ;;
 env1024) TAILN=8 run env1024 140 python bench/env.py --envs 1024 --steps 30 ;;
 profile_env) TAILN=40 run profile_env 150 python bench/profile_env.py --envs 4096 ;;
 step) TAILN=8 run step_k1 100 python bench/train_step.py --batch 256 --variants freqfm \

@@ -1,10 +1,13 @@
 """MJX env throughput with a stand-in policy, and the compile time of a batched episode rollout.
 
     python bench/env.py [--envs 1024 4096] [--steps 100] [--scenes kitchen_table kitchen_goal]
+        [--opt ls_iterations=2 ...]
 
 The stand-in policy is a fixed random linear map of the proprio state plus noise (no network),
 so the figure is the simulator's: control steps/s = envs x steps / wall time, each control step
-being SUBSTEPS physics steps, IK included.
+being SUBSTEPS physics steps, IK included. `--opt NAME=VALUE` replaces a MuJoCo solver option
+of physics.py (a field of mujoco.MjOption) for the run: with `bench/experts.py --opt` the same
+setting's expert success, to weigh a solver setting's speed against its grasps.
 """
 import argparse
 import os
@@ -47,10 +50,13 @@ def main():
     p.add_argument("--envs", type=int, nargs="+", default=[1024, 4096])
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--scenes", nargs="+", default=["kitchen_table", "kitchen_goal"])
+    p.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
+                   help="a MuJoCo solver option replacing physics.py's, e.g. ls_iterations=2")
     args = p.parse_args()
+    options = dict(common.parse_option(o, "--opt") for o in args.opt)
     rows = []
     for scene in args.scenes:
-        env = env_lib.Env(scene)
+        env = env_lib.Env(scene, physics_options=options)
         ids = jnp.asarray(env.task_ids, jnp.int32)
         for n in args.envs:
             task_ids = jnp.resize(ids, (n,))
@@ -65,8 +71,8 @@ def main():
                          f"{med:.2f}", f"{n * args.steps / med:,.0f}", f"{float(diverged):.3f}"])
             print(rows[-1], flush=True)
     common.print_table(
-        f"MJX env, stand-in linear policy, {physics.SUBSTEPS} substeps of {physics.TIMESTEP} s, "
-        f"{common.device_name()}",
+        f"MJX env, stand-in linear policy, {physics.SUBSTEPS} substeps of {physics.TIMESTEP} s"
+        f"{''.join(f', {k}={v}' for k, v in options.items())}, {common.device_name()}",
         ["scene", "nv", "envs", "steps", "compile s", "rollout s", "control steps/s",
          "diverged"], rows)
 

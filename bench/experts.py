@@ -1,8 +1,9 @@
 """Scripted-expert success rate per task (before filtering), batched on device, one program a scene.
 
-    python bench/experts.py [--seeds 16]
+    python bench/experts.py [--seeds 16] [--opt ls_iterations=2 ...]
 
 For each failed episode the expert's phase at the end says which skill stage it stalled in.
+`--opt NAME=VALUE` replaces a MuJoCo solver option of physics.py, as in bench/env.py.
 """
 import argparse
 import collections
@@ -25,10 +26,13 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, default=16)
     p.add_argument("--scenes", nargs="+", default=["kitchen_table", "kitchen_goal"])
+    p.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
+                   help="a MuJoCo solver option replacing physics.py's, e.g. ls_iterations=2")
     args = p.parse_args()
+    options = dict(common.parse_option(o, "--opt") for o in args.opt)
     rows = []
     for scene in args.scenes:
-        env = env_lib.Env(scene)
+        env = env_lib.Env(scene, physics_options=options)
         ts = [tasks.get(i) for i in env.task_ids]
         task_ids = np.repeat([t.id for t in ts], args.seeds)
         seeds = np.concatenate([tasks.seeds(t.id, "demo", args.seeds) for t in ts])
@@ -45,7 +49,8 @@ def main():
                          dict(stalls) or "-"])
         print(f"{scene}: {len(task_ids)} episodes x {max_steps} steps in {wall:.1f} s "
               f"(compile included)", flush=True)
-    common.print_table(f"scripted experts, {args.seeds} demo seeds per task, "
+    common.print_table(f"scripted experts, {args.seeds} demo seeds per task"
+                       f"{''.join(f', {k}={v}' for k, v in options.items())}, "
                        f"{common.device_name()}",
                        ["task", "suite", "instruction", "success", "mean length",
                         "final phase of failures"], rows)

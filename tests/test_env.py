@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from freqfm_jax import embodiment
-from freqfm_jax.sim import batching, controller, env as env_lib, robot
+from freqfm_jax.sim import batching, controller, env as env_lib, physics, robot
 
 pytestmark = pytest.mark.slow  # one ~60-90 s MJX compile on a 2-core CPU, shared below
 
@@ -140,3 +140,17 @@ def test_diverging_env_is_frozen_and_isolated(rollout):
     np.testing.assert_array_equal(np.asarray(p2.data.qpos[3]), np.asarray(p1.data.qpos[3]))
     assert bool(p2.info["diverged"][3]) and bool(p2.done[3])
     assert not np.any(np.asarray(p2.info["diverged"][:3]))
+
+
+def test_physics_options_replace_the_solver_settings_of_one_env_only():
+    default = env_lib.Env("empty")
+    fewer = env_lib.Env("empty", physics_options={"ls_iterations": 2, "iterations": 3})
+    assert (fewer.mjx_model.opt.ls_iterations, fewer.mjx_model.opt.iterations) == (2, 3)
+    assert (default.mjx_model.opt.ls_iterations, default.mjx_model.opt.iterations) == (
+        physics.LS_ITERATIONS, physics.SOLVER_ITERATIONS)
+    assert env_lib.Env("empty").model.opt.ls_iterations == physics.LS_ITERATIONS
+    for options, message in (({"timestep": 0.0125}, "'timestep' cannot be overridden"),
+                             ({"ls_iteration": 2}, "unknown physics option 'ls_iteration'"),
+                             ({"ls_iterations": "two"}, "'ls_iterations': 'two' is not a int")):
+        with pytest.raises(ValueError, match=message):
+            env_lib.Env("empty", physics_options=options)

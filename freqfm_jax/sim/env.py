@@ -9,7 +9,8 @@ predicates and object slots in `freqfm_jax.sim.tasks`), never a Python branch. A
 (non-finite or huge qpos / qvel) is marked done, failed and frozen: its data stops advancing and
 holds its last good qpos with zero velocity, so it never poisons its batch.
 """
-from typing import Optional, Sequence
+import copy
+from typing import Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -49,14 +50,35 @@ def _sanitize(tree):
     return jax.tree_util.tree_map(fix, tree)
 
 
+def _override_options(model, options):
+    """Set MjOption fields (e.g. {"ls_iterations": 2}) on `model` in place; the timestep is not
+    one of them: physics.SUBSTEPS ties it to the 20 Hz control."""
+    for name, value in options.items():
+        if name == "timestep":
+            raise ValueError("physics option 'timestep' cannot be overridden per env: "
+                             f"physics.SUBSTEPS x TIMESTEP is the {physics.CONTROL_DT} s control step")
+        if name.startswith("_") or not hasattr(model.opt, name):
+            raise ValueError(f"unknown physics option {name!r} (a field of mujoco.MjOption)")
+        try:
+            setattr(model.opt, name, value)
+        except TypeError:
+            raise ValueError(f"physics option {name!r}: {value!r} is not a "
+                             f"{type(getattr(model.opt, name)).__name__}") from None
+
+
 class Env:
     """LIBERO-like tasks of one scene. `tasks`: registry task ids this env may be reset to (default:
-    every registry task of `scene`; ignored for "empty")."""
+    every registry task of `scene`; ignored for "empty"). `physics_options`: MjOption fields that
+    replace physics.py's for this env, to measure a solver setting (bench/env.py --opt)."""
 
     def __init__(self, scene: str = "empty", tasks: Optional[Sequence[int]] = None,
-                 max_steps: Optional[int] = None):
+                 max_steps: Optional[int] = None,
+                 physics_options: Optional[Mapping[str, float]] = None):
         self.scene = scene
         self.model = world.build_model(scene)
+        if physics_options:  # on a copy: build_model's models are shared, one per scene
+            self.model = copy.copy(self.model)
+            _override_options(self.model, physics_options)
         self.mjx_model = mjx.put_model(self.model)
         self.indices = world.robot_indices(scene)
         self.controller = controller_lib.Controller.from_indices(self.indices)

@@ -48,7 +48,9 @@ SOLVER = "Newton"  # CG at these 5 iterations drops every grasp (bench/RESULTS.m
 # grasp (experts.FAR_BOWL_PITCH) and the Spatial bowl grasp moved 9 mm lower: 154 / 160 and
 # 152 / 160 with 16 seeds per task.
 # Half the physics steps per control step: 2.0x env throughput (H100, kitchen_table at 4096 envs:
-# 40.3k -> 80.5k control steps/s, bench/RESULTS.md).
+# 40.3k -> 80.5k control steps/s, bench/RESULTS.md). With today's experts a 12.5 ms step (4
+# substeps) drops the Spatial grasps to 6 / 40, and 4 solver iterations to 23 / 40; 2 line-search
+# iterations keep them (CPU, 4 seeds per task; bench/RESULTS.md, session 9).
 SOLVER_ITERATIONS = 5
 LS_ITERATIONS = 4  # line-search iterations
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper
