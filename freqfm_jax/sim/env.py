@@ -55,8 +55,8 @@ def _override_options(model, options):
     one of them: physics.SUBSTEPS ties it to the 20 Hz control."""
     for name, value in options.items():
         if name == "timestep":
-            raise ValueError("physics option 'timestep' cannot be overridden per env: "
-                             f"physics.SUBSTEPS x TIMESTEP is the {physics.CONTROL_DT} s control step")
+            raise ValueError("physics option 'timestep' cannot be overridden per env: physics."
+                             f"SUBSTEPS x TIMESTEP is the {physics.CONTROL_DT} s control step")
         if name.startswith("_") or not hasattr(model.opt, name):
             raise ValueError(f"unknown physics option {name!r} (a field of mujoco.MjOption)")
         try:

@@ -49,8 +49,9 @@ SOLVER = "Newton"  # CG at these 5 iterations drops every grasp (bench/RESULTS.m
 # 152 / 160 with 16 seeds per task.
 # Half the physics steps per control step: 2.0x env throughput (H100, kitchen_table at 4096 envs:
 # 40.3k -> 80.5k control steps/s, bench/RESULTS.md). With today's experts a 12.5 ms step (4
-# substeps) drops the Spatial grasps to 6 / 40, and 4 solver iterations to 23 / 40; 2 line-search
-# iterations keep them (CPU, 4 seeds per task; bench/RESULTS.md, session 9).
+# substeps) drops the Spatial grasps to 6 / 40, and 4 solver iterations to 23 / 40 (CPU, 4 seeds
+# per task); 2 line-search iterations keep them: 154 / 160 and 152 / 160 with 16 seeds, as at 4
+# (bench/RESULTS.md, session 9; the GPU speed of that is not measured yet).
 SOLVER_ITERATIONS = 5
 LS_ITERATIONS = 4  # line-search iterations
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper
