@@ -48,6 +48,9 @@ paper() { # out dir, extra args...
   kill $packer; pack
 }
 DBG=jax._src.compiler,jax._src.compilation_cache
+opt_args() { # FLAG SETTING -> args=(FLAG o1 FLAG o2 ...): a setting's options joined by "+"; none
+  args=(); [ "$2" = none ] && return; for o in ${2//+/ }; do args+=("$1" "$o"); done
+}
 for job in $JOBS; do case $job in
 paper) paper /tmp/fq/paper ;;
 paper_sweep) paper /tmp/fq/paper_sweep --sweep ;;
@@ -64,15 +67,15 @@ import bench.jax_compat; runpy.run_module('freqfm_jax.data.generate', run_name='
 compile_opts) # XLA options for the evaluation program: compile saving vs run time, 500 episodes
   # (COMPILE_OPTS: settings separated by spaces, a setting's options joined by "+"; none: none)
   for opts in ${COMPILE_OPTS:-none xla_gpu_autotune_level=0 xla_llvm_disable_expensive_passes=true}; do
-    args=(); [ "$opts" != none ] && for o in ${opts//+/ }; do args+=(--option "$o"); done
-    TAILN=9 run "compile_eval_${opts%%=*}" 150 python bench/compile.py --program eval \
+    opt_args --option "$opts"
+    TAILN=9 run "compile_eval_${opts//[=+]/_}" 150 python bench/compile.py --program eval \
         --scene kitchen_goal --envs 500 --top 6 --run "${args[@]}"
   done ;;
 env) TAILN=8 run env 200 python bench/env.py --envs 4096 --steps 30 ;;
 env_opts|experts_opts) # MuJoCo solver options (ENV_OPTS as COMPILE_OPTS; default none and
   # ls_iterations=2): env throughput at 4096 envs on kitchen_table, or the experts' success
   for opts in ${ENV_OPTS:-none ls_iterations=2}; do
-    args=(); [ "$opts" != none ] && for o in ${opts//+/ }; do args+=(--opt "$o"); done
+    opt_args --opt "$opts"
     if [ "$job" = env_opts ]; then TAILN=5 run "env_${opts//[=+]/_}" 120 python bench/env.py \
         --envs 4096 --steps 30 --scenes kitchen_table "${args[@]}"
     else TAILN=24 run "experts_${opts//[=+]/_}" 150 python bench/experts.py --seeds 16 "${args[@]}"

@@ -45,7 +45,9 @@ REPLAN_EVERY = 5  # openpi's replan_steps
 # XLA options for the rollout programs alone, by backend (`compiler_options`). bench/compile.py
 # --program eval --option, NVIDIA H100, kitchen_goal x 500 episodes (bench/RESULTS.md, session 8):
 # LLVM's expensive passes off cut the compile 43.3 -> 33.9 s and left the run at 6.19 -> 6.20 s;
-# autotuning off (xla_gpu_autotune_level=0) cut it to 35.2 s but ran 3x slower.
+# autotuning off (xla_gpu_autotune_level=0) cut it to 35.2 s but ran 3x slower. End to end, with
+# the scenes' two programs compiling at once, it made no difference (session 9: 43.6 s against
+# 44.0 s without it, 20 tasks x 50 episodes).
 COMPILER_OPTIONS = {"gpu": {"xla_llvm_disable_expensive_passes": True}}
 
 
