@@ -144,8 +144,9 @@ def test_diverging_env_is_frozen_and_isolated(rollout):
 
 def test_physics_options_replace_the_solver_settings_of_one_env_only():
     default = env_lib.Env("empty")
-    fewer = env_lib.Env("empty", physics_options={"ls_iterations": 2, "iterations": 3})
-    assert (fewer.mjx_model.opt.ls_iterations, fewer.mjx_model.opt.iterations) == (2, 3)
+    ls = physics.LS_ITERATIONS + 1
+    other = env_lib.Env("empty", physics_options={"ls_iterations": ls, "iterations": 3})
+    assert (other.mjx_model.opt.ls_iterations, other.mjx_model.opt.iterations) == (ls, 3)
     assert (default.mjx_model.opt.ls_iterations, default.mjx_model.opt.iterations) == (
         physics.LS_ITERATIONS, physics.SOLVER_ITERATIONS)
     assert env_lib.Env("empty").model.opt.ls_iterations == physics.LS_ITERATIONS

@@ -99,6 +99,11 @@ def test_contact_budget(scene):
     pairs_k, points_k = scenes.CONTACT_BUDGET[scene]
     assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_NUMERIC, "max_geom_pairs") >= 0
     assert _slots(m) <= 3 * points_k
+    # The pads share the supports' condim-3 group, so one cap holds both: 4 pyramid rows per
+    # contact and no condim-4 group (the constraint rows are most of the GPU step).
+    dims = np.asarray(collision_driver.make_condim(m))
+    assert sorted(set(dims.tolist())) == [1, 3]
+    assert (dims == 3).sum() == points_k and (dims == 1).sum() == len(scenes.catch_pairs(scene))
     # every contact is an explicit pair: nothing collides through contype / conaffinity
     assert all(ip >= 0 for _, _, ip in collision_driver.geom_pairs(m))
     names = {tuple(sorted(p)) for p in world.collision_pairs(m)}

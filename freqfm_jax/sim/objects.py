@@ -45,8 +45,8 @@ CATEGORIES = (
 )
 CATEGORY_INDEX = {c: i for i, c in enumerate(CATEGORIES)}
 
-# Contact parameters. Graspable objects use condim 4 (torsional friction) so a pinched bowl rim or
-# bottle does not spin out of the pads; resting pairs use condim 3.
+# Contact parameters. Graspable objects' geoms say condim 4, but in the registry scenes every
+# contact is an explicit <pair> whose own condim wins (scenes.ROBOT_CONDIM, 3 for the supports).
 OBJECT_FRICTION = "1.0 0.01 0.001"
 PAIR_FRICTION = "0.9 0.9 0.005 0.0001 0.0001"  # pair friction has 5 entries
 SOLREF = "0.01 1"

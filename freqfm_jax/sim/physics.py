@@ -51,9 +51,13 @@ SOLVER = "Newton"  # CG at these 5 iterations drops every grasp (bench/RESULTS.m
 # 40.3k -> 80.5k control steps/s, bench/RESULTS.md). With today's experts a 12.5 ms step (4
 # substeps) drops the Spatial grasps to 6 / 40, and 4 solver iterations to 23 / 40 (CPU, 4 seeds
 # per task); 2 line-search iterations keep them: 154 / 160 and 152 / 160 with 16 seeds, as at 4
-# (bench/RESULTS.md, session 9; the GPU speed of that is not measured yet).
+# (bench/RESULTS.md, session 9). On the H100 (session 10) 4 -> 2 gave 80.2k -> 84.3k control
+# steps/s at 4096 envs, and with scenes.ROBOT_CONDIM 3 98.0k -> 103.2k (kitchen_table), but at 2
+# random actions diverge envs and fling objects (tests/test_stability.py fails on both scenes; GPU
+# 0.3% / 1.7% of envs in 30 steps). 3 keeps that test and the experts (CPU, 4 seeds: 38 / 40 and
+# 38 / 40, the same as at 4); its GPU speed is not measured yet (between 98.0k and 103.2k).
 SOLVER_ITERATIONS = 5
-LS_ITERATIONS = 4  # line-search iterations
+LS_ITERATIONS = 3  # line-search iterations (2 diverges under random actions, above)
 CONE = "pyramidal"  # MJX supports pyramidal and elliptic; pyramidal is cheaper
 GRAVITY = (0.0, 0.0, -9.81)
 

@@ -13,11 +13,11 @@ from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBE
 
 `world_parts(scene)` -> dict(asset, worldbody, contact, default, custom) for world.build_model.
 
-Contacts (objects.py's module doc): every contact is an explicit <pair>, in three groups that MJX
-collides separately (its collision groups are keyed by geom types and condim):
+Contacts (objects.py's module doc): every contact is an explicit <pair> (MJX groups them by geom
+types and condim: one collision function per group, contacts capped per condim):
   `pairs(scene)`        object supports and task insertions (condim 3);
-  `robot_pairs(scene)`  finger pads x the touch geoms of ROBOT_TOUCH[scene] (condim 4: torsional
-                        friction keeps a pinched rim or bottle from spinning); `robot_table_pairs`
+  `robot_pairs(scene)`  finger pads x the touch geoms of ROBOT_TOUCH[scene] (condim ROBOT_CONDIM,
+                        3: the box-box ones share the supports' group); `robot_table_pairs`
                         pads and palm x the table top;
   `catch_pairs(scene)`  the floor x each free object's catch sphere (condim 1).
 MJX computes every pair's contacts every substep whether or not the geoms are close, so each scene
@@ -80,10 +80,17 @@ ROBOT_TOUCH = {
 }
 PAD_GEOMS = (f"{robot.PREFIX}pad_left", f"{robot.PREFIX}pad_right")
 PALM_GEOM = f"{robot.PREFIX}hand_palm"
-ROBOT_CONDIM = 4
-# The pads / palm x table pairs share the robot's collision group (condim 4): MJX compiles one
-# collision function per (geom types, condim) group, so a group of their own costs compile time;
-# the table's huge bounding sphere makes them always take 3 of that group's max_geom_pairs slots.
+# Condim 3, not 4 (no torsional friction): the pads' box-box contacts then join the supports'
+# collision and constraint group, and each contact is 4 pyramid rows instead of 6. The constraint
+# solver and its rows are 73% of the GPU step (bench/profile_env.py), so with CONTACT_BUDGET's one
+# shared cap this took 258 -> 162 rows and 80.2k -> 98.0k control steps/s (H100, kitchen_table,
+# 4096 envs; bench/RESULTS.md, session 10). A pad's face contact has up to 4 points, which resist
+# a spin about the normal without torsional friction: the experts kept 154 / 160 and 152 / 160
+# (GPU, 16 seeds per task, with 2 line-search iterations) and 38 / 40, 38 / 40 (CPU, 4 seeds).
+ROBOT_CONDIM = 3
+# The pads / palm x table pairs share the robot's collision group: MJX compiles one collision
+# function per (geom types, condim) group, so a group of their own costs compile time; the table's
+# huge bounding sphere makes them always take 3 of that group's max_geom_pairs slots.
 ROBOT_TABLE_CONDIM = ROBOT_CONDIM
 # Pair friction = the element-wise max of the two geoms' (what contype/conaffinity contacts use):
 # pads (robot.PAD_FRICTION) / palm (robot_collision default) against objects.OBJECT_FRICTION.
@@ -91,7 +98,11 @@ PAD_PAIR_FRICTION = "1.5 1.5 0.01 0.001 0.001"
 PALM_PAIR_FRICTION = "1 1 0.01 0.001 0.001"
 # MJX `max_geom_pairs`: the most pairs collided per collision group and substep, and
 # `max_contact_points`: the most contacts (deepest first) kept per condim group (module doc).
-CONTACT_BUDGET = {"kitchen_table": (12, 24), "kitchen_goal": (12, 24)}
+# The box-box group holds the robot's pairs and the supports (5 always taken by objects x table, 3
+# by pads / palm x table). In the experts' episodes at most 20 support contacts and 16 robot
+# contacts touch at once (2 seeds per task, CPU); 12 pairs / 24 points for one shared group lost
+# the drawer and cabinet grasps (Spatial tasks 4 and 9: 0 / 4).
+CONTACT_BUDGET = {"kitchen_table": (20, 36), "kitchen_goal": (20, 36)}
 
 
 @dataclasses.dataclass(frozen=True)
