@@ -78,8 +78,8 @@ compile_opts) # XLA options for the evaluation program: compile saving vs run ti
   done ;;
 env) TAILN=8 run env 200 python bench/env.py --envs 4096 --steps 30 ;;
 env_opts|experts_opts) # MuJoCo solver options (ENV_OPTS as COMPILE_OPTS; default none and
-  # ls_iterations=2): env throughput at 4096 envs on kitchen_table, or the experts' success
-  for opts in ${ENV_OPTS:-none ls_iterations=2}; do
+  # jacobian=1): env throughput at 4096 envs on kitchen_table, or the experts' success
+  for opts in ${ENV_OPTS:-none jacobian=1}; do
     opt_args --opt "$opts"
     if [ "$job" = env_opts ]; then XLA_FLAGS=$xlaflags TAILN=5 run "env_${opts//[=+]/_}" 120 \
         python bench/env.py --envs 4096 --steps 30 --scenes kitchen_table "${args[@]}"
