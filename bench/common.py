@@ -164,3 +164,20 @@ def parse_option(text, flag="--option"):
         except ValueError:
             pass
     return name, value
+
+
+def add_physics_options(parser):
+    """--opt NAME=VALUE (repeatable): a MuJoCo solver option (a field of mujoco.MjOption) that
+    replaces physics.py's for the run (sim.env.Env(physics_options=...))."""
+    parser.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
+                        help="a MuJoCo solver option replacing physics.py's, e.g. ls_iterations=2")
+
+
+def physics_options(args) -> dict:
+    """The parsed --opt settings of `args` (add_physics_options) -> {name: value}."""
+    return dict(parse_option(o, "--opt") for o in args.opt)
+
+
+def options_label(options) -> str:
+    """', name=value' per option, for a table title ('' when none)."""
+    return "".join(f", {k}={v}" for k, v in options.items())

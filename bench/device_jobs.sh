@@ -49,8 +49,9 @@ paper() { # out dir, extra args...
 }
 DBG=jax._src.compiler,jax._src.compilation_cache
 opt_args() { # FLAG SETTING -> args=(FLAG o1 FLAG o2 ...): a setting's options joined by "+"; none
-  # is none. For --opt (MuJoCo options) an option named xla_* goes to xlaflags, the XLA_FLAGS of
-  # that run, instead: ENV_OPTS="none xla_gpu_triton_gemm_any=true" (--option takes XLA's own).
+  # is none. For --opt (MuJoCo options) an option named xla_* goes to xlaflags, added to the
+  # XLA_FLAGS of that run, instead: ENV_OPTS="none xla_gpu_triton_gemm_any=true" (--option
+  # takes XLA's own).
   args=(); xlaflags=""; [ "$2" = none ] && return
   for o in ${2//+/ }; do
     if [ "$1" = --opt ] && [ "${o#xla_}" != "$o" ]; then xlaflags="$xlaflags --$o"; else args+=("$1" "$o"); fi
@@ -81,9 +82,9 @@ env_opts|experts_opts) # MuJoCo solver options (ENV_OPTS as COMPILE_OPTS; defaul
   # jacobian=1): env throughput at 4096 envs on kitchen_table, or the experts' success
   for opts in ${ENV_OPTS:-none jacobian=1}; do
     opt_args --opt "$opts"
-    if [ "$job" = env_opts ]; then XLA_FLAGS=$xlaflags TAILN=5 run "env_${opts//[=+]/_}" 120 \
+    if [ "$job" = env_opts ]; then XLA_FLAGS="${XLA_FLAGS:-}$xlaflags" TAILN=5 run "env_${opts//[=+]/_}" 120 \
         python bench/env.py --envs 4096 --steps 30 --scenes kitchen_table "${args[@]}"
-    else XLA_FLAGS=$xlaflags TAILN=24 run "experts_${opts//[=+]/_}" 150 python bench/experts.py \
+    else XLA_FLAGS="${XLA_FLAGS:-}$xlaflags" TAILN=24 run "experts_${opts//[=+]/_}" 150 python bench/experts.py \
         --seeds 16 "${args[@]}"
     fi
   done ;;

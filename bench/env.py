@@ -50,10 +50,9 @@ def main():
     p.add_argument("--envs", type=int, nargs="+", default=[1024, 4096])
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--scenes", nargs="+", default=["kitchen_table", "kitchen_goal"])
-    p.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
-                   help="a MuJoCo solver option replacing physics.py's, e.g. ls_iterations=2")
+    common.add_physics_options(p)
     args = p.parse_args()
-    options = dict(common.parse_option(o, "--opt") for o in args.opt)
+    options = common.physics_options(args)
     rows = []
     for scene in args.scenes:
         env = env_lib.Env(scene, physics_options=options)
@@ -72,7 +71,7 @@ def main():
             print(rows[-1], flush=True)
     common.print_table(
         f"MJX env, stand-in linear policy, {physics.SUBSTEPS} substeps of {physics.TIMESTEP} s"
-        f"{''.join(f', {k}={v}' for k, v in options.items())}, {common.device_name()}",
+        f"{common.options_label(options)}, {common.device_name()}",
         ["scene", "nv", "envs", "steps", "compile s", "rollout s", "control steps/s",
          "diverged"], rows)
 

@@ -26,10 +26,9 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, default=16)
     p.add_argument("--scenes", nargs="+", default=["kitchen_table", "kitchen_goal"])
-    p.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
-                   help="a MuJoCo solver option replacing physics.py's, e.g. ls_iterations=2")
+    common.add_physics_options(p)
     args = p.parse_args()
-    options = dict(common.parse_option(o, "--opt") for o in args.opt)
+    options = common.physics_options(args)
     rows = []
     for scene in args.scenes:
         env = env_lib.Env(scene, physics_options=options)
@@ -50,7 +49,7 @@ def main():
         print(f"{scene}: {len(task_ids)} episodes x {max_steps} steps in {wall:.1f} s "
               f"(compile included)", flush=True)
     common.print_table(f"scripted experts, {args.seeds} demo seeds per task"
-                       f"{''.join(f', {k}={v}' for k, v in options.items())}, "
+                       f"{common.options_label(options)}, "
                        f"{common.device_name()}",
                        ["task", "suite", "instruction", "success", "mean length",
                         "final phase of failures"], rows)
