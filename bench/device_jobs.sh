@@ -14,8 +14,13 @@ cd "$(dirname "$0")/.." || exit 1
 START=$(date +%s); LIMIT=${LIMIT:-570}; OUT=${OUT:-/tmp/out}
 left() { echo $(( LIMIT - ($(date +%s) - START) )); }
 WHEELS=${WHEELS:-$( [ -d .whl ] && echo .whl || echo ../.whl )}
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+# A wheelhouse over the carry limit travels as site.tar.xz: the wheels unpacked into one tree
+# (none has a .data dir, so unpacking is what pip's --target would do) and xz-compressed.
+if [ -f "$WHEELS/site.tar.xz" ]; then [ -d /tmp/site ] || python3 -c "import sys, tarfile; \
+tarfile.open(sys.argv[1]).extractall('/tmp/site')" "$WHEELS/site.tar.xz"
+else python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
     --target /tmp/site "$WHEELS"/*.whl >/dev/null 2>&1
+fi
 export PYTHONPATH=/tmp/site:$PWD:$PYTHONPATH MUJOCO_GL=egl
 mkdir -p /tmp/fq "$OUT/logs"
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
