@@ -99,6 +99,19 @@ step) TAILN=8 run step_k1 100 python bench/train_step.py --batch 256 --variants 
     --passes 2 --steps_per_call 1
   TAILN=8 run step_k10 100 python bench/train_step.py --batch 256 --variants freqfm \
     --passes 2 --steps_per_call 10 ;;
+scaling) # issue 5: data-parallel (then fsdp) over 1, 2, 4, ... of the machine's GPUs at a fixed
+  # per-device batch (32: 8 GPUs make the config's 256)
+  counts=1; c=2; while [ $c -le "$(nvidia-smi -L | wc -l)" ]; do counts="$counts,$c"; c=$((c * 2)); done
+  TAILN=10 run scaling 300 python bench/train_step.py --variants freqfm --passes 1 \
+      --devices "$counts" --per_device_batch 32
+  TAILN=10 run scaling_fsdp 200 python bench/train_step.py --variants freqfm --passes 1 \
+      --devices "$counts" --per_device_batch 32 --fsdp ;;
+loss_match) # issue 5: configs/libero.py on all GPUs against one at the same global batch (the
+  # dataset first: JOBS="data loss_match" on a fresh machine)
+  rm -rf /tmp/fq/loss_match
+  TAILN=20 run loss_match 500 python bench/loss_match.py --out /tmp/fq/loss_match --steps 500 \
+      --set data.dir=/tmp/fq/data
+  cp /tmp/fq/loss_match/loss_match.png /tmp/fq/loss_match/loss_match.json "$OUT/" 2>/dev/null ;;
 *) echo "unknown job $job" ;;
 esac; done
 ls -la "$OUT"

@@ -3,14 +3,18 @@
     python bench/train_step.py [--batch 256] [--backbone pi0] [--preset small|base|paper]
         [--variants temporal,freqfm] [--passes 2] [--steps_per_call 10]
         [--set model.remat=dots ...]
+    python bench/train_step.py --devices 1,2,4,8 --per_device_batch 64 [--fsdp]   (scaling)
 
 Times the jitted, donated, sharded train step of configs/libero.py at a model size of
-freqfm_jax.config.MODEL_PRESETS on all local devices with random inputs of the real shapes,
+freqfm_jax.config.MODEL_PRESETS on all local devices (or, with --devices, on the first n of them
+for each n, data-parallel at a fixed per-device batch, with the scaling efficiency against the
+first count) with random inputs of the real shapes,
 --steps_per_call updates per jitted call as the training loop runs them (train.steps_per_call;
 times are per update). MFU
 counts the model's matmul FLOPs (freqfm_jax.model.flops_per_sample, forward + backward; not the
 recomputation of model.remat) against the card's bf16 dense peak. Peak memory is the allocator's
-high-water mark of the process so far (`memory_stats`), next to XLA's plan for the step.
+high-water mark of the process so far (`memory_stats`, the largest over the run's devices), next
+to XLA's plan for the step (per device).
 """
 import argparse
 import gc
@@ -65,17 +69,25 @@ def random_batch(cfg, vocab_size, batch, rng):
     }
 
 
-def peak_memory_gib():
-    """The allocator's peak bytes in use on device 0 so far (GiB), or nan where not reported."""
-    stats = jax.local_devices()[0].memory_stats() or {}
-    return stats.get("peak_bytes_in_use", float("nan")) / 2**30
+def peak_memory_gib(devices):
+    """The allocator's largest peak bytes in use over `devices` so far (GiB), or nan where not
+    reported (the CPU)."""
+    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use", float("nan")) for d in devices]
+    return max(peaks) / 2**30
 
 
-def bench_variant(variant, args, steps):
+def bench_variant(variant, args, steps, devices=0):
+    """One variant's timing on the first `devices` local devices (0: all of them)."""
     cfg = load_config(args.config, f"{variant},{args.backbone},{args.preset}", args.set)
-    cfg.data.batch_size = args.batch
+    cfg.train.devices = devices
+    if devices and args.fsdp:
+        cfg.train.mesh_fsdp = devices
+    batch = args.per_device_batch * devices if args.per_device_batch and devices else args.batch
+    cfg.data.batch_size = batch
     tokenizer = Tokenizer.load()
     mesh = sharding.make_mesh(cfg.train)
+    sharding.check_batch_size(batch, mesh)
+    used = list(mesh.devices.flat)
     spec = flow.FlowSpec.from_config(cfg.flow)
     model = loop.build_model(cfg, tokenizer, 0)
     from flax import nnx
@@ -98,8 +110,8 @@ def bench_variant(variant, args, steps):
     steps = calls * k
 
     def stacked_batch():  # [k, B, ...]: the batches of k updates
-        flat = random_batch(cfg, tokenizer.vocab_size, k * args.batch, rng)
-        return {key: v.reshape((k, args.batch) + v.shape[1:]) for key, v in flat.items()}
+        flat = random_batch(cfg, tokenizer.vocab_size, k * batch, rng)
+        return {key: v.reshape((k, batch) + v.shape[1:]) for key, v in flat.items()}
     batches = [jax.device_put(stacked_batch(), sharding.batch_sharding(mesh))
                for _ in range(4)]
     compiled = step_fn.lower(state, batches[0], power).compile()
@@ -114,8 +126,9 @@ def bench_variant(variant, args, steps):
     jax.block_until_ready(m)
     compile_s = time.perf_counter() - t0
     # Progress, so that a run cut short by a timeout still says how far it got.
-    print(f"{variant}: compiled and ran one call ({k} updates) in {compile_s:.1f} s (XLA plan "
-          f"{planned_gib:.1f} GiB, peak {peak_memory_gib():.1f} GiB)", file=sys.stderr, flush=True)
+    print(f"{variant} on {len(used)} device(s): compiled and ran one call ({k} updates) in "
+          f"{compile_s:.1f} s (XLA plan {planned_gib:.1f} GiB, peak {peak_memory_gib(used):.1f} "
+          "GiB)", file=sys.stderr, flush=True)
     for i in range(args.warmup):
         state, m = compiled(state, batches[i % 4], power)
     jax.block_until_ready(m)
@@ -130,11 +143,11 @@ def bench_variant(variant, args, steps):
         times.append((time.perf_counter() - t) / steps)
     step_s = float(np.median(times))
     flops = flops_per_sample(ModelConfig.from_config(cfg, tokenizer.vocab_size), training=True)
-    return {"variant": variant, "k": k, "step_s": step_s, "compile_s": compile_s,
-            "samples_per_s": args.batch / step_s,
-            "mfu": flops * args.batch / step_s / (common.bf16_peak() * len(jax.devices())),
+    return {"variant": variant, "k": k, "devices": len(used), "batch": batch, "step_s": step_s,
+            "compile_s": compile_s, "samples_per_s": batch / step_s,
+            "mfu": flops * batch / step_s / (common.bf16_peak() * len(used)),
             "loss": float(m["loss"]), "flops": flops, "params": params,
-            "planned_gib": planned_gib, "peak_gib": peak_memory_gib()}
+            "planned_gib": planned_gib, "peak_gib": peak_memory_gib(used)}
 
 
 def main():
@@ -154,24 +167,48 @@ def main():
     p.add_argument("--windows", type=int, default=5, help="timed windows (median reported)")
     p.add_argument("--warmup", type=int, default=5, help="untimed calls after the first")
     p.add_argument("--set", action="append", default=[], help="group.field=value override")
+    p.add_argument("--devices", default="",
+                   help="comma-separated device counts, each run on the first n local devices "
+                        "(empty: one run on all of them)")
+    p.add_argument("--per_device_batch", type=int, default=0,
+                   help="with --devices: the batch per device (global batch = n x this); "
+                        "0: --batch for every count")
+    p.add_argument("--fsdp", action="store_true",
+                   help="with --devices: shard parameters over all n devices (train.mesh_fsdp)")
     args = p.parse_args()
     variants = [v for v in args.variants.split(",") if v]
+    counts = [int(n) for n in args.devices.split(",") if n] or [0]
     results = []
     for _ in range(args.passes):
-        for v in variants:
-            results.append(bench_variant(v, args, args.steps))
-            gc.collect()  # free this run's state before the next one allocates its own
-    rows = [[r["variant"], str(r["k"]), f"{r['step_s'] * 1e3:.2f}", f"{r['samples_per_s']:.0f}",
+        for n in counts:
+            for v in variants:
+                results.append(bench_variant(v, args, args.steps, n))
+                gc.collect()  # free this run's state before the next one allocates its own
+    # Scaling efficiency: samples/s per device against the first count's, same variant (best pass).
+    best = {}
+    for r in results:
+        key = (r["variant"], r["devices"])
+        best[key] = max(best.get(key, 0.0), r["samples_per_s"])
+    first = results[0]["devices"]
+    base = {v: best[(v, first)] / first for v in variants}
+    rows = [[r["variant"], str(r["devices"]), str(r["batch"]), str(r["k"]),
+             f"{r['step_s'] * 1e3:.2f}", f"{r['samples_per_s']:.0f}",
+             f"{100 * r['samples_per_s'] / r['devices'] / base[r['variant']]:.0f}%",
              f"{100 * r['mfu']:.1f}%", f"{r['compile_s']:.1f}", f"{r['flops'] / 1e9:.2f}",
              f"{r['params'] / 1e6:.1f}", f"{r['planned_gib']:.1f}", f"{r['peak_gib']:.1f}"]
             for r in results]
+    mode = ("fsdp over all n" if args.fsdp else "data-parallel") + (
+        f", {args.per_device_batch} per device" if args.per_device_batch and counts[0] else
+        f", batch {args.batch}")
     common.print_table(
-        f"train step, {args.preset} model, {args.backbone}, batch {args.batch}, "
-        f"{len(jax.devices())}x {common.device_name()}, jax {jax.__version__} "
+        f"train step, {args.preset} model, {args.backbone}, {mode}, "
+        f"{len(jax.devices())}x {common.device_name()} present, jax {jax.__version__} "
         f"{' '.join(args.set)}",
-        ["variant", "updates / call", f"step ms (median of {args.windows} windows)", "samples/s",
-         "MFU (bf16 peak)", "compile s", "GFLOP/sample", "params M", "XLA plan GiB",
-         "peak GiB (process)"], rows)
+        ["variant", "devices", "global batch", "updates / call",
+         f"step ms (median of {args.windows} windows)", "samples/s",
+         f"scaling (per device vs {first})", "MFU (bf16 peak)", "compile s",
+         "GFLOP/sample", "params M", "XLA plan GiB / device", "peak GiB (process, max device)"],
+        rows)
     by = {}
     for r in results:
         by.setdefault(r["variant"], []).append(r["step_s"])

@@ -110,7 +110,10 @@ def default_config() -> ml_collections.ConfigDict:
     c.train.steps_per_call = 10
     c.train.keep_checkpoints = 2
     c.train.export = True  # write the inference bundle to workdir/export at the end
-    c.train.mesh_data = -1  # devices on the data axis (-1: all devices / mesh_fsdp)
+    # The first this many local devices (0: all of them), e.g. 1 for the one-device reference
+    # run of a multi-device one at the same global batch (bench/loss_match.py).
+    c.train.devices = 0
+    c.train.mesh_data = -1  # devices on the data axis (-1: train.devices / mesh_fsdp)
     c.train.mesh_fsdp = 1  # devices on the fsdp axis (parameters sharded over it)
 
     c.eval = ml_collections.ConfigDict()
@@ -211,6 +214,8 @@ def validate(cfg) -> None:
         if suite not in ("spatial", "goal"):
             _fail("data.suites", f"unknown suite {suite!r} (built: spatial, goal)")
     _validate_eval(cfg)
+    if int(cfg.train.devices) < 0:
+        _fail("train.devices", f"must be >= 0 (0: all devices), got {cfg.train.devices}")
     if embodiment.ACTION_DIM != len(embodiment.SMOOTH_DIMS):
         _fail("embodiment.SMOOTH_DIMS", "smooth mask length differs from ACTION_DIM")
 

@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from configs import debug
+from freqfm_jax import config as config_lib
 from freqfm_jax import data as data_lib
 from freqfm_jax import policy as policy_lib
 from freqfm_jax.train import logging as log_lib
 from freqfm_jax.train import loop
+from freqfm_jax.train import sharding as sharding_lib
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS, LOG_EVERY, CKPT_EVERY = 60, 10, 20
@@ -146,22 +148,24 @@ import os, sys, json
 sys.path.insert(0, {root!r})
 import jax, numpy as np
 from configs import debug
-from freqfm_jax.train import loop
+from freqfm_jax.train import loop, sharding
 assert len(jax.devices()) == 8, jax.devices()
-losses = {{}}
-for n in (1, 8):
+losses, split = {{}}, {{}}
+for name, devices, fsdp in (("1", 1, 1), ("8", 8, 1), ("4x2 fsdp", 8, 2)):
     cfg = debug.get_config("freqfm")
     cfg.data.dir = {data!r}
-    run = loop.prepare_run(cfg, devices=jax.devices()[:n])
+    cfg.train.devices, cfg.train.mesh_fsdp = devices, fsdp
+    run = loop.prepare_run(cfg)
     state, out = run["state"], []
+    # Parameter leaves whose sharding splits them over the fsdp axis.
+    split[name] = sum("fsdp" in str(x.sharding.spec) for x in jax.tree.leaves(state.params))
     for _ in range(3):
         batch = jax.device_put(run["data"].sampler.next_batches(1),
-                               jax.sharding.NamedSharding(
-                                   run["mesh"], jax.sharding.PartitionSpec(None, ("data", "fsdp"))))
+                               sharding.batch_sharding(run["mesh"]))
         state, m = run["step_fn"](state, batch, run["power"])
         out.append(float(m["loss"]))
-    losses[n] = out
-print(json.dumps(losses))
+    losses[name] = out
+print(json.dumps(dict(losses=losses, split=split)))
 """
 
 
@@ -174,9 +178,24 @@ def test_sharded_step_matches_one_device(trained):
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    losses = json.loads(proc.stdout.strip().splitlines()[-1])
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    losses = out["losses"]
     np.testing.assert_allclose(losses["8"], losses["1"], rtol=1e-5)
+    np.testing.assert_allclose(losses["4x2 fsdp"], losses["1"], rtol=1e-5)
     assert losses["1"][0] != losses["1"][1]
+    assert out["split"]["1"] == out["split"]["8"] == 0 < out["split"]["4x2 fsdp"]
+
+
+def test_train_devices_picks_the_first_n_and_refuses_more_than_present():
+    cfg = debug.get_config("freqfm")
+    cfg.train.devices = 1
+    assert sharding_lib.make_mesh(cfg.train).devices.tolist() == [[jax.devices()[0]]]
+    cfg.train.devices = len(jax.devices()) + 1
+    with pytest.raises(ValueError, match="train.devices"):
+        sharding_lib.make_mesh(cfg.train)
+    cfg.train.devices = -1
+    with pytest.raises(ValueError, match="train.devices"):
+        config_lib.validate(cfg)
 
 
 def test_empty_dataset_fails_fast(tmp_path):

@@ -28,12 +28,12 @@ def build_model(cfg, tokenizer: Tokenizer, seed: int) -> ActionExpert:
                         rngs=nnx.Rngs(params=seed))
 
 
-def prepare_run(cfg, devices=None):
+def prepare_run(cfg):
     """Everything a run needs before its first step; fails fast on bad config or data."""
     config_lib.validate(cfg)
     tokenizer = Tokenizer.load()
     train_data = data_lib.load_train_data(cfg, tokenizer)
-    mesh = sharding_lib.make_mesh(cfg.train, devices)
+    mesh = sharding_lib.make_mesh(cfg.train)
     sharding_lib.check_batch_size(cfg.data.batch_size, mesh)
     spec = flow.FlowSpec.from_config(cfg.flow)
     model = build_model(cfg, tokenizer, cfg.seed)

@@ -1,4 +1,5 @@
-"""Data-parallel (+ optional fsdp) sharding over all devices with jax.sharding.
+"""Data-parallel (+ optional fsdp) sharding over the local devices (train.devices: all, or the
+first n) with jax.sharding.
 
 The mesh has axes ("data", "fsdp"). The batch is split over both axes; parameters are replicated
 over "data" and, when mesh_fsdp > 1, their largest divisible dimension is split over "fsdp".
@@ -11,8 +12,12 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 BATCH_AXES = ("data", "fsdp")
 
 
-def make_mesh(train_cfg, devices=None) -> Mesh:
-    devices = np.asarray(devices if devices is not None else jax.devices())
+def make_mesh(train_cfg) -> Mesh:
+    devices, n = jax.devices(), int(train_cfg.devices)
+    if n > len(devices):
+        raise ValueError(f"config field 'train.devices': {n} devices asked for, "
+                         f"{len(devices)} present ({devices[0].platform})")
+    devices = np.asarray(devices[:n] if n else devices)
     fsdp = int(train_cfg.mesh_fsdp)
     data = int(train_cfg.mesh_data)
     if data == -1:
