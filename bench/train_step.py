@@ -80,8 +80,8 @@ def bench_variant(variant, args, steps, devices=0):
     """One variant's timing on the first `devices` local devices (0: all of them)."""
     cfg = load_config(args.config, f"{variant},{args.backbone},{args.preset}", args.set)
     cfg.train.devices = devices
-    if devices and args.fsdp:
-        cfg.train.mesh_fsdp = devices
+    if args.fsdp:
+        cfg.train.mesh_fsdp = devices or len(jax.devices())
     batch = args.per_device_batch * devices if args.per_device_batch and devices else args.batch
     cfg.data.batch_size = batch
     tokenizer = Tokenizer.load()
@@ -174,7 +174,7 @@ def main():
                    help="with --devices: the batch per device (global batch = n x this); "
                         "0: --batch for every count")
     p.add_argument("--fsdp", action="store_true",
-                   help="with --devices: shard parameters over all n devices (train.mesh_fsdp)")
+                   help="shard parameters over all devices of each run (train.mesh_fsdp)")
     args = p.parse_args()
     variants = [v for v in args.variants.split(",") if v]
     counts = [int(n) for n in args.devices.split(",") if n] or [0]
