@@ -14,8 +14,11 @@ cd "$(dirname "$0")/.." || exit 1
 START=$(date +%s); LIMIT=${LIMIT:-570}; OUT=${OUT:-/tmp/out}
 left() { echo $(( LIMIT - ($(date +%s) - START) )); }
 WHEELS=${WHEELS:-$( [ -d .whl ] && echo .whl || echo ../.whl )}
-# A wheelhouse over the carry limit travels as site.tar.xz: the wheels unpacked into one tree
-# (none has a .data dir, so unpacking is what pip's --target would do) and xz-compressed.
+# A wheelhouse over the carry limit (64 MiB with the tree; 67 MB in session 11) travels as
+# site.tar.xz: the wheels unpacked into one tree (none has a .data dir, so unpacking is what pip's
+# --target would do) and xz-compressed (46 MB), made here with
+#   mkdir /tmp/st && for w in .whl/*.whl; do unzip -qo "$w" -d /tmp/st; done &&
+#   rm .whl/*.whl && tar -C /tmp/st -cJf .whl/site.tar.xz .
 if [ -f "$WHEELS/site.tar.xz" ]; then [ -d /tmp/site ] || python3 -c "import sys, tarfile; \
 tarfile.open(sys.argv[1]).extractall('/tmp/site')" "$WHEELS/site.tar.xz"
 else python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
