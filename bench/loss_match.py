@@ -47,7 +47,7 @@ def train_on(devices, args):
     return n, {r["step"]: r["loss"] for r in log_lib.read_metrics(cfg.train.workdir) if "loss" in r}
 
 
-def plot(steps, many, one, n, path):
+def plot(steps, many, one, rel, n, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -58,7 +58,7 @@ def plot(steps, many, one, n, path):
     top.set_yscale("log")
     top.set_ylabel("training loss")
     top.legend()
-    bottom.plot(steps, np.abs(many - one) / np.abs(one))
+    bottom.plot(steps, rel)
     bottom.set_yscale("log")
     bottom.set_ylabel("|relative difference|")
     bottom.set_xlabel("step")
@@ -86,7 +86,7 @@ def main():
     steps = np.array(sorted(set(many) & set(one)))
     a, b = np.array([many[s] for s in steps]), np.array([one[s] for s in steps])
     rel = np.abs(a - b) / np.abs(b)
-    plot(steps, a, b, n, os.path.join(args.out, "loss_match.png"))
+    plot(steps, a, b, rel, n, os.path.join(args.out, "loss_match.png"))
     every = max(1, len(steps) // 10)
     common.print_table(
         f"loss on {n} devices against 1, same global batch, {args.variant}, "

@@ -14,9 +14,9 @@ BATCH_AXES = ("data", "fsdp")
 
 def make_mesh(train_cfg) -> Mesh:
     devices, n = jax.devices(), int(train_cfg.devices)
-    if n > len(devices):
+    if not 0 <= n <= len(devices):
         raise ValueError(f"config field 'train.devices': {n} devices asked for, "
-                         f"{len(devices)} present ({devices[0].platform})")
+                         f"{len(devices)} present ({devices[0].platform}; 0: all)")
     devices = np.asarray(devices[:n] if n else devices)
     fsdp = int(train_cfg.mesh_fsdp)
     data = int(train_cfg.mesh_data)
