@@ -18,13 +18,8 @@ import pytest  # noqa: E402
 
 @pytest.fixture(autouse=True, scope="module")
 def _release_compiled_programs():
-    """After each test module, drop its compiled executables (JAX's in-memory caches and the
-    rollout / expert program caches): one long pytest process otherwise accumulates hundreds of
-    XLA:CPU executables, and CI saw XLA abort late in the session while compiling."""
+    """After each test module, drop JAX's in-memory compiled executables (the rollout programs
+    die with the module's fixtures that own them): one long pytest process otherwise accumulates
+    hundreds of XLA:CPU executables, and CI saw XLA abort late in the session while compiling."""
     yield
-    from freqfm_jax.evaluation import rollout
-    from freqfm_jax.sim import experts
-
-    for cache in (rollout._RESETS, rollout._PROGRAMS, rollout._COMPILED, experts._ROLLOUTS):
-        cache.clear()
     jax.clear_caches()

@@ -14,7 +14,10 @@ from freqfm_jax.evaluation import agents, metrics, pipeline, report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import experts
+from freqfm_jax.sim import rollout as sim_rollout
 from freqfm_jax.sim import tasks
+from freqfm_jax.sim.agent import Agent
 from freqfm_jax.train import logging as log_lib
 from freqfm_jax.train import loop
 
@@ -73,13 +76,13 @@ class CounterEnv:
 def constant_agent():
     def act(params, carry, env_state, task_id, rng):
         return jnp.ones(7), carry
-    return agents.Agent(lambda *a: (), act, (), None, ("constant",))
+    return Agent(lambda *a: (), act, (), None, ("constant",))
 
 
 @pytest.fixture(scope="module")
 def counter_rollouts():
-    return rollout_lib.rollout_scene(CounterEnv(), constant_agent(), [0, 1], [1, 2], max_steps=20,
-                                     video=(0,))
+    return rollout_lib.rollout_scene(sim_rollout.Runner(CounterEnv()), constant_agent(), [0, 1], [1, 2],
+                                     max_steps=20, video=(0,))
 
 
 def test_wait_steps_then_stop_at_first_success(counter_rollouts):
@@ -104,11 +107,62 @@ def test_rollout_programs_compile_with_the_backends_options(monkeypatch):
         assert rollout_lib.compiler_options() == {}
     monkeypatch.setitem(rollout_lib.COMPILER_OPTIONS, backend, {"xla_no_such_option": True})
     with pytest.raises(Exception, match="xla_no_such_option"):
-        rollout_lib.rollout_scene(CounterEnv(), constant_agent(), [0], [1], max_steps=2)
+        rollout_lib.rollout_scene(sim_rollout.Runner(CounterEnv()), constant_agent(), [0], [1],
+                                  max_steps=2)
     monkeypatch.setitem(rollout_lib.COMPILER_OPTIONS, backend,
                         {"xla_llvm_disable_expensive_passes": True})
-    r = rollout_lib.rollout_scene(CounterEnv(), constant_agent(), [0], [1], max_steps=2)
+    r = rollout_lib.rollout_scene(sim_rollout.Runner(CounterEnv()), constant_agent(), [0], [1],
+                                  max_steps=2)
     assert r.length.tolist() == [2 + rollout_lib.NUM_WAIT_STEPS]
+
+
+def uniform_agent():
+    """Actions uniform in [0, 1) from the step's key: what a program records shows its keys."""
+    def act(params, carry, env_state, task_id, rng):
+        return jax.random.uniform(rng, (7,)), carry
+    return Agent(lambda *a: (), act, (), None, ("uniform",))
+
+
+def action_record(step):
+    return {"action": step.action, "executed": step.executed, "success": step.after.success}
+
+
+@pytest.mark.parametrize("scheme", sim_rollout.STEP_KEYS)
+def test_episode_program_keys_and_no_stop(scheme):
+    # Demonstrations' protocol: every step runs (after the first success too), and step t's key
+    # comes from the episode key by the protocol's scheme.
+    runner, horizon, seeds = sim_rollout.Runner(CounterEnv()), 12, [3, 7]
+    protocol = sim_rollout.Protocol(step_keys=scheme)
+    agent = uniform_agent()
+    fn = runner.program(agent, horizon, protocol, action_record)
+    assert runner.program(agent, horizon, protocol, action_record) is fn  # kept by the runner
+    keys, ids = sim_rollout.episode_keys(seeds), jnp.array([0, 0])
+    final, rec = fn((), runner.reset(keys, ids), ids, keys, jnp.array([horizon, horizon]))
+    assert rec["action"].shape == (2, horizon, 7)
+    assert np.all(rec["executed"]) and np.all(final["length"] == horizon)
+    assert np.all(final["success"]) and not np.all(rec["success"])  # ran on after the success
+    for b, seed in enumerate(seeds):
+        k_steps = jax.random.split(jax.random.fold_in(jax.random.key(seed), 1))[1]
+        step_keys = (jax.random.split(k_steps, horizon) if scheme == "split" else
+                     [jax.random.fold_in(k_steps, t) for t in range(horizon)])
+        expected = np.stack([jax.random.uniform(k, (7,)) for k in step_keys])
+        np.testing.assert_array_equal(rec["action"][b], expected)
+
+
+def test_episode_program_checks_its_protocol():
+    agent = uniform_agent()
+    with pytest.raises(ValueError, match="step_keys"):
+        sim_rollout.make_program(CounterEnv(), agent, 5, sim_rollout.Protocol(step_keys="x"),
+                                 action_record)
+    with pytest.raises(ValueError, match="wait_action"):
+        sim_rollout.make_program(CounterEnv(), agent, 5, sim_rollout.Protocol(num_wait=2),
+                                 action_record)
+    runner = sim_rollout.Runner(CounterEnv())
+    with pytest.raises(ValueError, match=r"tasks \[2\] are not tasks of env scene 'counter'"):
+        rollout_lib.rollout_scene(runner, agent, [0, 2], [1, 2], max_steps=2)
+    unkeyed = agent._replace(key=None)
+    assert (runner.program(unkeyed, 5, sim_rollout.Protocol(), action_record)
+            is not runner.program(unkeyed, 5, sim_rollout.Protocol(), action_record))
 
 
 def test_summary_rows(counter_rollouts):
@@ -202,7 +256,7 @@ def test_random_agent_scores_zero(envs):
 @pytest.mark.slow
 def test_expert_succeeds_through_the_same_path(envs):
     # The spatial experts solve tasks 0 and 4 within 100 steps (tests/test_experts.py).
-    r = rollout_lib.evaluate(agents.expert_agent, [0, 4], episodes=2, split="test",
+    r = rollout_lib.evaluate(experts.expert_agent, [0, 4], episodes=2, split="test",
                              max_steps=SHORT, envs=envs)
     assert r.success.mean() >= 0.5, r.success
     assert np.all(r.length[r.success] < SHORT + rollout_lib.NUM_WAIT_STEPS)

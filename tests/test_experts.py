@@ -6,6 +6,7 @@ import pytest
 
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import experts, robot, tasks
+from freqfm_jax.sim import rollout as sim_rollout
 
 
 @pytest.fixture(scope="session")
@@ -59,9 +60,8 @@ def test_action_is_clipped_and_first_phase_reaches_above_the_bowl(spatial_env):
 
 
 ROLLOUT_SEEDS = 2
-# Horizon of the test rollouts: every expert success in them came by step 110 on CPU (task 15's
-# slow plate push; 2026-12-13; LIBERO's 220 / 300 are for policies); the shorter scan keeps the
-# CPU suite inside its budget.
+# Horizon of the test rollouts: long enough for every expert in them on the CPU (the slowest is
+# task 15's plate push; LIBERO's 220 / 300 are for policies), short enough for the CPU suite.
 ROLLOUT_STEPS = 120
 
 
@@ -74,7 +74,7 @@ def expert_rollouts(spatial_env):
         ts = [tasks.get(i) for i in env.task_ids]
         ids = np.repeat([t.id for t in ts], ROLLOUT_SEEDS)
         seeds = np.concatenate([tasks.seeds(t.id, "demo", ROLLOUT_SEEDS) for t in ts])
-        d = experts.rollout_demos(env, ids, seeds, ROLLOUT_STEPS)
+        d = experts.rollout_demos(sim_rollout.Runner(env), ids, seeds, ROLLOUT_STEPS)
         out[env.scene] = (ids, jax.device_get(d))
     return out
 

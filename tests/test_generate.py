@@ -17,7 +17,7 @@ def test_noop_mask():
     assert generate.noop_mask(a).tolist() == [False, False, True, True, False]
 
 
-def _fake_rollout(env, task_ids, seeds, max_steps):
+def _fake_rollout(runner, task_ids, seeds, max_steps, expert=None):
     """Demos where even seeds succeed at step 6 and odd seeds never do; steps 0-1 are no-ops."""
     b, t = len(task_ids), 10
     action = np.full((b, t, 7), 0.3, np.float32)
@@ -68,8 +68,8 @@ def test_round_trip_with_real_expert_rollouts(tmp_path):
 
 
 def test_fails_naming_the_task(tmp_path, monkeypatch):
-    def never(env, task_ids, seeds, max_steps):
-        d = _fake_rollout(env, task_ids, seeds, max_steps)
+    def never(runner, task_ids, seeds, max_steps, expert=None):
+        d = _fake_rollout(runner, task_ids, seeds, max_steps)
         return d._replace(success=np.zeros_like(d.success))
     monkeypatch.setattr(experts, "rollout_demos", never)
     with pytest.raises(RuntimeError, match="put_the_wine_bottle_on_the_rack"):

@@ -2,7 +2,7 @@
 
     python -m freqfm_jax.data.generate --data_dir data --demos_per_task 50 --suites spatial,goal
 
-Per scene, batches of (task, demo seed) run through one compiled rollout
+Per scene, batches of (task, demo seed) run through one compiled episode program
 (`freqfm_jax.sim.experts.rollout_demos`); successful episodes are trimmed at their first success,
 no-op steps are dropped as OpenVLA did for LIBERO (|translation, rotation| ~ 0 and the same
 gripper command as the previous kept step), and failed seeds are replaced by fresh demo seeds
@@ -71,6 +71,7 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
 
     from freqfm_jax.sim import env as env_lib
     from freqfm_jax.sim import experts, tasks
+    from freqfm_jax.sim import rollout as rollout_lib
 
     builder.check_name(name)
     if not isinstance(demos_per_task, int) or demos_per_task < 1:
@@ -107,7 +108,8 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
     start = time.time()
     for scene in dict.fromkeys(t.scene for t in chosen):
         scene_tasks = [t for t in chosen if t.scene == scene]
-        env = env_lib.Env(scene)
+        runner = rollout_lib.Runner(env_lib.Env(scene))  # its compiled program, reused below
+        expert = experts.Expert(runner.env)
         max_steps = max(t.max_steps for t in scene_tasks)
         size = batch_size or (10 * len(scene_tasks) if on_cpu else ACCELERATOR_BATCH)
         all_seeds = {t.id: np.roll(tasks.seeds(t.id, "demo", tasks.SEEDS_PER_TASK),
@@ -136,7 +138,7 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
                 pad = size - len(chunk)
                 ids = [t.id for t, _ in chunk] + [chunk[0][0].id] * pad
                 sds = [s for _, s in chunk] + [chunk[0][1]] * pad
-                demos = experts.rollout_demos(env, ids, sds, max_steps)
+                demos = experts.rollout_demos(runner, ids, sds, max_steps, expert)
                 demos = jax.tree_util.tree_map(np.asarray, demos)
                 ok = demos.success.any(axis=1)
                 for b, (t, s) in enumerate(chunk):

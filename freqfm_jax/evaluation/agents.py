@@ -1,45 +1,15 @@
-"""Per-step agents: a trained policy, the scripted expert and a random baseline, one interface.
+"""The evaluation's agents: a trained policy and a random baseline (sim.agent.Agent).
 
-An `Agent` is pure functions plus the traced pytree `params` they read, so every agent goes
-through the SAME rollout program (freqfm_jax.evaluation.rollout) and sweeping `params` (lambda0,
-beta, new EMA weights) never recompiles:
-
-    init(params, task_id [], rng, env_state) -> carry                    (one episode)
-    act(params, carry, env_state, task_id [], rng) -> (action [7], carry)  (one episode)
-    act_batch(params, carry [B], env_state [B], task_id [B], rng [B]) -> (action [B, 7], carry [B])
-
-`act_batch` defaults to `map_envs(act)`; the policy agent supplies its own so that the action
-expert samples every episode's chunk in one batched call (what makes evaluation fast on a GPU).
-`key` is a hashable that identifies the agent's static code: rollouts are compiled once per key.
+The scripted expert is an Agent of the simulator (freqfm_jax.sim.experts.expert_agent); every
+agent goes through the same episode program (freqfm_jax.sim.rollout).
 """
-from typing import Any, Callable, NamedTuple, Optional
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from freqfm_jax import embodiment
-from freqfm_jax.sim import batching
-from freqfm_jax.sim import experts as experts_lib
 from freqfm_jax.sim import tasks as tasks_lib
-
-
-class Agent(NamedTuple):
-    init: Callable
-    act: Callable
-    params: Any = ()
-    act_batch: Optional[Callable] = None
-    key: Any = None  # hashable identity of the static code (None: never cached)
-
-    def batched_act(self):
-        if self.act_batch is not None:
-            return self.act_batch
-        act = self.act
-        return lambda params, carry, env_state, task_id, rng: batching.map_envs(
-            lambda c, s, t, r: act(params, c, s, t, r))(carry, env_state, task_id, rng)
-
-    def with_params(self, params) -> "Agent":
-        return self._replace(params=params)
+from freqfm_jax.sim.agent import Agent
 
 
 def random_agent() -> Agent:
@@ -51,19 +21,6 @@ def random_agent() -> Agent:
         return jax.random.uniform(rng, (embodiment.ACTION_DIM,), minval=-1.0, maxval=1.0), carry
 
     return Agent(init, act, (), None, ("random",))
-
-
-def expert_agent(env) -> Agent:
-    """freqfm_jax.sim.experts.Expert of env's scene, per episode (its noise from the agent rng)."""
-    expert = experts_lib.Expert(env)
-
-    def init(params, task_id, rng, env_state):
-        return expert.init(task_id, rng, env_state.data)
-
-    def act(params, carry, env_state, task_id, rng):
-        return expert.action(env_state, carry, task_id, rng)
-
-    return Agent(init, act, (), None, ("expert", id(env)))
 
 
 def task_tokens(tokenizer, max_tokens: int):

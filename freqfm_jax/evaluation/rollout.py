@@ -3,10 +3,11 @@
     envs = rollout.EnvCache()
     result = rollout.evaluate(lambda env: agents.random_agent(), [0, 1], episodes=50, envs=envs)
 
-Protocol (openpi's LIBERO example, examples/libero/main.py):
+Protocol (openpi's LIBERO example, examples/libero/main.py), run by the episode program that
+demonstrations use too (freqfm_jax.sim.rollout):
   - episode b of task k starts at the fixed evaluation initial state of seed s = tasks.seeds(k,
-    split, n)[b], reset with `jax.random.key(s)` exactly as sim/experts.rollout_demos does; the
-    agent's keys come from that key too (fold_in(key, 1)), so a run is reproducible;
+    split, n)[b], reset with `jax.random.key(s)` exactly as demonstrations are; the agent's keys
+    come from that key too, so a run is reproducible;
   - the first NUM_WAIT_STEPS control steps apply the no-op action with the gripper open
     (NOOP_ACTION) while objects settle; the agent is not consulted and its carry does not advance;
   - the horizon counts the wait steps, as openpi's `while t < max_steps + num_steps_wait`: an
@@ -20,13 +21,15 @@ Protocol (openpi's LIBERO example, examples/libero/main.py):
 Reset is its own jitted program (one per scene and batch size, shared by every agent); the
 rollout (agent init + lax.scan over control steps of (agent act, env step)) is one program per
 scene and agent key, with the agent's params traced, so sweeps and new weights reuse it; it
-compiles from the reset's output shapes while the reset compiles and runs.
+compiles from the reset's output shapes while the reset compiles and runs. Both live in the
+scene's sim.rollout.Runner, which the caller's EnvCache keeps.
 On an accelerator the scenes run in threads (`scene_workers`): a scene's compile, CPU-bound and
 most of an evaluation's wall time, overlaps the other scenes' compiles and rollouts. Their
 tracing (Python, under the GIL) takes turns, so the first scene's XLA compile starts as soon as
 its own trace is done instead of after both.
 """
 import concurrent.futures
+import dataclasses
 import threading
 import time
 from typing import NamedTuple, Optional
@@ -35,19 +38,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from freqfm_jax import embodiment
-from freqfm_jax.sim import batching
+from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import rollout as sim_rollout
 from freqfm_jax.sim import tasks as tasks_lib
 
 NUM_WAIT_STEPS = 10  # openpi's num_steps_wait
 NOOP_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # zero delta pose, gripper open
 REPLAN_EVERY = 5  # openpi's replan_steps
-# XLA options for the rollout programs alone, by backend (`compiler_options`). bench/compile.py
-# --program eval --option, NVIDIA H100, kitchen_goal x 500 episodes (bench/RESULTS.md, session 8):
-# LLVM's expensive passes off cut the compile 43.3 -> 33.9 s and left the run at 6.19 -> 6.20 s;
-# autotuning off (xla_gpu_autotune_level=0) cut it to 35.2 s but ran 3x slower. End to end, with
-# the scenes' two programs compiling at once, it made no difference (session 9: 43.6 s against
-# 44.0 s without it, 20 tasks x 50 episodes).
+# XLA options for the rollout programs alone, by backend (`compiler_options`): LLVM's expensive
+# passes cut an evaluation program's GPU compile without slowing its run (docs/decisions.md).
 COMPILER_OPTIONS = {"gpu": {"xla_llvm_disable_expensive_passes": True}}
 
 
@@ -70,17 +69,19 @@ class Rollouts(NamedTuple):
 
 
 class EnvCache:
-    """One Env per scene (building one costs seconds), kept for the rollout programs' caches."""
+    """Per scene, its Env and compiled programs (a sim.rollout.Runner), built on first use and
+    kept as long as the cache: repeated evaluations (training's, a sweep's) reuse them."""
 
     def __init__(self):
-        self._envs = {}
+        self._runners = {}
 
-    def get(self, scene):
-        if scene not in self._envs:
-            from freqfm_jax.sim import env as env_lib
+    def runner(self, scene) -> sim_rollout.Runner:
+        if scene not in self._runners:
+            self._runners[scene] = sim_rollout.Runner(env_lib.Env(scene))
+        return self._runners[scene]
 
-            self._envs[scene] = env_lib.Env(scene)
-        return self._envs[scene]
+    def get(self, scene) -> env_lib.Env:
+        return self.runner(scene).env
 
 
 def check_selection(task_ids, episodes: int, split: str) -> list:
@@ -122,10 +123,7 @@ def select_tasks(suites=None, tasks=None) -> list:
     return [t.id for s in suites for t in tasks_lib.tasks_of_suite(s)]
 
 
-_RESETS = {}
-_PROGRAMS = {}
 _TRACE_LOCK = threading.Lock()  # one scene traces at a time (see the module docstring)
-_COMPILED = {}  # (id(program), B) -> (program, compiled): sweeps reuse one executable
 
 
 def compiler_options() -> dict:
@@ -133,68 +131,29 @@ def compiler_options() -> dict:
     return dict(COMPILER_OPTIONS.get(jax.default_backend(), {}))
 
 
-def _reset_fn(env):
-    if id(env) not in _RESETS:
-        _RESETS[id(env)] = (env, jax.jit(batching.map_envs(env.reset)))
-    return _RESETS[id(env)][1]
+def protocol(num_wait: int) -> sim_rollout.Protocol:
+    """The evaluation's episode protocol: wait steps, then stop at the first success."""
+    return sim_rollout.Protocol(num_wait=int(num_wait), wait_action=NOOP_ACTION, stop=True,
+                                step_keys="fold_in")
+
+
+@dataclasses.dataclass(frozen=True)
+class Record:
+    """What an evaluation keeps of each step: joint targets, whether it ran, and the qpos of the
+    episodes `video` (indices into the batch). Frozen, so equal records share a program."""
+    video: tuple = ()
+
+    def __call__(self, step: sim_rollout.Step) -> dict:
+        out = {"joint_target": step.after.info["joint_target"], "executed": step.executed}
+        if self.video:
+            out["qpos"] = step.after.data.qpos[jnp.asarray(self.video)]
+        return out
 
 
 def make_program(env, agent, horizon: int, num_wait: int, video: tuple):
-    """jitted fn(params, states [B], task_ids [B], keys [B], limits [B]) -> outputs (see body)."""
-    noop = jnp.asarray(NOOP_ACTION, jnp.float32)
-    act_batch = agent.batched_act()
-
-    def program(params, states, task_ids, keys, limits):
-        split_keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1)))(keys)
-        k_init, k_steps = split_keys[:, 0], split_keys[:, 1]
-        carry0 = batching.map_envs(lambda t, r, s: agent.init(params, t, r, s))(
-            task_ids, k_init, states)
-        batch = task_ids.shape[0]
-
-        def body(carry, t):
-            state, agent_carry, stopped, length = carry
-            rngs = jax.vmap(lambda k: jax.random.fold_in(k, t))(k_steps)
-            action, new_carry = jax.lax.cond(
-                t < num_wait,
-                lambda: (jnp.broadcast_to(noop, (batch, embodiment.ACTION_DIM)), agent_carry),
-                lambda: act_batch(params, agent_carry, state, task_ids, rngs))
-            stepped = batching.map_envs(env.step)(state, action)
-            executed = ~stopped & (t < limits)  # [B]
-
-            def keep(new, old):
-                return jax.tree_util.tree_map(
-                    lambda a, b: jnp.where(executed.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
-                    new, old)
-            state = keep(stepped, state)
-            agent_carry = keep(new_carry, agent_carry)
-            length = length + executed.astype(jnp.int32)
-            stopped = stopped | state.success | state.info["diverged"]
-            out = {"joint_target": state.info["joint_target"], "executed": executed}
-            if video:
-                out["qpos"] = state.data.qpos[jnp.asarray(video)]
-            return (state, agent_carry, stopped, length), out
-
-        init = (states, carry0, jnp.zeros((batch,), bool), jnp.zeros((batch,), jnp.int32))
-        (state, _, _, length), out = jax.lax.scan(body, init, jnp.arange(horizon))
-        result = {"success": state.success, "diverged": state.info["diverged"],
-                  "length": length,
-                  "joint_target": jnp.swapaxes(out["joint_target"], 0, 1),
-                  "executed": jnp.swapaxes(out["executed"], 0, 1)}
-        if video:
-            q0 = states.data.qpos[jnp.asarray(video)][None]
-            result["qpos"] = jnp.swapaxes(jnp.concatenate([q0, out["qpos"]], 0), 0, 1)
-        return result
-
-    return jax.jit(program)
-
-
-def _program(env, agent, horizon, num_wait, video):
-    key = (id(env), agent.key, horizon, num_wait, video)
-    if agent.key is None:
-        return make_program(env, agent, horizon, num_wait, video)
-    if key not in _PROGRAMS:
-        _PROGRAMS[key] = (env, make_program(env, agent, horizon, num_wait, video))
-    return _PROGRAMS[key][1]
+    """The evaluation's jitted fn(params, states [B], task_ids [B], keys [B], limits [B]) ->
+    (final, records) (sim.rollout.make_program)."""
+    return sim_rollout.make_program(env, agent, horizon, protocol(num_wait), Record(tuple(video)))
 
 
 def episode_limits(task_ids, max_steps, num_wait: int) -> np.ndarray:
@@ -204,29 +163,27 @@ def episode_limits(task_ids, max_steps, num_wait: int) -> np.ndarray:
                      for t in np.asarray(task_ids)], np.int32) + num_wait
 
 
-def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = NUM_WAIT_STEPS,
-                  video: tuple = (), log=None) -> Rollouts:
-    """task_ids, seeds [B] (tasks of env's scene) -> Rollouts. max_steps: override the registry's
-    per-task max steps (short CPU tests); video: indices into B whose qpos is recorded."""
+def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=None,
+                  num_wait: int = NUM_WAIT_STEPS, video: tuple = (), log=None) -> Rollouts:
+    """task_ids, seeds [B] (tasks of runner's scene) -> Rollouts. max_steps: override the
+    registry's per-task max steps (short CPU tests); video: indices into B whose qpos is
+    recorded."""
     log = log or (lambda *_: None)
-    task_ids = np.asarray(task_ids, np.int32)
+    env = runner.env
+    task_ids = runner.check_tasks(task_ids)
     seeds = np.asarray(seeds)
-    wrong = sorted(set(task_ids.tolist()) - set(env.task_ids))
-    if wrong:
-        raise ValueError(f"tasks {wrong} are not tasks of env scene {env.scene!r}")
     if max_steps is not None and int(max_steps) < 1:
         raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
     limits = episode_limits(task_ids, max_steps, num_wait)
     horizon = int(limits.max())
     video = tuple(int(v) for v in video)
-    keys = jax.vmap(lambda s: jax.random.key_data(jax.random.key(s)))(jnp.asarray(seeds))
     ids = jnp.asarray(task_ids)
     t0 = time.perf_counter()
     log(f"[eval] {env.scene}: reset {len(task_ids)} episodes")
-    reset, rngs, limits = _reset_fn(env), jax.random.wrap_key_data(keys), jnp.asarray(limits)
-    fn = _program(env, agent, horizon, num_wait, video)
-    compiled_key = (id(fn), len(task_ids))
-    if compiled_key not in _COMPILED:
+    reset, rngs, limits = runner.reset, sim_rollout.episode_keys(seeds), jnp.asarray(limits)
+    fn = runner.program(agent, horizon, protocol(num_wait), Record(video))
+    compiled_key = (fn, len(task_ids))
+    if compiled_key not in runner.executables:
         log(f"[eval] {env.scene}: compiling rollout ({len(task_ids)} episodes x {horizon} steps)")
         # The rollout compiles from the reset's output shapes in a thread while the reset compiles
         # and runs here: both compiles are XLA work outside the GIL, and the reset's (seconds)
@@ -248,26 +205,30 @@ def rollout_scene(env, agent, task_ids, seeds, max_steps=None, num_wait: int = N
             t = time.perf_counter()
             states = jax.block_until_ready(reset(rngs, ids))
             split["reset"] = time.perf_counter() - t
-            _COMPILED[compiled_key] = (fn, job.result())
+            runner.executables[compiled_key] = job.result()
         detail = (f": waited {split['wait']:.1f} s to trace, trace + lower {split['lower']:.1f} s, "
                   f"XLA compile {split['compile']:.1f} s "
                   f"(persistent cache hits included), reset {split['reset']:.1f} s alongside")
     else:
         states, detail = reset(rngs, ids), ""
-    compiled = _COMPILED[compiled_key][1]
+    compiled = runner.executables[compiled_key]
     args = (agent.params, states, ids, rngs, limits)
     log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s{detail})")
     t1 = time.perf_counter()
     log(f"[eval] {env.scene}: running")
-    out = jax.device_get(compiled(*args))
+    final, rec = jax.device_get(compiled(*args))
     log(f"[eval] {env.scene}: done in {time.perf_counter() - t1:.1f} s; "
-        f"{int(np.sum(out['success']))}/{len(task_ids)} succeeded")
-    videos = tuple((env.scene, int(task_ids[v]), int(seeds[v]), np.asarray(out["qpos"][i]))
-                   for i, v in enumerate(video))
-    return Rollouts(task_ids, seeds, np.asarray(out["success"], bool),
-                    np.asarray(out["diverged"], bool), np.asarray(out["length"], np.int32),
-                    np.asarray(out["joint_target"], np.float32),
-                    np.asarray(out["executed"], bool), num_wait, videos)
+        f"{int(np.sum(final['success']))}/{len(task_ids)} succeeded")
+    videos = ()
+    if video:
+        q0 = np.asarray(jax.device_get(states.data.qpos[jnp.asarray(video)]))
+        qpos = np.concatenate([q0[:, None], np.asarray(rec["qpos"])], axis=1)
+        videos = tuple((env.scene, int(task_ids[v]), int(seeds[v]), qpos[i])
+                       for i, v in enumerate(video))
+    return Rollouts(task_ids, seeds, np.asarray(final["success"], bool),
+                    np.asarray(final["diverged"], bool), np.asarray(final["length"], np.int32),
+                    np.asarray(rec["joint_target"], np.float32),
+                    np.asarray(rec["executed"], bool), num_wait, videos)
 
 
 def concatenate(parts) -> Rollouts:
@@ -323,10 +284,11 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     def run(job):  # the env is built in the scene's thread too (seconds of model compile)
         scene, tids, seeds, video = job
         t = time.perf_counter()
-        env = envs.get(scene)
+        runner = envs.runner(scene)
         if log and time.perf_counter() - t > 0.5:
             log(f"[eval] {scene}: env built in {time.perf_counter() - t:.1f} s")
-        return rollout_scene(env, make_agent(env), tids, seeds, max_steps, num_wait, video, log)
+        return rollout_scene(runner, make_agent(runner.env), tids, seeds, max_steps, num_wait,
+                             video, log)
     if workers == 1 or len(jobs) == 1:
         return concatenate([run(job) for job in jobs])
     with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:

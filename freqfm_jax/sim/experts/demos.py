@@ -1,0 +1,59 @@
+"""Demonstrations: the scripted experts through the shared episode program (sim/rollout.py).
+
+Every episode runs its full `max_steps` (no wait steps, no stop at success: what happens after
+the first success is recorded too) with per-step keys split from the episode's key.
+"""
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from freqfm_jax.sim import rollout
+from freqfm_jax.sim.experts.machine import Expert
+
+PROTOCOL = rollout.Protocol(num_wait=0, stop=False, step_keys="split")
+
+
+class Demos(NamedTuple):
+    """Batched rollout record. obs leaves [B, T, ...], action [B, T, 7] (the action taken at
+    step t from observation t), success/done [B, T] (after the step), length [B] = number of
+    steps up to and including the first success (max_steps when never successful)."""
+    obs: dict
+    action: jnp.ndarray
+    success: jnp.ndarray
+    done: jnp.ndarray
+    length: jnp.ndarray
+    phase: jnp.ndarray  # [B, T] expert phase at each step (diagnostics)
+    qpos: jnp.ndarray  # [B, T, nq] qpos after each step (diagnostics, rendering)
+
+
+def record(step: rollout.Step) -> dict:
+    return {"obs": step.before.obs, "action": step.action, "success": step.after.success,
+            "done": step.after.done, "phase": step.carry.phase, "qpos": step.after.data.qpos}
+
+
+def rollout_demos(runner: rollout.Runner, task_ids, seeds, max_steps: int,
+                  expert: Expert = None) -> Demos:
+    """Run the scripted experts of runner's scene: task_ids [B], seeds [B] (from tasks.seeds(...,
+    "demo", ...)). Episode b starts at tasks.initial_qpos(model, task_ids[b], key(seeds[b])) -
+    the same initial state an evaluation with that seed sees - and the expert's noise comes from
+    that key too. `expert`: an Expert of runner.env to reuse across calls (built if None)."""
+    task_ids = runner.check_tasks(task_ids)
+    seeds = np.asarray(seeds)
+    if task_ids.shape != seeds.shape or task_ids.ndim != 1:
+        raise ValueError(f"task_ids {task_ids.shape} and seeds {seeds.shape} must be equal [B]")
+    max_steps = int(max_steps)
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
+    agent = (expert or Expert(runner.env)).agent()
+    keys, ids = rollout.episode_keys(seeds), jnp.asarray(task_ids)
+    states = runner.reset(keys, ids)
+    fn = runner.program(agent, max_steps, PROTOCOL, record)
+    limits = jnp.full(task_ids.shape, max_steps, jnp.int32)
+    _, rec = fn(agent.params, states, ids, keys, limits)
+    success = rec["success"]
+    length = jnp.where(jnp.any(success, axis=1), jnp.argmax(success, axis=1) + 1,
+                       max_steps).astype(jnp.int32)
+    return Demos(rec["obs"], rec["action"], success, rec["done"], length, rec["phase"],
+                 rec["qpos"])

@@ -1,0 +1,146 @@
+"""Per-task plans: the phase list (skills.py) of every LIBERO-Spatial and LIBERO-Goal task.
+
+The constants below are where the plans' geometry and speeds are chosen; docs/decisions.md
+("Simulation and rollouts") records the demo-seed success rates they were chosen on.
+"""
+import numpy as np
+
+from freqfm_jax.sim import objects, robot, scenes, tasks
+from freqfm_jax.sim.experts.skills import (DONE, MAX_PHASES, PUSH, REACH, Phase, hook_pull,
+                                           pad_tip, pick_place, push)
+
+_CAB = scenes.CABINET
+BOWL_GRASP = (0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03)  # pinch the +y wall
+# The Spatial experts pinch the wall 9 mm lower, the TCP 21 mm above the bowl's bottom face: the
+# pads' lower edge is then at the bowl's floor and they hold the wall along most of its height,
+# nearer its centre of mass, so the bowl does not turn in the pinch while carried and lowered.
+# The Goal bowl tasks do as well with the higher pinch, and keep it.
+SPATIAL_BOWL_GRASP = BOWL_GRASP[:2] + (0.021,)
+CHEESE_GRASP = (0.0, 0.0, objects.CREAM_CHEESE_HALF[2])
+BOTTLE_GRASP = (0.0, 0.0, 0.195)  # the neck: the palm must clear the bottle's top
+# The same point relative to the neck capsule's centre, which the bottle tasks' approach and grasp
+# aim at: aimed at the body origin (its base), the GRASP phase chases the base when the freshly
+# pinched bottle swings about the pads, and slides the neck out over the pads' edge.
+BOTTLE_NECK_REF = "geom:wine_bottle_1_neck"
+BOTTLE_NECK_GRASP = (0.0, 0.0,
+                     BOTTLE_GRASP[2] - (objects.BOTTLE_NECK[0] + objects.BOTTLE_NECK[1]) / 2)
+# Carry and lift speeds of the bottle (action units; place's default carry 0.6 = 3 cm per step):
+# pinched by the neck, the bottle swings about the pads in a fast carry and turns out of them.
+BOTTLE_CARRY_SPEED = 0.15
+BOTTLE_LIFT_SPEED = 0.2
+PLATE_TOP = 2 * objects.PLATE_HALF_Z
+PULL_PITCH = -0.5  # rad: fingertips toward +x, the wrist stays within reach behind them
+# Table bowls beyond this x (m, the table centre at 0) are grasped with the hand pitched by
+# FAR_BOWL_PITCH (rad): the vertical hand is at its reach limit there (_spatial_phases).
+FAR_BOWL_X = 0.10
+FAR_BOWL_PITCH = -0.3
+PLATE_PUSH_Z = objects.PLATE_HALF_Z * 0.75  # pad tip height above the table when pushing the plate
+# The left push's TCP sits this far +x of the plate's centre: its -x pad then clears the cream
+# cheese by ~2.5 cm, and both pads (8.8 cm apart) still touch the plate's edge, so the push
+# stays inside them and does not turn it.
+PLATE_PUSH_DX = 0.015
+# Plate push speed (action units: 0.12 = 6 mm per step): faster, the pads meet the plate's rim in
+# jolts that send it sliding past the TCP and turning, off the region.
+PLATE_PUSH_SPEED = 0.12
+# Handle bar centre relative to the cabinet origin in x (drawer closed).
+HANDLE_X = -objects.CABINET_HALF[0] - objects.HANDLE_OFFSET - objects.HANDLE_HALF[0]
+PULL = 0.155  # m of drawer travel asked for (Open: q > 0.14; the slide ends at 0.16)
+TOP_HOOK_DX = objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.003
+# The middle handle is hooked like the top one, hand vertical: only the pads meet the handles (the
+# palm passes through fixtures), and the closed pads descend through the top handle's 3 cm gap;
+# a pitched hand sends the IK through wild arm configurations.
+MID_HOOK_DX = objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.005
+
+
+# First straight up (Goal scene): at home the open fingertips rest on the wine bottle's neck in
+# about half the initial states, and a sideways first move tips the bottle over.
+LIFT_OFF_NECK = Phase(REACH, "entry", offset=(0.0, 0.0, 0.03), speed=0.5, tol=0.01, timeout=10)
+
+
+def _spatial_phases(task):
+    start = dict(task.layout)["akita_black_bowl_1"]
+    carry = {"fixture": 1.17, "on": 1.03}.get(start[0], 1.0)
+    if start[0] == "fixture" and "top_region" in start[1]:
+        carry = 1.14
+    if start[0] == "fixture" and "cook_region" in start[1]:
+        # The burner is low (4 cm): the cabinet's 1.17 m would be a 23 cm lift before a 45 cm
+        # carry, over which the pinched bowl turns out of the pads.
+        carry = 1.03
+    # Far out on the table (next to the cookie box, task 6) the vertical hand is at the edge of its
+    # workspace: the elbow is almost straight, the fast reach overshoots it toward its stop and
+    # the descent lands short, tipping the bowl. Pitching the hand (fingertips toward +x) moves
+    # the wrist back toward the base, where the IK is exact. The pitch is kept to the release:
+    # the pads pinch along y, so it leaves the wall grip alike.
+    pitch = FAR_BOWL_PITCH if start[0] == "table" and start[1] > FAR_BOWL_X else 0.0
+    return pick_place("body:akita_black_bowl_1", SPATIAL_BOWL_GRASP, "body:plate_1",
+                      (0.0, 0.0, PLATE_TOP + 0.008), carry, pitch=pitch)
+def _goal_phases(task):
+    bowl, cab = "body:akita_black_bowl_1", f"body:{_CAB}"
+    name = task.name
+    if name == "open_the_middle_drawer_of_the_cabinet":
+        return hook_pull(f"geom:{_CAB}_middle_handle", cab, HANDLE_X + MID_HOOK_DX - PULL,
+                         MID_HOOK_DX)
+    if name == "put_the_bowl_on_the_stove":
+        return pick_place(bowl, BOWL_GRASP, f"site:{scenes.STOVE}_cook_region",
+                          (0.0, 0.0, objects.BURNER_HALF[2] + 0.008),
+                          1.0)
+    if name == "put_the_wine_bottle_on_top_of_the_cabinet":
+        return [LIFT_OFF_NECK] + pick_place("body:wine_bottle_1", BOTTLE_NECK_GRASP,
+                                            f"site:{_CAB}_top_side", (-0.05, 0.07, 0.01), 1.14,
+                                            BOTTLE_CARRY_SPEED, BOTTLE_LIFT_SPEED,
+                                            grasp_at=BOTTLE_NECK_REF)
+    if name == "open_the_top_drawer_and_put_the_bowl_inside":
+        return (hook_pull(f"geom:{_CAB}_top_handle", cab, HANDLE_X + TOP_HOOK_DX - PULL,
+                          TOP_HOOK_DX)
+                + pick_place(bowl, BOWL_GRASP, f"site:{_CAB}_top_region", (-0.01, 0.0, -0.022),
+                             1.14))
+    if name == "put_the_bowl_on_top_of_the_cabinet":
+        return pick_place(bowl, BOWL_GRASP, f"site:{_CAB}_top_side", (-0.03, 0.05, 0.008), 1.17)
+    if name == "push_the_plate_to_the_front_of_the_stove":
+        # The plate goes toward the robot (-x) and left (+y). A push from its far (+x) side
+        # needs the TCP at x ~0.12-0.15 m, beyond the vertical hand's reach at the table (0.10
+        # m at y = 0.21, 0.12 m at y = 0); a diagonal push from its -y side ends inside the
+        # cream cheese. So: push it left first (open fingers spread along x, a stable two-point
+        # push, passing the cheese on its +x side), then toward the robot with the hand pitched
+        # so that the fingertips reach the plate's far edge (reach 0.18 m at this pitch).
+        plate, region = "body:plate_1", "site:main_table_stove_front_region"
+        start_x = dict(task.layout)["plate_1"][1]
+        region_x = scenes.TABLE_REGIONS[task.scene]["stove_front_region"][0]
+        tip_dx, tip_dz = pad_tip(PULL_PITCH)
+        return ([LIFT_OFF_NECK]
+                + push(plate, (PLATE_PUSH_DX, -objects.PLATE_HALF - robot.PAD_HALF[0]), (0.0, 1.0),
+                     region, (start_x - region_x, 0.0), yaw=np.pi / 2, speed=PLATE_PUSH_SPEED)
+                + push(plate, (objects.PLATE_HALF - tip_dx, 0.0), (-1.0, 0.0), region,
+                       height=PLATE_PUSH_Z - tip_dz, pitch=PULL_PITCH, speed=PLATE_PUSH_SPEED))
+    if name == "put_the_cream_cheese_in_the_bowl":
+        return pick_place("body:cream_cheese_1", CHEESE_GRASP, bowl, (0.0, 0.0, 0.022), 0.975)
+    if name == "turn_on_the_stove":
+        knob = f"body:{scenes.STOVE}_knob"
+        # Pads 2 mm behind the fin and 8 mm above the knob's origin: a higher push turns the
+        # knob too little.
+        fin_dx = objects.KNOB_FIN_HALF[0] + robot.PAD_HALF[0] + 0.002
+        return [Phase(REACH, knob, offset=(fin_dx, 0.017, 0.1), grip=1.0, speed=0.7, tol=0.012,
+                      group=1),
+                Phase(REACH, knob, offset=(fin_dx, 0.017, 0.008), grip=1.0, speed=0.3,
+                      tol=0.005, timeout=40, group=1),
+                Phase(PUSH, knob, offset=(-0.025, 0.017, 0.008), grip=1.0, speed=0.2, tol=0.006,
+                      timeout=50),
+                Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), grip=1.0, speed=0.5, tol=0.02)]
+    if name == "put_the_bowl_on_the_plate":
+        return pick_place(bowl, BOWL_GRASP, "body:plate_1", (0.0, 0.0, PLATE_TOP + 0.008), 1.0)
+    if name == "put_the_wine_bottle_on_the_rack":
+        return [LIFT_OFF_NECK] + pick_place("body:wine_bottle_1", BOTTLE_NECK_GRASP,
+                                            f"site:{scenes.RACK}_top_region", (0.0, 0.0, 0.008),
+                                            1.0, lift_speed=BOTTLE_LIFT_SPEED,
+                                            grasp_at=BOTTLE_NECK_REF)
+    raise ValueError(f"no scripted expert for task {name!r}")
+
+
+def task_phases(task_id: int) -> list:
+    """The phase list of registry task `task_id`."""
+    task = tasks.get(task_id)
+    phases = _spatial_phases(task) if task.suite == "spatial" else _goal_phases(task)
+    if len(phases) >= MAX_PHASES:
+        raise ValueError(f"task {task.name!r}: {len(phases)} phases > {MAX_PHASES - 1}")
+    return phases + [Phase(DONE, "entry", grip=phases[-1].grip, tol=1.0, timeout=10**6)]
+

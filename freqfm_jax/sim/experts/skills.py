@@ -1,0 +1,149 @@
+"""The skills a scripted expert is written in: a Phase (one step of a plan) and phase lists.
+
+  REACH    move the TCP to a point (free motion or a precise approach)
+  GRASP    hold the point and close the gripper; records the grasp offset (TCP - object)
+  CARRY    move the HELD object (its body origin) to a point: the TCP target is the point plus
+           the live grasp offset (clipped to +-CARRY_SLIP of the recorded one); lift, carry, lower
+  RELEASE  hold the previous phase's target and open the gripper
+  PUSH     slow straight motion at a held height with a fixed gripper command: pull a drawer
+           handle, push a plate, push the stove knob's fin
+  DONE     hold still
+
+A point is  where(mask_b, P[b], P[a]) + offset  over the scene's reference points P (live
+body / site / geom positions, plus "world" = 0 and "entry" = the TCP when the phase began), so
+layout noise is handled. Each phase also holds a gripper command, a hand orientation (pitch about
+world y, then yaw about world z, applied to the home orientation), a speed limit, a tolerance, a
+minimum and a maximum duration and a noise group (its waypoint offset, drawn per episode).
+"""
+import dataclasses
+
+import jax.numpy as jnp
+import numpy as np
+
+from freqfm_jax.sim import controller as controller_lib
+from freqfm_jax.sim import robot
+
+REACH, GRASP, CARRY, RELEASE, PUSH, DONE = range(6)
+KINDS = ("reach", "grasp", "carry", "release", "push", "done")
+MAX_PHASES = 20
+NOISE_GROUPS = 4  # group 0 never moves (zero offset)
+
+@dataclasses.dataclass(frozen=True)
+class Phase:
+    kind: int
+    a: str = "world"  # reference names: "world", "entry", "body:NAME", "site:NAME", "geom:NAME"
+    b: str = "world"
+    mask_b: tuple = (False, False, False)  # per axis: take the point from b instead of a
+    offset: tuple = (0.0, 0.0, 0.0)
+    grip: float = -1.0
+    pitch: float = 0.0  # rad about world y (negative: fingertips toward +x)
+    yaw: float = 0.0  # rad about world z
+    speed: float = 0.7  # max |position action| (action units; 1 = 5 cm per step)
+    tol: float = 0.01  # m
+    hold: int = 1  # min steps in the phase
+    timeout: int = 60  # max steps in the phase
+    group: int = 0  # noise group
+    held: str = "world"  # the held object (GRASP records, CARRY uses)
+
+
+# --- skills (phase lists) ------------------------------------------------------------------
+def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5, held=None,
+         pitch=0.0):
+    """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z).
+
+    `held`: the body that is carried (default `obj`); `obj` may then be a part of it (a geom) that
+    the approach and the grasp aim at. `pitch`: the hand's pitch in every phase (Phase.pitch)."""
+    held = held or obj
+    gx, gy, gz = grasp_offset
+    out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), pitch=pitch, speed=0.8, tol=0.015,
+                 group=group),
+           Phase(REACH, obj, offset=(gx, gy, gz), pitch=pitch, speed=0.35, tol=0.005,
+                 timeout=40, group=group),
+           Phase(GRASP, obj, offset=(gx, gy, gz), grip=1.0, pitch=pitch, speed=0.2, tol=1.0,
+                 hold=7, group=group, held=held)]
+    if lift_z is not None:
+        out.append(Phase(CARRY, held, "world", (False, False, True), (0.0, 0.0, lift_z), grip=1.0,
+                         pitch=pitch, speed=lift_speed, tol=0.015, held=held))
+    return out
+
+
+def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6, pitch=0.0):
+    """Carry the held `obj` above dest + offset (origin at carry_z), lower it there, release."""
+    dx, dy, dz = offset
+    return [Phase(CARRY, dest, "world", (False, False, True), (dx, dy, carry_z), grip=1.0,
+                  pitch=pitch, speed=carry_speed, tol=0.012, group=group, held=obj),
+            Phase(CARRY, dest, offset=(dx, dy, dz), grip=1.0, pitch=pitch, speed=0.3, tol=0.006,
+                  timeout=40, group=group, held=obj),
+            Phase(RELEASE, grip=-1.0, pitch=pitch, tol=1.0, hold=release_hold),
+            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), pitch=pitch, speed=0.5, tol=0.02)]
+
+
+def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_speed=0.5,
+               grasp_at=None, pitch=0.0):
+    """pick + place; `grasp_at`: a part of `obj` (a geom reference) the grasp aims at, with
+    grasp_offset relative to it; `pitch`: the hand's pitch throughout."""
+    return (pick(grasp_at or obj, grasp_offset, lift_z=carry_z, lift_speed=lift_speed,
+                 held=obj, pitch=pitch)
+            + place(obj, dest, offset, carry_z, carry_speed=carry_speed, pitch=pitch))
+
+
+def hook_pull(handle, cabinet, pull_x, hook_dx, pitch=0.0, dz=0.0):
+    """Closed gripper behind a drawer handle (on its +x side), pull toward -x to cabinet + pull_x."""
+    return [Phase(REACH, handle, offset=(hook_dx, 0.0, dz + 0.09), grip=1.0, pitch=pitch,
+                  speed=0.7, tol=0.012, timeout=70, group=1),
+            Phase(REACH, handle, offset=(hook_dx, 0.0, dz), grip=1.0, pitch=pitch, speed=0.3,
+                  tol=0.005, timeout=40, group=1),
+            Phase(PUSH, handle, cabinet, (True, False, False), (pull_x, 0.0, dz), grip=1.0,
+                  pitch=pitch, speed=0.35, tol=0.01, timeout=60),
+            Phase(REACH, "entry", offset=(-0.03, 0.0, 0.08), grip=-1.0, speed=0.5, tol=0.02,
+                  timeout=30)]
+
+
+def push(obj, contact, direction, dest, dest_offset=(0.0, 0.0), height=0.013, pitch=0.0,
+         yaw=0.0, grip=-1.0, approach=0.03, speed=0.2, group=1):
+    """Push `obj` along the unit (x, y) `direction` until its origin is at dest + dest_offset.
+
+    `contact`: the TCP's (x, y) offset from the object's origin when the pads touch it. Lower
+    the hand `approach` m behind that point, then move the TCP straight to where it is when the
+    object is at the destination, at a fixed height. The target is the destination, not the
+    object's live position, which slides ahead of the pads; and not a CARRY, whose live-offset
+    correction lets the pads climb onto the object."""
+    d = np.asarray(direction, np.float64)
+    start, end = np.asarray(contact) - approach * d, np.add(contact, dest_offset)
+    hand = {"grip": grip, "pitch": pitch, "yaw": yaw}
+    # Transit with closed fingers and no yaw, opening and turning only above the object: open
+    # fingers turning near the wine bottle's neck drag it over.
+    return [Phase(REACH, obj, offset=(*start, height + 0.09), grip=1.0, pitch=pitch, speed=0.7,
+                  tol=0.015, group=group),
+            Phase(REACH, obj, offset=(*start, height), speed=0.3, tol=0.006, timeout=40,
+                  group=group, **hand),
+            Phase(PUSH, dest, offset=(*end, height), speed=speed, tol=0.01, timeout=60, **hand),
+            Phase(REACH, "entry", offset=(*(-approach * d), 0.08), speed=0.5, tol=0.02,
+                  timeout=30, **hand)]
+
+
+def pad_tip(pitch):
+    """(dx, dz) from the TCP to the finger pads' lowest point, the hand pitched by `pitch` (about
+    world y from the home orientation): the edge a pitched hand pushes with."""
+    rot = rot_y(pitch) @ home_rotation()
+    z0 = robot.PAD_CENTER_Z - robot.HAND_TCP_OFFSET
+    corners = np.array([[sx * robot.PAD_HALF[0], 0.0, z0 + sz * robot.PAD_HALF[2]]
+                        for sx in (-1, 1) for sz in (-1, 1)]) @ rot.T
+    low = corners[np.argmin(corners[:, 2])]
+    return low[0], low[2]
+
+
+def rot_y(t):
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rot_z(t):
+    c, s = np.cos(t), np.sin(t)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def home_rotation():
+    """The hand's orientation at the robot's home pose, which phase orientations are relative to."""
+    _, rot, _, _ = controller_lib.forward_kinematics(jnp.asarray(robot.HOME_QPOS, jnp.float32))
+    return np.asarray(rot, np.float64)
