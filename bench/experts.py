@@ -20,6 +20,7 @@ import numpy as np
 from bench import common
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import experts, tasks
+from freqfm_jax.sim import rollout
 
 
 def main():
@@ -31,13 +32,14 @@ def main():
     options = common.physics_options(args)
     rows = []
     for scene in args.scenes:
-        env = env_lib.Env(scene, physics_options=options)
+        runner = rollout.Runner(env_lib.Env(scene, physics_options=options))
+        env = runner.env
         ts = [tasks.get(i) for i in env.task_ids]
         task_ids = np.repeat([t.id for t in ts], args.seeds)
         seeds = np.concatenate([tasks.seeds(t.id, "demo", args.seeds) for t in ts])
         max_steps = max(t.max_steps for t in ts)
         t0 = time.perf_counter()
-        demos = jax.device_get(experts.rollout_demos(env, task_ids, seeds, max_steps))
+        demos = jax.device_get(experts.rollout_demos(runner, task_ids, seeds, max_steps))
         wall = time.perf_counter() - t0
         for t in ts:
             sel = task_ids == t.id

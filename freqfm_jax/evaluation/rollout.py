@@ -73,15 +73,18 @@ class EnvCache:
     kept as long as the cache: repeated evaluations (training's, a sweep's) reuse them."""
 
     def __init__(self):
+        self._envs = {}
         self._runners = {}
 
     def runner(self, scene) -> sim_rollout.Runner:
         if scene not in self._runners:
-            self._runners[scene] = sim_rollout.Runner(env_lib.Env(scene))
+            self._runners[scene] = sim_rollout.Runner(self.get(scene))
         return self._runners[scene]
 
-    def get(self, scene) -> env_lib.Env:
-        return self.runner(scene).env
+    def get(self, scene):
+        if scene not in self._envs:
+            self._envs[scene] = env_lib.Env(scene)
+        return self._envs[scene]
 
 
 def check_selection(task_ids, episodes: int, split: str) -> list:

@@ -5,7 +5,6 @@ the first success is recorded too) with per-step keys split from the episode's k
 """
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
