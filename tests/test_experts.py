@@ -60,8 +60,9 @@ def test_action_is_clipped_and_first_phase_reaches_above_the_bowl(spatial_env):
 
 
 ROLLOUT_SEEDS = 2
-# Horizon of the test rollouts: long enough for every expert in them on the CPU (the slowest is
-# task 15's plate push; LIBERO's 220 / 300 are for policies), short enough for the CPU suite.
+# Horizon of the test rollouts: every expert success in them came by step 110 on CPU (task 15's
+# slow plate push; LIBERO's 220 / 300 are for policies); the shorter scan keeps the
+# CPU suite inside its budget.
 ROLLOUT_STEPS = 120
 
 
