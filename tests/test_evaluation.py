@@ -127,17 +127,18 @@ def action_record(step):
     return {"action": step.action, "executed": step.executed, "success": step.after.success}
 
 
+@pytest.mark.parametrize("loop", sim_rollout.LOOPS)
 @pytest.mark.parametrize("scheme", sim_rollout.STEP_KEYS)
-def test_episode_program_keys_and_no_stop(scheme):
-    # Demonstrations' protocol: every step runs (after the first success too), and step t's key
-    # comes from the episode key by the protocol's scheme.
+def test_episode_program_keys_and_no_stop(loop, scheme):
+    # Without a stop every step runs (after the first success too), and step t's key comes from
+    # the episode key by the protocol's scheme, in either loop.
     runner, horizon, seeds = sim_rollout.Runner(CounterEnv()), 12, [3, 7]
-    protocol = sim_rollout.Protocol(step_keys=scheme)
+    protocol = sim_rollout.Protocol(loop=loop, step_keys=scheme)
     agent = uniform_agent()
     fn = runner.program(agent, horizon, protocol, action_record)
     assert runner.program(agent, horizon, protocol, action_record) is fn  # kept by the runner
     keys, ids = sim_rollout.episode_keys(seeds), jnp.array([0, 0])
-    final, rec = fn((), runner.reset(keys, ids), ids, keys, jnp.array([horizon, horizon]))
+    final, rec = fn((), runner.reset(keys, ids), ids, keys)
     assert rec["action"].shape == (2, horizon, 7)
     assert np.all(rec["executed"]) and np.all(final["length"] == horizon)
     assert np.all(final["success"]) and not np.all(rec["success"])  # ran on after the success
@@ -147,17 +148,19 @@ def test_episode_program_keys_and_no_stop(scheme):
                      [jax.random.fold_in(k_steps, t) for t in range(horizon)])
         expected = np.stack([jax.random.uniform(k, (7,)) for k in step_keys])
         np.testing.assert_array_equal(rec["action"][b], expected)
+    with pytest.raises(ValueError, match="limits"):
+        fn((), runner.reset(keys, ids), ids, keys, jnp.array([horizon, horizon]))
 
 
 def test_episode_program_checks_its_protocol():
-    agent = uniform_agent()
-    with pytest.raises(ValueError, match="step_keys"):
-        sim_rollout.make_program(CounterEnv(), agent, 5, sim_rollout.Protocol(step_keys="x"),
-                                 action_record)
-    with pytest.raises(ValueError, match="wait_action"):
-        sim_rollout.make_program(CounterEnv(), agent, 5, sim_rollout.Protocol(num_wait=2),
-                                 action_record)
-    runner = sim_rollout.Runner(CounterEnv())
+    agent, env = uniform_agent(), CounterEnv()
+    for protocol, match in ((sim_rollout.Protocol(step_keys="x"), "step_keys"),
+                            (sim_rollout.Protocol(loop="x"), "loop"),
+                            (sim_rollout.Protocol(loop="steps", num_wait=2), "wait_action"),
+                            (sim_rollout.Protocol(stop=True), "'episodes' loop")):
+        with pytest.raises(ValueError, match=match):
+            sim_rollout.make_program(env, agent, 5, protocol, action_record)
+    runner = sim_rollout.Runner(env)
     with pytest.raises(ValueError, match=r"tasks \[2\] are not tasks of env scene 'counter'"):
         rollout_lib.rollout_scene(runner, agent, [0, 2], [1, 2], max_steps=2)
     unkeyed = agent._replace(key=None)

@@ -136,8 +136,8 @@ def compiler_options() -> dict:
 
 def protocol(num_wait: int) -> sim_rollout.Protocol:
     """The evaluation's episode protocol: wait steps, then stop at the first success."""
-    return sim_rollout.Protocol(num_wait=int(num_wait), wait_action=NOOP_ACTION, stop=True,
-                                step_keys="fold_in")
+    return sim_rollout.Protocol(loop="steps", num_wait=int(num_wait), wait_action=NOOP_ACTION,
+                                stop=True, step_keys="fold_in")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,11 +7,10 @@
     final, records = fn(agent.params, states, task_ids, keys, limits)
 
 Episode b starts from `states[b]`, the reset with keys[b]; its agent draws from that key too:
-`init` from split(fold_in(key, 1))[0], step t from the second half by `Protocol.step_keys`. The
-loop is a lax.scan over control steps of a batched (act, env step), so an agent with its own
-`act_batch` (a policy) samples every episode's chunk in one call. Each step, `record(Step)` is
-stored: what a caller keeps of an episode is its own choice (demonstrations: observations and
-actions; evaluation: joint targets and video frames).
+`init` from split(fold_in(key, 1))[0], step t from the second half by `Protocol.step_keys`. Each
+control step the agent acts (or a wait step applies the protocol's wait action), the env steps,
+and `record(Step)` is stored: what a caller keeps of an episode is its own choice
+(demonstrations: observations and actions; evaluation: joint targets and video frames).
 """
 from typing import Any, NamedTuple
 
@@ -26,26 +25,36 @@ from freqfm_jax.sim import batching
 # evaluation fold_in(k, t); each keeps its scheme, so that the episodes behind the committed
 # dataset and results reproduce.
 STEP_KEYS = ("split", "fold_in")
+# "episodes": map_envs over the episodes, each its own scan of (act, env step), every step run;
+# "steps": one scan over the batch's steps, the agent acting on the whole batch (act_batch: a
+# policy samples every episode's chunk in one call), with wait steps, stops and limits. Under vmap
+# (accelerators) both are the same computation; on the CPU they compile differently, and each
+# keeps the numbers of the episodes it has produced.
+LOOPS = ("episodes", "steps")
 
 
 class Protocol(NamedTuple):
     """How episodes run, static (part of a program's identity)."""
+    loop: str = "episodes"  # one of LOOPS
     num_wait: int = 0  # the first steps apply wait_action; the agent and its carry stay still
     wait_action: tuple = ()  # [ACTION_DIM] (needed when num_wait > 0)
-    stop: bool = False  # an episode stops at its first success or divergence (see make_program)
+    stop: bool = False  # an episode stops at its first success, divergence or limit, and freezes
     step_keys: str = "split"  # one of STEP_KEYS
 
 
 class Step(NamedTuple):
-    """What a record function sees of one control step; every leaf batched [B]."""
+    """What a record function sees of one control step (batched [B] in the "steps" loop, one
+    episode's in the "episodes" loop)."""
     before: Any  # env State the agent acted on
     after: Any  # env State after the step (held as it was for an episode that has stopped)
     carry: Any  # the agent carry the action came from
-    action: jax.Array  # [B, ACTION_DIM]
-    executed: jax.Array  # [B] bool: the step ran (not stopped, within the episode's limit)
+    action: jax.Array  # [(B,) ACTION_DIM]
+    executed: jax.Array  # [(B)] bool: the step ran (not stopped, within the episode's limit)
 
 
 def check_protocol(protocol: Protocol) -> None:
+    if protocol.loop not in LOOPS:
+        raise ValueError(f"loop must be one of {LOOPS}, got {protocol.loop!r}")
     if protocol.step_keys not in STEP_KEYS:
         raise ValueError(f"step_keys must be one of {STEP_KEYS}, got {protocol.step_keys!r}")
     if int(protocol.num_wait) < 0:
@@ -53,6 +62,9 @@ def check_protocol(protocol: Protocol) -> None:
     if protocol.num_wait and len(protocol.wait_action) != embodiment.ACTION_DIM:
         raise ValueError(f"wait_action must have {embodiment.ACTION_DIM} entries, got "
                          f"{protocol.wait_action!r}")
+    if protocol.loop == "episodes" and (protocol.num_wait or protocol.stop):
+        raise ValueError("the 'episodes' loop runs every step of every episode: wait steps and "
+                         "stops need loop='steps'")
 
 
 def episode_keys(seeds) -> jax.Array:
@@ -61,68 +73,112 @@ def episode_keys(seeds) -> jax.Array:
     return jax.random.wrap_key_data(data)
 
 
-def _step_keys(scheme, k_steps, horizon):
-    """[horizon, B] per-step agent keys from the episodes' step keys k_steps [B]."""
-    if scheme == "split":
-        return jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, horizon))(k_steps), 0, 1)
-    return jax.vmap(lambda t: jax.vmap(lambda k: jax.random.fold_in(k, t))(k_steps))(
-        jnp.arange(horizon))
-
-
 def make_program(env, agent, horizon: int, protocol: Protocol, record):
-    """jitted fn(params, states [B], task_ids [B], keys [B], limits [B]) -> (final, records).
+    """jitted fn(params, states [B], task_ids [B], keys [B], limits [B] or None) ->
+    (final, records).
 
-    `limits` [B]: env steps episode b may run (wait steps included); `horizon` >= max(limits)
-    steps are scanned. Once an episode has run its limit (or, with protocol.stop, reached its
-    first success or diverged) its env state and agent carry are held and it no longer counts
-    steps. final: {"success", "diverged", "length" (steps executed)} [B]; records: record(Step)
-    per step, [B, horizon, ...]."""
+    `horizon` steps are scanned. With protocol.stop, `limits` [B] are the env steps episode b may
+    run (wait steps included, <= horizon); once an episode has run its limit, reached its first
+    success or diverged, its env state and agent carry are held and it no longer counts steps.
+    Without, every step runs and `limits` is None. final: {"success", "diverged", "length" (steps
+    executed)} [B]; records: record(Step) per step, [B, horizon, ...]."""
     check_protocol(protocol)
-    horizon, num_wait = int(horizon), int(protocol.num_wait)
+    horizon = int(horizon)
+    loop = _episodes_loop if protocol.loop == "episodes" else _steps_loop
+    program = loop(env, agent, horizon, protocol, record)
+
+    def checked(params, states, task_ids, keys, limits=None):
+        if protocol.stop != (limits is not None):
+            raise ValueError("limits [B] go with protocol.stop, and only with it")
+        return program(params, states, task_ids, keys, limits)
+    return jax.jit(checked)
+
+
+def _agent_keys(keys):
+    """keys [B] -> (init keys [B], step keys [B]): split(fold_in(key, 1)) of each."""
+    split_keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1)))(keys)
+    return split_keys[:, 0], split_keys[:, 1]
+
+
+def _episodes_loop(env, agent, horizon, protocol, record):
+    def episode(params, state, task_id, k_init, k_steps):
+        carry = agent.init(params, task_id, k_init, state)
+
+        def body(loop, k):
+            state, carry = loop
+            action, new_carry = agent.act(params, carry, state, task_id, k)
+            after = env.step(state, action)
+            return (after, new_carry), record(Step(state, after, carry, action,
+                                                   jnp.ones((), bool)))
+
+        if protocol.step_keys == "split":
+            keys = jax.random.split(k_steps, horizon)
+        else:
+            keys = jax.vmap(lambda t: jax.random.fold_in(k_steps, t))(jnp.arange(horizon))
+        (state, _), records = jax.lax.scan(body, (state, carry), keys)
+        return state.success, state.info["diverged"], records
+
+    def program(params, states, task_ids, keys, limits):
+        k_init, k_steps = _agent_keys(keys)
+        success, diverged, records = batching.map_envs(
+            lambda s, t, ki, ks: episode(params, s, t, ki, ks))(states, task_ids, k_init, k_steps)
+        length = jnp.full(task_ids.shape, horizon, jnp.int32)
+        return {"success": success, "diverged": diverged, "length": length}, records
+
+    return program
+
+
+def _steps_loop(env, agent, horizon, protocol, record):
+    num_wait = int(protocol.num_wait)
     act_batch = agent.batched_act()
-    env_step = batching.map_envs(env.step)
     wait_action = jnp.asarray(protocol.wait_action, jnp.float32)
 
     def program(params, states, task_ids, keys, limits):
         batch = task_ids.shape[0]
-        split_keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1)))(keys)
-        k_init, k_steps = split_keys[:, 0], split_keys[:, 1]
+        k_init, k_steps = _agent_keys(keys)
         carry0 = batching.map_envs(lambda t, r, s: agent.init(params, t, r, s))(
             task_ids, k_init, states)
+        if protocol.step_keys == "split":
+            split = jnp.swapaxes(jax.vmap(lambda k: jax.random.split(k, horizon))(k_steps), 0, 1)
 
-        def act(state, carry, t, rngs):
-            if not num_wait:
-                return act_batch(params, carry, state, task_ids, rngs)
-            return jax.lax.cond(
-                t < num_wait,
-                lambda: (jnp.broadcast_to(wait_action, (batch, embodiment.ACTION_DIM)), carry),
-                lambda: act_batch(params, carry, state, task_ids, rngs))
-
-        def body(loop, xs):
-            t, rngs = xs
+        def body(loop, t):
             state, carry, stopped, length = loop
-            action, new_carry = act(state, carry, t, rngs)
-            stepped = env_step(state, action)
-            executed = ~stopped & (t < limits)
+            if protocol.step_keys == "split":
+                rngs = split[t]
+            else:
+                rngs = jax.vmap(lambda k: jax.random.fold_in(k, t))(k_steps)
+            if num_wait:
+                action, new_carry = jax.lax.cond(
+                    t < num_wait,
+                    lambda: (jnp.broadcast_to(wait_action, (batch, embodiment.ACTION_DIM)),
+                             carry),
+                    lambda: act_batch(params, carry, state, task_ids, rngs))
+            else:
+                action, new_carry = act_batch(params, carry, state, task_ids, rngs)
+            stepped = batching.map_envs(env.step)(state, action)
+            if not protocol.stop:
+                executed = jnp.ones((batch,), bool)
+                out = record(Step(state, stepped, carry, action, executed))
+                return (stepped, new_carry, stopped, length + 1), out
+            executed = ~stopped & (t < limits)  # [B]
 
             def keep(new, old):
                 return jax.tree_util.tree_map(
                     lambda a, b: jnp.where(executed.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
                     new, old)
             after = keep(stepped, state)
+            new_carry = keep(new_carry, carry)
             length = length + executed.astype(jnp.int32)
-            if protocol.stop:
-                stopped = stopped | after.success | after.info["diverged"]
+            stopped = stopped | after.success | after.info["diverged"]
             out = record(Step(state, after, carry, action, executed))
-            return (after, keep(new_carry, carry), stopped, length), out
+            return (after, new_carry, stopped, length), out
 
         init = (states, carry0, jnp.zeros((batch,), bool), jnp.zeros((batch,), jnp.int32))
-        xs = (jnp.arange(horizon), _step_keys(protocol.step_keys, k_steps, horizon))
-        (state, _, _, length), records = jax.lax.scan(body, init, xs)
+        (state, _, _, length), records = jax.lax.scan(body, init, jnp.arange(horizon))
         final = {"success": state.success, "diverged": state.info["diverged"], "length": length}
         return final, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), records)
 
-    return jax.jit(program)
+    return program
 
 
 class Runner:

@@ -1,7 +1,7 @@
 """Demonstrations: the scripted experts through the shared episode program (sim/rollout.py).
 
-Every episode runs its full `max_steps` (no wait steps, no stop at success: what happens after
-the first success is recorded too) with per-step keys split from the episode's key.
+Every episode runs its full `max_steps` as its own loop (no wait steps, no stop at success: what
+happens after the first success is recorded too), with per-step keys split from its key.
 """
 from typing import NamedTuple
 
@@ -11,7 +11,7 @@ import numpy as np
 from freqfm_jax.sim import rollout
 from freqfm_jax.sim.experts.machine import Expert
 
-PROTOCOL = rollout.Protocol(num_wait=0, stop=False, step_keys="split")
+PROTOCOL = rollout.Protocol(loop="episodes", step_keys="split")
 
 
 class Demos(NamedTuple):
@@ -27,9 +27,10 @@ class Demos(NamedTuple):
     qpos: jnp.ndarray  # [B, T, nq] qpos after each step (diagnostics, rendering)
 
 
-def record(step: rollout.Step) -> dict:
-    return {"obs": step.before.obs, "action": step.action, "success": step.after.success,
-            "done": step.after.done, "phase": step.carry.phase, "qpos": step.after.data.qpos}
+def record(step: rollout.Step) -> tuple:
+    """(obs, action, success, done, phase, qpos) of one step, in the order of Demos."""
+    return (step.before.obs, step.action, step.after.success, step.after.done, step.carry.phase,
+            step.after.data.qpos)
 
 
 def rollout_demos(runner: rollout.Runner, task_ids, seeds, max_steps: int,
@@ -49,10 +50,7 @@ def rollout_demos(runner: rollout.Runner, task_ids, seeds, max_steps: int,
     keys, ids = rollout.episode_keys(seeds), jnp.asarray(task_ids)
     states = runner.reset(keys, ids)
     fn = runner.program(agent, max_steps, PROTOCOL, record)
-    limits = jnp.full(task_ids.shape, max_steps, jnp.int32)
-    _, rec = fn(agent.params, states, ids, keys, limits)
-    success = rec["success"]
+    _, (obs, action, success, done, phase, qpos) = fn(agent.params, states, ids, keys)
     length = jnp.where(jnp.any(success, axis=1), jnp.argmax(success, axis=1) + 1,
                        max_steps).astype(jnp.int32)
-    return Demos(rec["obs"], rec["action"], success, rec["done"], length, rec["phase"],
-                 rec["qpos"])
+    return Demos(obs, action, success, done, length, phase, qpos)
