@@ -81,8 +81,8 @@ def constant_agent():
 
 @pytest.fixture(scope="module")
 def counter_rollouts():
-    return rollout_lib.rollout_scene(sim_rollout.Runner(CounterEnv()), constant_agent(), [0, 1], [1, 2],
-                                     max_steps=20, video=(0,))
+    return rollout_lib.rollout_scene(sim_rollout.Runner(CounterEnv()), constant_agent(), [0, 1],
+                                     [1, 2], max_steps=20, video=(0,))
 
 
 def test_wait_steps_then_stop_at_first_success(counter_rollouts):

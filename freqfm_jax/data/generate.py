@@ -1,4 +1,5 @@
-"""Generate the demonstration dataset: scripted experts in MJX, success-filtered (docs/design.md §4).
+"""Generate the demonstration dataset: scripted experts in MJX, success-filtered
+(docs/design.md §4).
 
     python -m freqfm_jax.data.generate --data_dir data --demos_per_task 50 --suites spatial,goal
 

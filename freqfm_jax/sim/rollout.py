@@ -27,9 +27,9 @@ from freqfm_jax.sim import batching
 STEP_KEYS = ("split", "fold_in")
 # "episodes": map_envs over the episodes, each its own scan of (act, env step), every step run;
 # "steps": one scan over the batch's steps, the agent acting on the whole batch (act_batch: a
-# policy samples every episode's chunk in one call), with wait steps, stops and limits. Under vmap
-# (accelerators) both are the same computation; on the CPU they compile differently, and each
-# keeps the numbers of the episodes it has produced.
+# policy samples every episode's chunk in one call), with wait steps, stops and limits. Both give
+# the same episodes up to rounding, and XLA's rounding follows the compiled program: each loop
+# keeps the bit-exact episodes made with it (the dataset's, the evaluation results').
 LOOPS = ("episodes", "steps")
 
 

@@ -88,7 +88,8 @@ def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_s
 
 
 def hook_pull(handle, cabinet, pull_x, hook_dx, pitch=0.0, dz=0.0):
-    """Closed gripper behind a drawer handle (on its +x side), pull toward -x to cabinet + pull_x."""
+    """Closed gripper behind a drawer handle (on its +x side), pulled toward -x to cabinet +
+    pull_x."""
     return [Phase(REACH, handle, offset=(hook_dx, 0.0, dz + 0.09), grip=1.0, pitch=pitch,
                   speed=0.7, tol=0.012, timeout=70, group=1),
             Phase(REACH, handle, offset=(hook_dx, 0.0, dz), grip=1.0, pitch=pitch, speed=0.3,
