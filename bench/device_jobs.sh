@@ -14,7 +14,7 @@ cd "$(dirname "$0")/.." || exit 1
 START=$(date +%s); LIMIT=${LIMIT:-570}; OUT=${OUT:-/tmp/out}
 left() { echo $(( LIMIT - ($(date +%s) - START) )); }
 WHEELS=${WHEELS:-$( [ -d .whl ] && echo .whl || echo ../.whl )}
-# A wheelhouse over the carry limit (64 MiB with the tree; 67 MB in session 11) travels as
+# A wheelhouse over the carry limit (64 MiB with the tree) travels as
 # site.tar.xz: the wheels unpacked into one tree (none has a .data dir, so unpacking is what pip's
 # --target would do) and xz-compressed (46 MB), made here with
 #   mkdir /tmp/st && for w in .whl/*.whl; do unzip -qo "$w" -d /tmp/st; done &&
@@ -102,14 +102,14 @@ step) TAILN=8 run step_k1 100 python bench/train_step.py --batch 256 --variants 
     --passes 2 --steps_per_call 1
   TAILN=8 run step_k10 100 python bench/train_step.py --batch 256 --variants freqfm \
     --passes 2 --steps_per_call 10 ;;
-scaling) # issue 5: data-parallel (then fsdp) over 1, 2, 4, ... of the machine's GPUs at a fixed
+scaling) # data-parallel (then fsdp) over 1, 2, 4, ... of the machine's GPUs at a fixed
   # per-device batch (32: 8 GPUs make the config's 256)
   counts=1; c=2; while [ $c -le "$(nvidia-smi -L | wc -l)" ]; do counts="$counts,$c"; c=$((c * 2)); done
   TAILN=10 run scaling 300 python bench/train_step.py --variants freqfm --passes 1 \
       --devices "$counts" --per_device_batch 32
   TAILN=10 run scaling_fsdp 200 python bench/train_step.py --variants freqfm --passes 1 \
       --devices "$counts" --per_device_batch 32 --fsdp ;;
-loss_match) # issue 5: configs/libero.py on all GPUs against one at the same global batch (the
+loss_match) # configs/libero.py on all GPUs against one at the same global batch (the
   # dataset first: JOBS="data loss_match" on a fresh machine)
   rm -rf /tmp/fq/loss_match
   TAILN=20 run loss_match 500 python bench/loss_match.py --out /tmp/fq/loss_match --steps 500 \

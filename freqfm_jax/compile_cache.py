@@ -1,6 +1,6 @@
 """JAX's persistent compilation cache, on by default for the entry points.
 
-An evaluation is mostly compilation (bench/RESULTS.md: 141 of 163 s on an H100), and the programs
+An evaluation's wall time is mostly compilation (bench/RESULTS.md), and the programs
 depend on shapes and settings, not on weights: with the cache on, evaluating a second checkpoint,
 resuming a run or rerunning a sweep reuses the compiled rollouts and train step.
 """

@@ -2,7 +2,7 @@
 
 `ã = C a` along the horizon axis (-2) of `[..., H, D]` chunks, applied to smooth dims only;
 `a = Cᵀ ã` inverts it exactly because C is orthonormal. Non-smooth dims (the gripper) pass through
-untouched, so they stay in time coordinates (DESIGN.md section 2).
+untouched, so they stay in time coordinates (docs/design.md §2).
 """
 import functools
 

@@ -9,7 +9,7 @@ ACTION_DIM = 7  # [dx, dy, dz, drx, dry, drz, gripper]  (LIBERO's OSC_POSE seman
 STATE_DIM = 8  # eef position (3), eef axis-angle (3), two finger joint positions (2)
 JOINT_DIM = 7  # arm joint positions
 
-# The six delta-pose dims are smooth trajectories; the gripper is a switch (DESIGN.md section 2).
+# The six delta-pose dims are smooth trajectories; the gripper is a switch (docs/design.md §2).
 SMOOTH_DIMS = np.array([True] * 6 + [False])
 
 # Object-state tokens: one row per object slot, padded to MAX_OBJECTS.

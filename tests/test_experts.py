@@ -60,7 +60,7 @@ def test_action_is_clipped_and_first_phase_reaches_above_the_bowl(spatial_env):
 
 ROLLOUT_SEEDS = 2
 # Horizon of the test rollouts: every expert success in them came by step 110 on CPU (task 15's
-# slow plate push; 2026-12-13; LIBERO's 220 / 300 are for policies); the shorter scan keeps the
+# slow plate push; LIBERO's 220 / 300 are for policies); the shorter scan keeps the
 # CPU suite inside its budget.
 ROLLOUT_STEPS = 120
 

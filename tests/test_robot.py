@@ -119,10 +119,10 @@ def test_gripper_targets_map_action_linearly():
 
 def test_closed_gripper_holds_a_bowl_by_its_wall_without_turning_it():
     """The expert's bowl grasp (experts.BOWL_GRASP: pads on the 8 mm +y wall, the centre of mass
-    4 cm away) held in the air for 2 s. With the earlier soft finger servo (800 N / m: ~3 N of
-    squeeze) the wall pushed the pads apart and the bowl turned steadily (17 deg after 2 s), then
-    fell out of the pads during the expert's carries; the pads must also stay on their own sides
-    of the wall (a fast close drove them through it)."""
+    4 cm away) held in the air for 2 s. With a soft finger servo (800 N / m: ~3 N of squeeze) the
+    wall pushes the pads apart and the bowl turns steadily (17 deg after 2 s), then falls out of
+    the pads during the expert's carries; the pads must also stay on their own sides of the wall
+    (a fast close drives them through it)."""
     from freqfm_jax.sim import objects, scenes
 
     m = world.build_model("kitchen_table")

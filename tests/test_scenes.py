@@ -93,7 +93,7 @@ def _slots(model):
 
 @pytest.mark.parametrize("scene", scenes.SCENES)
 def test_contact_budget(scene):
-    """MJX's static contact slots stay small (DESIGN.md section 9: contacts dominate the cost)."""
+    """MJX's static contact slots stay small (docs/design.md §9: contacts dominate the cost)."""
     world = pytest.importorskip("freqfm_jax.sim.world")
     m = world.build_model(scene)
     pairs_k, points_k = scenes.CONTACT_BUDGET[scene]

@@ -3,8 +3,8 @@ controller's semantics (LIBERO delta-pose action -> the JAX IK's joint targets -
 steps), with the env's divergence test (freqfm_jax.sim.env: non-finite or |qpos|, |qvel| > 1e3).
 
 The policy is bench/env.py's stand-in (a fixed random linear map of the proprio state plus noise,
-through tanh): it saturates, slams the hand into the table and the objects and squeezes them, which
-is what diverged MJX envs before the table became a deep collision box and the objects got floor
+through tanh): it saturates, slams the hand into the table and the objects and squeezes them,
+which diverges MJX envs unless the table is a deep collision box and the objects have floor
 catches and rotational armature (objects.py). Beyond "finite", the rollouts must stay physical:
 no object is pushed through the table top, and no free body spins or flies off at the speeds
 that precede a blow-up (in MJX a free box spun past ~300 rad/s blows up with no contact at all:

@@ -1,4 +1,4 @@
-"""RLDS episodes: schema, TFDS writer and reader, chunking, normalised batching (DESIGN.md 4).
+"""RLDS episodes: schema, TFDS writer and reader, chunking, normalised batching (docs/design.md §4).
 
 Layering: data depends on embodiment and spectrum only (never on model or train); the caller
 passes the tokenizer function.

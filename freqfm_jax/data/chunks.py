@@ -61,7 +61,7 @@ def chunk_rows(episodes: ConcatenatedEpisodes, indices: np.ndarray, horizon: int
     remaining = episodes.lengths[indices[:, 0]] - 1 - indices[:, 1]  # steps after t, [B]
     if np.any(remaining < 0) or np.any(indices[:, 1] < 0):
         raise ValueError("chunk index (episode, t) with t outside its episode")
-    # Clamping the within-chunk offset repeats the last action past the end (DESIGN.md 4).
+    # Clamping the within-chunk offset repeats the last action past the end (docs/design.md §4).
     within = np.minimum(np.arange(horizon, dtype=np.int64)[None, :], remaining[:, None])
     return step_rows(episodes, indices)[:, None] + within
 

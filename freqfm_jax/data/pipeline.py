@@ -3,7 +3,7 @@
 The LIBERO-like set (~1000 episodes x ~150 steps) fits in host memory many times over, so
 `TrainData` holds every per-step array concatenated (chunks.ConcatenatedEpisodes) and a batch is
 one gather + one affine normalisation. `BatchSampler`'s only state is the number of samples
-drawn, which makes resuming from a checkpoint continue the identical sequence (DESIGN.md 6).
+drawn, which makes resuming from a checkpoint continue the identical sequence (docs/design.md §6).
 """
 from __future__ import annotations
 

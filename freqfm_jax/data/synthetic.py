@@ -1,8 +1,8 @@
-"""Synthetic LIBERO-like episodes (in the writer's dict format) for tests, until MJX demos exist.
+"""Synthetic LIBERO-like episodes (in the writer's dict format) for tests and configs/debug.py.
 
 Actions are smooth on the six delta-pose dims (a few low-frequency sinusoids + small noise) and
 a piecewise-constant +-1 switch on the gripper, the structure FreqFM's spectrum relies on
-(DESIGN.md 2). States are integrated from the actions, so state and action agree.
+(docs/design.md §2). States are integrated from the actions, so state and action agree.
 """
 from __future__ import annotations
 

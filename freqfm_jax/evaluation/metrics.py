@@ -1,6 +1,6 @@
 """Evaluation metrics: success rates with 95% Wilson intervals, mean absolute jerk, lengths.
 
-Jerk (DESIGN.md section 5): per episode, the time average of ||Δ³q_t||_2 / dt³ over the
+Jerk (docs/design.md §5): per episode, the time average of ||Δ³q_t||_2 / dt³ over the
 commanded arm joint targets q_t [7] of the steps the agent executed (the wait steps, which only
 hold the home pose, are left out), in rad/s³; then averaged over episodes. Δ³q_t = q_{t+3} -
 3 q_{t+2} + 3 q_{t+1} - q_t, so constant, linear and quadratic trajectories have zero jerk and

@@ -18,8 +18,7 @@ Why one joint attention over concatenated [prefix; suffix] Q, K, V rather than a
 and a suffix attention over two key blocks (one softmax): XLA fuses the concatenation into the
 fusion that writes Q and K anyway (RoPE and, for multi-head, the head-major transpose), so it costs
 no extra pass over memory, while two blocks add small matmuls and kernels to save a masked
-Lp x S block of logits. On XLA:CPU's optimized train step of the small model the two-block form
-had 951 kernels against 758, for bytes accessed within 1%.
+Lp x S block of logits (docs/decisions.md, Model).
 
 Positions: RoPE on Q and K with pi0's positions `cumsum(valid) - 1` over [prefix; suffix], so
 padding neither takes a position nor shifts the suffix; object slots are additionally told apart by
@@ -34,7 +33,7 @@ Time conditioning: `pi0` concatenates the action embedding with a sinusoidal tim
 fuses them with a swish MLP per action token; `pi05` feeds a time MLP into adaRMSNorm
 (scale / shift / gate) in every expert norm, and action tokens carry no time.
 
-Condition dropout (the unconditional branch of CFG / STB-CFG, DESIGN.md section 3): a learned null
+Condition dropout (the unconditional branch of CFG / STB-CFG, docs/design.md §3): a learned null
 prefix `[Lp, width]`, all valid, replaces the whole prefix embedding where `drop_mask` is True.
 pi0's state token lives in the suffix and is never dropped.
 """

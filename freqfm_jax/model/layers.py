@@ -7,8 +7,8 @@ Memory rule: the elementwise stages that autodiff would make keep several full-s
 for the backward pass (RMSNorm: the float32 normalised x; GeGLU: the tanh-GELU's inner values, the
 activation) are `jax.checkpoint`ed: the backward pass recomputes them from their inputs, which it
 keeps anyway (the residual stream, the gate / up matmul output), in the fusion that consumes them.
-Same values; at batch 256 it halves what the train step keeps for its backward pass (residuals by
-`jax.ad_checkpoint.print_saved_residuals`): small preset 3.1 -> 1.6 GiB, paper 58 -> 27 GiB.
+Same values, about half the memory the train step keeps for its backward pass
+(docs/decisions.md, Model).
 """
 import functools
 import math

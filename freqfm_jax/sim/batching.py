@@ -1,9 +1,9 @@
 """Batching envs: vmap on accelerators, a sequential lax.map on the CPU.
 
-XLA:CPU runs MJX's vmapped solver and collision loops pathologically slowly: on the 2-core CPU
-machine one vmapped `mjx.step` of the bare arm took 137 ms for 4 envs and 646 ms for 16, while
-`lax.map` over the same 16 envs took 4.3 ms (2026-12-13). On a GPU vmap is the fast path. The
-choice is made at trace time from the default backend; results are identical either way.
+XLA:CPU runs MJX's vmapped solver and collision loops about 150x slower than a sequential
+`lax.map` over the same envs (bench/RESULTS.md, "MJX batching on the CPU"); on a GPU vmap is the
+fast path. The choice is made at trace time from the default backend; results are identical
+either way.
 """
 import jax
 

@@ -6,7 +6,7 @@ measured at the current joint positions, and a gripper command a[6] (-1 open, +1
 between). Damped least-squares IK (a few Gauss-Newton iterations on the analytic Panda chain,
 which equals the MJCF's kinematics, tests/test_robot.py) turns (p*, R*) into arm joint targets
 inside the joint limits; the position actuators then hold those targets for SUBSTEPS physics steps
-in a `lax.fori_loop` (DESIGN.md section 9: a Python loop there costs 10x compile time).
+in a `lax.fori_loop` (docs/design.md §9: a Python loop there multiplies the compile time).
 """
 import dataclasses
 

@@ -1,6 +1,6 @@
-"""Batched functional env in the MuJoCo Playground style (DESIGN.md section 5).
+"""Batched functional env in the MuJoCo Playground style (docs/design.md §5).
 
-    env = Env("empty")                       # or a registry scene, e.g. Env("kitchen_scene1")
+    env = Env("empty")                       # or a registry scene, e.g. Env("kitchen_table")
     reset = jax.jit(jax.vmap(env.reset))     # rng [B, 2], task_id [B]      -> State [B]
     step = jax.jit(jax.vmap(env.step))       # State [B], action [B, 7]     -> State [B]
 
@@ -139,8 +139,8 @@ class Env:
         data = mjx.make_data(self.mjx_model)
         data = data.replace(qpos=qpos, qvel=jnp.zeros_like(data.qvel), ctrl=ctrl)
         # Kinematics, not mjx.forward: observations and the experts read only poses, and every step
-        # recomputes the rest from qpos / qvel (the trajectory is bitwise the same). A full forward
-        # made the reset program compile about as long as a step (CPU: 24 s -> 9 s per scene).
+        # recomputes the rest from qpos / qvel (the trajectory is bitwise the same), while a full
+        # forward makes the reset program compile about as long as a step.
         data = mjx.kinematics(self.mjx_model, data)
         zero = jnp.zeros((), jnp.float32)
         return State(

@@ -12,7 +12,7 @@ table surface. A fixture's front faces -x (towards the robot) at yaw 0.
 
 Collision convention (matches freqfm_jax.sim.world): scene geoms built here never collide through
 contype / conaffinity (all are 0); EVERY contact a scene has is an explicit <pair> that scenes.py
-lists, so MJX's static contact count is exactly what the tasks need (DESIGN.md section 9: contacts
+lists, so MJX's static contact count is exactly what the tasks need (docs/design.md §9: contacts
 dominate cost):
   * roles["touch"]: the geoms the robot's finger pads may touch (every free object's collision
     geoms, the table top, the three drawer handles and the stove knob fin); a scene pairs the pads

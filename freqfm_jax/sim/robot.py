@@ -1,4 +1,4 @@
-"""A Panda-like 7-DoF arm and parallel gripper, authored from primitive geoms (DESIGN.md section 5).
+"""A Panda-like 7-DoF arm and parallel gripper, authored from primitive geoms (docs/design.md §5).
 
 Kinematics are the Franka Panda's published modified (Craig) DH parameters: for joint i the link
 frame is  T_{i-1,i} = RotX(alpha_i) TransX(a_i) RotZ(q_i) TransZ(d_i); the flange is d = 0.107
@@ -57,56 +57,37 @@ BASE_BODY = f"{PREFIX}link0"
 HAND_BODY = f"{PREFIX}hand"
 COLLISION_GEOMS = (f"{PREFIX}hand_palm", f"{PREFIX}pad_left", f"{PREFIX}pad_right")
 
-# --- Actuation --------------------------------------------------------------------------------
+# --- Actuation (why these values, with the figures: docs/decisions.md, Robot) ----------------
 # Stiff, near-critically damped position servos: with the armature below and gravity compensation
 # the arm settles on a joint target within about one 50 ms control step (tests/test_robot.py).
 ARM_KP = np.array([15000.0, 15000.0, 12000.0, 12000.0, 2000.0, 2000.0, 1500.0])  # N m / rad
-# N m s / rad: ~critical damping of kp with the heavier armature (was 300, 300, 250, 250, 30, 30,
-# 25 with 0.1 everywhere at the 5 ms step)
-ARM_KV = np.array([390.0, 400.0, 355.0, 295.0, 42.0, 44.0, 35.0])
-# kg m^2, reflected rotor inertia per joint (~robosuite's Panda): 0.1 on every joint rang and
-# dropped grasps at the 10 ms step (physics.py)
+ARM_KV = np.array([390.0, 400.0, 355.0, 295.0, 42.0, 44.0, 35.0])  # N m s / rad, ~critical
+# kg m^2, reflected rotor inertia per joint (~robosuite's Panda): a light arm rings at the 10 ms
+# step and shakes the grasps loose.
 ARM_ARMATURE = np.array([1.5, 1.0, 1.5, 0.6, 0.2, 0.2, 0.2])
 ARM_DAMPING = 1.0
-# ~1.7x / 4x the Panda's rated 87 / 12 N m. Free-space tracking barely uses more (a 2.5 cm step:
-# 22.3 mm in one control step vs 23.6 mm at 300 N m), but a hand that presses an object into the
-# table squeezes it with the full limit of the big joints: at 300 N m light objects were shot out
-# at up to 600 rad/s (tests/test_stability.py) and the scripted pick-and-place experts failed
-# (Spatial 30% on 2 seeds vs 85% here). The wrist keeps 50 N m: at 25 it turned only 0.16 of a
-# commanded 0.25 rad per control step. (That was the 5 ms step with armature 0.1.) At the 10 ms
-# step with the heavy armature above, 150 / 50 left the arm 17.9 mm of a 25 mm step per control
-# step in an earlier trial (tests/test_env.py); 300 / 150 pass it. MJX's implicitfast keeps the kv
-# term even while an actuator sits at its force limit, so the limit, not kp, sets how far the arm
-# gets per control step (2026-12-13).
+# N m, above the Panda's rated 87 / 12. MJX's implicitfast keeps the kv term even while an
+# actuator sits at its force limit, so the limit, not kp, sets how far the heavy arm gets in one
+# control step; but a hand that presses an object into the table squeezes it with the whole limit
+# (tests/test_stability.py: no object is flung).
 ARM_FORCE_LIMIT = np.array([300.0, 300.0, 300.0, 300.0, 150.0, 150.0, 150.0])
-# Finger servos: stiff and overdamped. At 800 N / m the pads pinched the 8 mm bowl wall (closed
-# target 0, pads stopped at +-4 mm) with ~3 N: the bowl, hanging by one wall with its centre of
-# mass 4 cm away, turned 20-40 deg in the pads while it was lowered (the pads gave way to the
-# tilting wall) and fell out of them in half the Spatial task 9 demos. At 2500 N / m the wall's
-# squeeze is ~7 N and a tilting wall meets 2500 N / m per finger: < 11 deg, 8 / 8 (2026-12-13).
-# kv sets the closing time constant kv / kp = 30 ms (closed in < 2 control steps), so the pads
-# reach a wall at < 0.3 m/s: with kv / kp = 10 ms they went through the 8 mm wall (MuJoCo's soft
-# contacts give way by ~v * timeconst), as they did with a closed target 15 mm beyond the stops
-# (~28 N). A target 4 mm beyond them (14 N) also held the bowl, but 2.4 mm deep in the wall.
-# At the 10 ms step: kp 3000, force limit 80 N, no kv (damping is the joint's FINGER_DAMPING,
-# with FINGER_ARMATURE below), which closes the fingers within the control steps tests/test_env.py
-# allows (2026-12-13).
+# Finger servos: stiff enough that a pinched bowl wall does not turn in the pads, with the damping
+# in the joint (heavy, damped slides, no kv): the contact solver predicts an actuator's damping
+# explicitly while implicitfast integrates it implicitly, and light fingers with kv were pressed
+# through the objects they closed on.
 FINGER_KP = 3000.0  # N / m
-FINGER_KV = 0.0  # damping comes from FINGER_DAMPING (see below)
+FINGER_KV = 0.0  # damping comes from FINGER_DAMPING
 FINGER_FORCE_LIMIT = 80.0  # N per finger
-# At the 10 ms step (physics.py) the light fingers (0.01 kg m^2 / 2 N s / m, kv 75) were pressed
-# through objects: the contact solver predicts their damping explicitly while implicitfast
-# integrates it implicitly. Heavy, damped slides without kv keep the contact force (2026-12-13).
 FINGER_ARMATURE = 1.0  # kg, reflected inertia of each finger slide
-FINGER_DAMPING = 90.0  # N s / m (100 in the first 10 ms trial)
+FINGER_DAMPING = 90.0  # N s / m
 
 # Approximate link masses (kg) from the Panda's published dynamics identification.
 LINK_MASS = np.array([2.9, 2.7, 2.7, 2.4, 2.4, 2.7, 1.5, 0.55])  # link0..link7
 HAND_MASS = 0.73
 FINGER_MASS = 0.05
 
-# m, finger pad box half extents (x, y-thickness, z). 26 mm wide: with 18 mm the 24 mm wine bottle
-# neck crept along x to the pad edge during the carry and was squeezed out there (10 ms step).
+# m, finger pad box half extents (x, y-thickness, z); 26 mm wide, so that the 24 mm wine bottle
+# neck cannot creep off a pad's edge during the carry.
 PAD_HALF = (0.013, 0.004, 0.016)
 PAD_CENTER_Z = HAND_TCP_OFFSET - 0.005  # pads span the TCP height
 PALM_HALF = (0.03, 0.1, 0.022)  # m, the hand body box

@@ -81,12 +81,10 @@ ROBOT_TOUCH = {
 PAD_GEOMS = (f"{robot.PREFIX}pad_left", f"{robot.PREFIX}pad_right")
 PALM_GEOM = f"{robot.PREFIX}hand_palm"
 # Condim 3, not 4 (no torsional friction): the pads' box-box contacts then join the supports'
-# collision and constraint group, and each contact is 4 pyramid rows instead of 6. The constraint
-# solver and its rows are 73% of the GPU step (bench/profile_env.py), so with CONTACT_BUDGET's one
-# shared cap this took 258 -> 162 rows and 80.2k -> 98.0k control steps/s (H100, kitchen_table,
-# 4096 envs; bench/RESULTS.md, session 10). A pad's face contact has up to 4 points, which resist
-# a spin about the normal without torsional friction: the experts kept 154 / 160 and 152 / 160
-# (GPU, 16 seeds per task, with 2 line-search iterations) and 38 / 40, 38 / 40 (CPU, 4 seeds).
+# collision and constraint group, and each contact is 4 pyramid rows instead of 6; the constraint
+# solver and its rows are most of the GPU step (bench/profile_env.py). A pad's face contact has up
+# to 4 points, which resist a spin about the normal without torsional friction, so the grasps
+# hold (docs/decisions.md, Physics).
 ROBOT_CONDIM = 3
 # The pads / palm x table pairs share the robot's collision group: MJX compiles one collision
 # function per (geom types, condim) group, so a group of their own costs compile time; the table's
@@ -99,9 +97,8 @@ PALM_PAIR_FRICTION = "1 1 0.01 0.001 0.001"
 # MJX `max_geom_pairs`: the most pairs collided per collision group and substep, and
 # `max_contact_points`: the most contacts (deepest first) kept per condim group (module doc).
 # The box-box group holds the robot's pairs and the supports (5 always taken by objects x table, 3
-# by pads / palm x table). In the experts' episodes at most 20 support contacts and 16 robot
-# contacts touch at once (2 seeds per task, CPU); 12 pairs / 24 points for one shared group lost
-# the drawer and cabinet grasps (Spatial tasks 4 and 9: 0 / 4).
+# by pads / palm x table). It must hold every contact that touches at once in the experts'
+# episodes: a smaller budget drops the ones the drawer and cabinet grasps need.
 CONTACT_BUDGET = {"kitchen_table": (20, 36), "kitchen_goal": (20, 36)}
 
 

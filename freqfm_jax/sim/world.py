@@ -10,8 +10,8 @@ Collision convention: the robot's hand_palm / pad_left / pad_right have contype 
 contype 2 and conaffinity 0, so nothing meets it through bits. Registry scenes (scenes.py) give all
 their geoms contype = conaffinity = 0 and list every contact as an explicit <pair>: robot x touch
 geoms, object supports, floor x catch spheres (objects.py), plus MJX's `max_geom_pairs` /
-`max_contact_points` numerics in `custom` (each enabled pair costs every substep, DESIGN.md
-section 9). Every enabled pair must be implemented by MJX; `build_model` checks it with
+`max_contact_points` numerics in `custom` (each enabled pair costs every substep, docs/design.md
+§9). Every enabled pair must be implemented by MJX; `build_model` checks it with
 `mjx.put_model` and raises ValueError naming the pair otherwise.
 """
 import dataclasses
