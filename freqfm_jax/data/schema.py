@@ -1,4 +1,6 @@
-"""The RLDS episode schema of the LIBERO datasets that OpenVLA and openpi train on (docs/design.md §4).
+"""The RLDS episode schema of the LIBERO datasets that OpenVLA and openpi train on.
+
+Layout and fields: docs/design.md §4.
 
 One episode is one TFDS example: `steps` is a nested dataset of per-step dicts, and
 `episode_metadata` names where the demonstration came from. Shapes come from

@@ -33,8 +33,8 @@ import dataclasses
 import numpy as np
 
 ROBOT_BIT = 1  # the robot's colliding geoms have contype = conaffinity = ROBOT_BIT (world.py)
-FLOOR_BIT = 2  # world.py's floor: contype 2, conaffinity 0 (objects meet it only via catch pairs)
-FLOOR_GEOM = "floor"  # world.py's floor plane
+# world.py's floor plane (contype 2, conaffinity 0: objects meet it only through catch pairs)
+FLOOR_GEOM = "floor"
 CATCH_RADIUS = 0.01  # m, the floor-catch sphere of each free object
 
 # Object categories: the one-hot index in the object-state row (embodiment.NUM_OBJECT_CATEGORIES).

@@ -44,8 +44,4 @@ def option_xml() -> str:
             f'gravity="{g}"/>')
 
 
-def table_top_z() -> float:
-    return float(TABLE_HEIGHT)
-
-
-__all__ = [n for n in dir() if n.isupper()] + ["option_xml", "table_top_z"]
+__all__ = [n for n in dir() if n.isupper()] + ["option_xml"]

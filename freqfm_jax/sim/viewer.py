@@ -79,10 +79,3 @@ def render_episode(model: mujoco.MjModel, qpos_seq, path: str, fps: int = 20, ca
                    size=(256, 256)) -> str:
     """Render qpos_seq [T, nq] from `camera` and write it to `path` (.gif / .mp4); returns path."""
     return write_video(render_frames(model, qpos_seq, camera=camera, size=size), path, fps=fps)
-
-
-def qpos_from_states(datas) -> np.ndarray:
-    """A list of mjx.Data / mujoco.MjData (or a stacked mjx.Data with qpos [T, nq]) -> [T, nq]."""
-    if hasattr(datas, "qpos"):
-        return np.asarray(datas.qpos)
-    return np.stack([np.asarray(d.qpos) for d in datas])
