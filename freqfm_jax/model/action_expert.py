@@ -170,7 +170,7 @@ class Stream(nnx.Module):
 
         self.num_heads, self.num_kv_heads = num_heads, num_kv_heads
         self.head_dim, self.kv_only = head_dim, kv_only
-        # Creation order fixes the parameter draws: kept as before num_kv_heads existed.
+        # Creation order fixes the parameter draws: reordering changes every seed's initial weights.
         self.attn_norm = norm()
         self.kv_proj = linear(width, 2 * num_kv_heads * head_dim, dtype, rngs)
         if not kv_only:
