@@ -2,14 +2,53 @@
 
     python train.py --config configs/libero.py[:VARIANT[,BACKBONE]] [--config.FIELD=VALUE ...]
 
-Fields are documented in freqfm_jax/config.py. The run writes workdir/{checkpoints, assets,
-metrics.jsonl, export}; --config.resume=True continues it where it stopped.
+Fields are documented in freqfm_jax/config.py; an override is typed like the field's default
+(freqfm_jax.config.load: --config.resume=True, --config.eval.tasks=0,4). The run writes
+workdir/{checkpoints, assets, metrics.jsonl, export}; --config.resume=True continues it where it
+stopped.
 """
-from absl import app, flags, logging
-from ml_collections import config_flags
+import sys
+import types
 
-_CONFIG = config_flags.DEFINE_config_file("config", "configs/libero.py", "experiment config",
-                                          lock_config=True)
+from absl import app, flags, logging
+
+from freqfm_jax import config as config_lib
+
+_CONFIG_FILE = flags.DEFINE_string(
+    "config", "configs/libero.py", "experiment config FILE[:ARG] (ARG goes to its get_config); "
+    "override any field with --config.FIELD=VALUE")
+_CONFIG = types.SimpleNamespace(value=None)  # the loaded config, set by _parse_flags
+_OVERRIDE = "--config."
+
+
+def _parse_flags(argv):
+    """absl's flags, then --config and its --config.FIELD=VALUE overrides through config.load
+    (the one loader of every entry point). --config.FIELD VALUE works too, and a bare
+    --config.FIELD is true, as absl's boolean flags."""
+    overrides, rest, args, i = [], [], argv[1:], 0
+    while i < len(args):
+        a, i = args[i], i + 1
+        if a == "--":  # absl's end of flags
+            rest += args[i - 1:]
+            break
+        if not a.startswith(_OVERRIDE):
+            rest.append(a)
+            continue
+        field, sep, value = a[len(_OVERRIDE):].partition("=")
+        if not sep:  # --config.FIELD VALUE; a bare one (then a flag, or the end) is true
+            if i < len(args) and not args[i].startswith("--"):
+                value, i = args[i], i + 1
+            else:
+                value = "true"
+        overrides.append(f"{field}={value}")
+    remaining = app.parse_flags_with_usage([argv[0], *rest])
+    try:
+        _CONFIG.value = config_lib.load(_CONFIG_FILE.value, overrides=overrides)
+    except ValueError as e:  # reported as absl reports a bad flag
+        prefix = _OVERRIDE if isinstance(e, config_lib.OverrideError) else ""
+        sys.exit(f"FATAL Flags parsing error: {prefix}{e}\n"
+                 "Pass --helpshort or --helpfull to see help on flags.")
+    return remaining
 
 
 def main(argv):
@@ -31,4 +70,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=_parse_flags)

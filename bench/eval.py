@@ -25,13 +25,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from bench import jax_compat  # noqa: F401  (before flax)
 import jax
 from bench import common
-from bench.train_step import load_config
+from freqfm_jax import config as config_lib
 
 
 def untrained_bundle(workdir: str) -> str:
     from freqfm_jax.train import loop
 
-    cfg = load_config("configs/libero.py", "freqfm")
+    cfg = config_lib.load("configs/libero.py", "freqfm")
     cfg.data.dir = os.path.join(workdir, "data")
     cfg.data.generator = "synthetic"
     cfg.data.name = "libero_mjx_synthetic"

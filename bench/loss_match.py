@@ -22,14 +22,14 @@ import jax
 import numpy as np
 
 from bench import common
-from bench.train_step import load_config
 from freqfm_jax import compile_cache
+from freqfm_jax import config as config_lib
 from freqfm_jax.train import logging as log_lib, loop
 
 
 def train_on(devices, args):
     """Trains on the first `devices` local devices (0: all); returns {step: loss}."""
-    cfg = load_config(args.config, args.variant, args.set)
+    cfg = config_lib.load(args.config, args.variant, args.set)
     cfg.train.devices = devices
     cfg.train.steps = args.steps
     cfg.train.log_every = args.log_every

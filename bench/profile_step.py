@@ -19,7 +19,8 @@ import numpy as np
 from flax import nnx
 
 from bench import common
-from bench.train_step import load_config, random_batch
+from bench.train_step import random_batch
+from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment, flow
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
@@ -37,7 +38,7 @@ def main():
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--out", default="/tmp/freqfm_trace")
     args = p.parse_args()
-    cfg = load_config(args.config, f"{args.variant},{args.backbone},{args.preset}", args.set)
+    cfg = config_lib.load(args.config, f"{args.variant},{args.backbone},{args.preset}", args.set)
     tokenizer = Tokenizer.load()
     mesh = sharding.make_mesh(cfg.train)
     model = loop.build_model(cfg, tokenizer, 0)

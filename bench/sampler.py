@@ -19,7 +19,8 @@ import numpy as np
 from flax import nnx
 
 from bench import common
-from bench.train_step import load_config, random_batch
+from bench.train_step import random_batch
+from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment, flow, spectrum
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.policy import sample_actions
@@ -45,7 +46,7 @@ def main():
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--set", action="append", default=[], help="group.field=value override")
     args = p.parse_args()
-    cfg = load_config(args.config, f"freqfm,{args.backbone}", args.set)
+    cfg = config_lib.load(args.config, f"freqfm,{args.backbone}", args.set)
     tokenizer = Tokenizer.load()
     model = loop.build_model(cfg, tokenizer, 0)
     graphdef, model_state = nnx.split(model)

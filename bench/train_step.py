@@ -18,7 +18,6 @@ to XLA's plan for the step (per device).
 """
 import argparse
 import gc
-import importlib.util
 import os
 import sys
 import time
@@ -42,17 +41,9 @@ from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
 
 
-def load_config(path, arg, sets=()):
-    """The config of `path:arg` with `--set group.field=value` overrides applied."""
-    spec = importlib.util.spec_from_file_location("cfg", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    cfg = module.get_config(arg)
-    for item in sets:
-        field, value = item.split("=", 1)
-        group, name = field.split(".")
-        cfg[group][name] = type(cfg[group][name])(value)
-    return cfg
+def variant_config(args, variant):
+    """The benchmarked config of `variant`: --config at --backbone and --preset, with --set."""
+    return config_lib.load(args.config, f"{variant},{args.backbone},{args.preset}", args.set)
 
 
 def random_batch(cfg, vocab_size, batch, rng):
@@ -78,7 +69,7 @@ def peak_memory_gib(devices):
 
 def bench_variant(variant, args, steps, devices=0):
     """One variant's timing on the first `devices` local devices (0: all of them)."""
-    cfg = load_config(args.config, f"{variant},{args.backbone},{args.preset}", args.set)
+    cfg = variant_config(args, variant)
     cfg.train.devices = devices
     if args.fsdp:
         cfg.train.mesh_fsdp = devices or len(jax.devices())
@@ -150,7 +141,7 @@ def bench_variant(variant, args, steps, devices=0):
             "planned_gib": planned_gib, "peak_gib": peak_memory_gib(used)}
 
 
-def main():
+def parse_args(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--config", default="configs/libero.py")
     p.add_argument("--batch", type=int, default=256)
@@ -166,7 +157,7 @@ def main():
                    help="updates per jitted call (0: the config's train.steps_per_call)")
     p.add_argument("--windows", type=int, default=5, help="timed windows (median reported)")
     p.add_argument("--warmup", type=int, default=5, help="untimed calls after the first")
-    p.add_argument("--set", action="append", default=[], help="group.field=value override")
+    p.add_argument("--set", action="append", default=[], help="group.field=value override (freqfm_jax.config.load)")
     p.add_argument("--devices", default="",
                    help="comma-separated device counts, each run on the first n local devices "
                         "(empty: one run on all of them)")
@@ -175,7 +166,11 @@ def main():
                         "0: --batch for every count")
     p.add_argument("--fsdp", action="store_true",
                    help="shard parameters over all devices of each run (train.mesh_fsdp)")
-    args = p.parse_args()
+    return p.parse_args(argv)
+
+
+def main():
+    args = parse_args()
     variants = [v for v in args.variants.split(",") if v]
     counts = [int(n) for n in args.devices.split(",") if n] or [0]
     results = []

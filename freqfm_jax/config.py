@@ -1,9 +1,13 @@
 """The one documented schema of an experiment config, and its validation.
 
 Every field is defined and documented here once; `configs/*.py` only override values. `validate`
-runs before anything is compiled and names the offending field in its error.
+runs before anything is compiled and names the offending field in its error; `load` reads a
+config file with command-line overrides, for every entry point.
 """
+import ast
+import importlib.util
 import math
+import os
 
 import ml_collections
 
@@ -243,3 +247,112 @@ def _validate_eval(cfg) -> None:
     _one_of(cfg, "eval.guidance", ("", "none", "cfg", "stb"))
     if int(e.max_steps) < 0:
         _fail("eval.max_steps", f"must be >= 0 (0: the registry's), got {e.max_steps}")
+
+
+class OverrideError(ValueError):
+    """A bad "field=value" override. The message starts with the field, so that a command line
+    can prefix its own flag (`--set`, `--config.`)."""
+
+
+_TRUE, _FALSE = ("true", "t", "yes", "1"), ("false", "f", "no", "0")
+# Relative config paths not found in the working directory are looked up here, so that scripts
+# run from anywhere find configs/.
+_REPOSITORY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load(path: str, arg: str | None = None, overrides=()) -> ml_collections.ConfigDict:
+    """The validated, locked config of a config file's `get_config(arg)` with `overrides`.
+
+    `path` is a file defining `get_config`, or `FILE:ARG` as on train.py's command line (then
+    `arg` must be None); without an argument `get_config()` is called with none. Each override
+    is "group.field=value", typed like the field's current value: bools take true/false, t/f,
+    yes/no, 1/0 (any case; "False" is False), ints and floats their literals (inf, nan), strings
+    the text as given, tuples a Python literal or a comma list ("0,4" -> (0, 4), "spatial,goal"
+    -> ("spatial", "goal"), "" -> ()). Overrides apply in order, the last one of a field wins.
+    Raises OverrideError for an unknown field or an unparsable value, ValueError for a missing
+    file or an invalid config (`validate`)."""
+    if ":" in path:
+        if arg is not None:
+            raise ValueError(f"config {path!r}: an argument both after ':' and as arg={arg!r}")
+        path, arg = path.split(":", 1)
+    module = _config_module(path)
+    cfg = module.get_config() if arg is None else module.get_config(arg)
+    for item in overrides:
+        field, sep, text = item.partition("=")
+        field = field.strip()
+        if not sep or not field:
+            raise OverrideError(f"expected FIELD=VALUE, got {item!r}")
+        group, name = _field_group(cfg, field)
+        value = parse_value(field, text, group[name])
+        try:
+            group[name] = value
+        except TypeError as e:
+            raise OverrideError(f"{field}={text}: {e}") from None
+    validate(cfg)
+    cfg.lock()  # fields can change, none can be added (a misspelt name fails)
+    return cfg
+
+
+def _config_module(path):
+    """The config file as a module of its own (as ml_collections' config_flags loads it)."""
+    full = os.path.abspath(path)
+    if not os.path.exists(full) and not os.path.isabs(path):
+        full = os.path.join(_REPOSITORY, path)
+    if not os.path.isfile(full):
+        raise ValueError(f"config file {path!r}: no such file")
+    name = "_config_" + os.path.splitext(os.path.basename(full))[0]
+    spec = importlib.util.spec_from_file_location(name, full)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ValueError(f"config file {path!r} defines no get_config(arg)")
+    return module
+
+
+def _field_group(cfg, field):
+    """(the group holding `field`, the field's name in it); OverrideError unless it is a value."""
+    *path, name = field.split(".")
+    group = cfg
+    for part in path:
+        group = group.get(part) if isinstance(group, ml_collections.ConfigDict) else None
+    if isinstance(group, ml_collections.ConfigDict) and isinstance(
+            group.get(name), ml_collections.ConfigDict):
+        raise OverrideError(f"{field}: a group of fields, not a value; set one of its fields "
+                            f"({', '.join(sorted(group[name].keys()))})")
+    if not isinstance(group, ml_collections.ConfigDict) or name not in group:
+        where = ""
+        if isinstance(group, ml_collections.ConfigDict):
+            where = f"; {'.'.join(path) or 'the top level'} has {', '.join(sorted(group.keys()))}"
+        raise OverrideError(f"{field}: unknown config field{where} (fields are documented in "
+                            "freqfm_jax/config.py)")
+    return group, name
+
+
+def parse_value(field: str, text: str, old):
+    """Override text -> a value of the type of the field's current value `old`."""
+    try:
+        if isinstance(old, bool):  # before int: bool is an int
+            if text.strip().lower() in _TRUE:
+                return True
+            if text.strip().lower() in _FALSE:
+                return False
+            raise ValueError(f"expected true or false, got {text!r}")
+        if isinstance(old, tuple):
+            try:
+                value = ast.literal_eval(text)
+            except (ValueError, SyntaxError):
+                value = text
+            if isinstance(value, (list, tuple)):
+                return tuple(value)
+            if isinstance(value, str):
+                return tuple(s.strip() for s in value.split(",") if s.strip())
+            return (value,)
+        if isinstance(old, int):
+            return int(text)
+        if isinstance(old, float):
+            return float(text)
+        if isinstance(old, str):
+            return text
+    except ValueError as e:
+        raise OverrideError(f"{field}={text}: {e}") from None
+    raise OverrideError(f"{field}: a {type(old).__name__} field cannot be set from text")
