@@ -2,7 +2,6 @@
 2 episodes of task 0 of at most 10 agent steps): the tables exist and start with the command,
 every delta is recomputed from results.json, a rerun skips finished runs, and bad names or changed
 settings fail before any training."""
-import importlib.util
 import json
 import os
 import shutil
@@ -11,14 +10,13 @@ import sys
 
 import pytest
 
+from freqfm_jax import paper
 from freqfm_jax.evaluation import metrics, pipeline, report
+from freqfm_jax.paper import cli, plan, render, runner
 from freqfm_jax.train import loop
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = os.path.join(ROOT, "scripts", "paper_tables.py")
-_spec = importlib.util.spec_from_file_location("paper_tables", SCRIPT)
-paper_tables = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(paper_tables)
 
 STEPS = 30  # the train step of tests/test_evaluation.py (same config): a persistent-cache hit
 RUNS = ("temporal_pi0_s0", "freqfm_pi0_s0")
@@ -50,7 +48,7 @@ def refuse_work(monkeypatch):
 def produced(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("paper_tables")
     out, data = str(tmp / "results"), str(tmp / "data")
-    record = paper_tables.main(argv(out, data))
+    record = paper.main(argv(out, data))
     with open(os.path.join(out, "results.json")) as f:
         saved = json.load(f)
     return out, data, record, saved
@@ -141,7 +139,7 @@ def test_rerun_skips_finished_runs(produced, monkeypatch):
     out, data, _, saved = produced
     stamps = {n: os.path.getmtime(os.path.join(out, "runs", n, "result.json")) for n in RUNS}
     refuse_work(monkeypatch)
-    again = paper_tables.main(argv(out, data))
+    again = paper.main(argv(out, data))
     assert sorted(again["skipped"]) == sorted(RUNS)
     with open(os.path.join(out, "results.json")) as f:
         assert json.load(f)["runs"] == saved["runs"]
@@ -153,7 +151,7 @@ def test_rerun_skips_finished_runs(produced, monkeypatch):
 def test_no_budget_reuses_the_freqfm_policy_and_its_cfg_evaluation(produced, monkeypatch):
     out, data, _, saved = produced
     refuse_work(monkeypatch)  # no_budget trains as freqfm; freqfm's CFG run is already on disk
-    again = paper_tables.main(argv(out, data, variants="temporal,freqfm,no_budget"))
+    again = paper.main(argv(out, data, variants="temporal,freqfm,no_budget"))
     run = again["runs"]["no_budget_pi0_s0"]
     assert run["evals"]["cfg"]["summary"] == saved["runs"]["freqfm_pi0_s0"]["evals"]["cfg"][
         "summary"]
@@ -167,7 +165,7 @@ def test_a_plan_without_freqfm_still_reuses_its_policy_for_no_budget(produced, t
     copy = copy_results(out, tmp_path)
     shutil.rmtree(os.path.join(copy, "runs", "no_budget_pi0_s0"), ignore_errors=True)
     refuse_work(monkeypatch)  # freqfm's policy and its CFG evaluation are on disk under its name
-    again = paper_tables.main(argv(copy, data, variants="temporal,no_budget"))
+    again = paper.main(argv(copy, data, variants="temporal,no_budget"))
     assert sorted(again["runs"]) == ["no_budget_pi0_s0", "temporal_pi0_s0"]
     run, source = again["runs"]["no_budget_pi0_s0"], saved["runs"]["freqfm_pi0_s0"]
     assert run["train"] == source["train"]
@@ -181,8 +179,8 @@ def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_p
     out, data, _, saved = produced
     copy = copy_results(out, tmp_path)
     refuse_work(monkeypatch)  # no_source is planned but not finished: left out, not trained
-    again = paper_tables.main(argv(copy, data, variants="temporal,freqfm,no_source",
-                                   extra=("--tables_only",)))
+    again = paper.main(argv(copy, data, variants="temporal,freqfm,no_source",
+                            extra=("--tables_only",)))
     assert sorted(again["runs"]) == sorted(RUNS)
     assert again["runs"]["freqfm_pi0_s0"]["made_by"]["command"] == saved["command"]
     text = _md(copy, "ablations.md")
@@ -200,7 +198,7 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
     copy = copy_results(out, tmp_path)
     monkeypatch.setattr(loop, "train", lambda *a, **k: pytest.fail("trained a finished run"))
     sweep_argv = argv(copy, data, extra=("--sweep", "--lambda0s", "1,0", "--betas", "0.5,inf"))
-    record = paper_tables.main(sweep_argv)
+    record = paper.main(sweep_argv)
     evals = record["runs"]["freqfm_pi0_s0"]["evals"]
     sw = evals["stb"]["sweep"]
     # Stage 1: each lambda0 at beta = inf (standard CFG); the best, ties to the smaller one.
@@ -225,7 +223,7 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
     # sweep.png draws the same numbers: stage 1 by lambda0, stage 2 by beta with inf last.
     with open(os.path.join(copy, "sweep.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
-    lam_ax, beta_ax = paper_tables.sweep_figure(record, tmp_path / "sweep.png").axes
+    lam_ax, beta_ax = render.sweep_figure(record, tmp_path / "sweep.png").axes
     (lam_x, lam_y), (ring_x, ring_y) = [(list(ln.get_xdata()), list(ln.get_ydata()))
                                         for ln in lam_ax.lines]
     assert lam_x == [0.0, 1.0] and lam_y == [100 * rates[0.0], 100 * rates[1.0]]
@@ -236,22 +234,22 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
     assert "selected on the validation split (sweep.md)" in _md(copy, "main.md")
     # A rerun does nothing; without --sweep the swept evaluations do not stand in.
     refuse_work(monkeypatch)
-    assert sorted(paper_tables.main(sweep_argv)["skipped"]) == sorted(RUNS)
-    runs, _ = paper_tables.make_plan(paper_tables.parse_args(argv(copy, data)))
+    assert sorted(paper.main(sweep_argv)["skipped"]) == sorted(RUNS)
+    runs, _ = plan.make_plan(cli.parse_args(argv(copy, data)))
     freqfm = next(r for r in runs if r.name == "freqfm_pi0_s0")
-    assert paper_tables.finished_result(freqfm) is None
-    with pytest.raises(paper_tables.UsageError, match="add --sweep"):
-        paper_tables.main(argv(copy, data, extra=("--lambda0s", "1")))
-    with pytest.raises(paper_tables.UsageError, match="lambda0 must be a finite number"):
-        paper_tables.main(argv(copy, data, extra=("--sweep", "--lambda0s", "inf")))
+    assert runner.finished_result(freqfm) is None
+    with pytest.raises(paper.UsageError, match="add --sweep"):
+        paper.main(argv(copy, data, extra=("--lambda0s", "1")))
+    with pytest.raises(paper.UsageError, match="lambda0 must be a finite number"):
+        paper.main(argv(copy, data, extra=("--sweep", "--lambda0s", "inf")))
 
 
 @pytest.mark.slow
 def test_changed_training_settings_fail_before_training(produced, monkeypatch):
     out, data, _, _ = produced
     refuse_work(monkeypatch)
-    with pytest.raises(paper_tables.UsageError, match=r"train\.steps: on disk 30, now 31"):
-        paper_tables.main(argv(out, data, steps=STEPS + 1))
+    with pytest.raises(paper.UsageError, match=r"train\.steps: on disk 30, now 31"):
+        paper.main(argv(out, data, steps=STEPS + 1))
 
 
 def test_bad_names_fail_before_training(tmp_path, monkeypatch):
@@ -269,8 +267,8 @@ def test_bad_names_fail_before_training(tmp_path, monkeypatch):
         ({"extra": ("--seeds", "0,x")}, "--seeds"),
     ]
     for kwargs, message in cases:
-        with pytest.raises(paper_tables.UsageError, match=message):
-            paper_tables.main(argv(out, data, **kwargs))
+        with pytest.raises(paper.UsageError, match=message):
+            paper.main(argv(out, data, **kwargs))
     assert not os.path.exists(out) and not os.path.exists(data)
 
 

@@ -1,0 +1,165 @@
+"""The paper's tables from this repository: train every named variant on both backbones with the
+same seeds and budget, evaluate each with its own guidance, and write the comparisons.
+
+    python scripts/paper_tables.py --config configs/libero.py --out results \\
+        [--variants temporal,freqfm,time_components,no_source,no_objective,no_budget] \\
+        [--backbones pi0,pi05] [--seeds 0,1] [--steps 2000] [--episodes 50] \\
+        [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4] \\
+        [--sweep [--lambda0s 0,0.5,1,2,3] [--betas 0.25,0.5,1,2,4]] [--tables_only]
+
+For every (variant, backbone, seed) the run trains with `freqfm_jax.train.loop.train` into
+OUT/runs/<variant>_<backbone>_s<seed>/ (checkpoints, export/, metrics.jsonl) and evaluates the
+exported policy with `freqfm_jax.evaluation.pipeline.run` under the guidance its variant's config
+sets (freqfm: stb, temporal: none, ...; flow.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm
+policy is also evaluated with standard CFG at the same lambda0 (eval_cfg/) for the jerk table.
+Variants that train identical weights share one policy: no_budget (FreqFM sampled with standard
+CFG) reads freqfm's runs/freqfm_<backbone>_s<seed>/, trained there if no earlier command did.
+The guidance scales are the config's sampling.lambda0 / beta, or with --sweep (the paper's
+protocol) selected per guided policy on the validation split: lambda0 first, at beta = inf, then
+beta (freqfm_jax/evaluation/sweep.py, inside eval_stb/); standard CFG reuses that lambda0.
+A run is done when its result.json exists: a rerun of the same command skips finished runs,
+resumes a killed training from its last checkpoint and re-evaluates only missing evaluations.
+Training settings that differ from a run already on disk fail before anything is trained;
+changed sampling.* / eval.* / selection settings re-evaluate the trained policies (replacing
+their eval_<guidance>/).
+
+Writes OUT/main.md (temporal vs FreqFM per backbone, success per suite and overall, delta over
+the paired temporal baseline), OUT/ablations.md, OUT/jerk.md (standard CFG vs STB-CFG at equal
+lambda0 for the FreqFM policy), with --sweep OUT/sweep.md and OUT/sweep.png (validation success
+over the grids), and OUT/results.json (every raw number, the command, the commit, seeds, steps,
+date); the tables are rewritten after every finished run. --tables_only writes them from the
+finished runs of the plan (e.g. made by several commands) and trains nothing.
+"""
+import argparse
+import datetime
+import os
+import shlex
+import subprocess
+import sys
+import time
+
+from freqfm_jax import config as config_lib
+from freqfm_jax.evaluation.sweep import DEFAULT_BETAS, DEFAULT_LAMBDA0S
+from freqfm_jax.paper import plan as plan_lib
+from freqfm_jax.paper import runner
+from freqfm_jax.paper.render import write_outputs
+
+_REPOSITORY = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(
+        prog="scripts/paper_tables.py", description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="configs/libero.py",
+                   help="base config file with get_config('VARIANT,BACKBONE')")
+    p.add_argument("--variants", default=",".join(config_lib.VARIANTS),
+                   help=f"comma list of {', '.join(config_lib.VARIANTS)}")
+    p.add_argument("--backbones", default=",".join(plan_lib.BACKBONES),
+                   help=f"comma list of {', '.join(plan_lib.BACKBONES)}")
+    p.add_argument("--seeds", default="0", help="training seeds, comma list (e.g. 0,1,2)")
+    p.add_argument("--steps", type=int, default=None, help="train steps (default: the config's)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes (initial states) per task")
+    p.add_argument("--suites", default=None,
+                   help="suites evaluated, comma list (default: the config's eval.suites)")
+    p.add_argument("--tasks", default=None,
+                   help="task ids evaluated instead of whole suites (default: eval.tasks)")
+    p.add_argument("--split", default="test", choices=("test", "validation"),
+                   help="initial-state split of the evaluation")
+    p.add_argument("--out", default="results", help="output dir; runs go under OUT/runs/")
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="FIELD=VALUE", help="config override for every run, typed like the "
+                   "field (freqfm_jax.config.load; repeatable)")
+    p.add_argument("--eval_workers", type=int, default=0,
+                   help="evaluate in this many threads while the next runs train (0: evaluate "
+                        "each run right after its training). Compilation is CPU-bound, so on a "
+                        "GPU host a few workers overlap it with training")
+    p.add_argument("--sweep", action="store_true",
+                   help="the paper's protocol: for each guided policy select lambda0, then beta, "
+                        "on the validation split (eval.py --sweep) before its test evaluations; "
+                        "standard CFG uses the lambda0 STB-CFG's sweep selected")
+    p.add_argument("--lambda0s", default=None,
+                   help="--sweep's lambda0 grid, comma list (default: "
+                        f"{','.join(f'{x:g}' for x in DEFAULT_LAMBDA0S)})")
+    p.add_argument("--betas", default=None, help="--sweep's beta grid (default: "
+                   f"{','.join(f'{x:g}' for x in DEFAULT_BETAS)})")
+    p.add_argument("--tables_only", action="store_true",
+                   help="write the tables from the runs already finished under OUT/runs (of "
+                        "this plan, e.g. made by several calls); train and evaluate nothing")
+    p.add_argument("--jax_cache", default=None,
+                   help="JAX persistent compilation cache dir (default: $JAX_COMPILATION_CACHE_"
+                        "DIR or freqfm_jax.compile_cache.DEFAULT_DIR; '' disables)")
+    return p.parse_args(argv)
+
+
+def git_state():
+    """The repository's commit, and whether tracked files differ from it."""
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=_REPOSITORY,
+                                capture_output=True, text=True, check=True).stdout.strip()
+        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                    cwd=_REPOSITORY, capture_output=True, text=True,
+                                    check=False).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = "unknown (no git checkout)", False
+    return {"commit": commit, "dirty": dirty}
+
+
+def _setup_jax(cache):
+    from absl import logging
+
+    from freqfm_jax import compile_cache
+
+    compile_cache.enable(cache)
+
+    logging.set_verbosity(logging.WARNING)  # orbax / tfds log every file at INFO (as train.py)
+
+
+def main(argv=None) -> dict:
+    """Runs the plan; returns the record written to OUT/results.json."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    runs, plan = plan_lib.make_plan(args)  # every check before any training
+    out = os.path.abspath(args.out)
+    _setup_jax(args.jax_cache)
+
+    def log(message):
+        print(f"[paper_tables] {message}", flush=True)
+
+    first = runs[0].cfg
+    record = {
+        "command": shlex.join(["python", "scripts/paper_tables.py"] + argv), "argv": argv,
+        "python": sys.executable, "cwd": os.getcwd(), "git": git_state(),
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "plan": {**plan, "config": args.config, "overrides": args.overrides,
+                 "steps": int(first.train.steps), "suites": sorted(
+                     {plan_lib.suite_of(t) for t in plan["selection"]["task_ids"]},
+                     key=plan_lib.suite_order),
+                 "num_runs": len(runs), "eval_workers": args.eval_workers},
+        "guidance_of": {r.variant: r.main_guidance for r in runs},
+        "sampling_of": {r.variant: {"lambda0": float(r.cfg.sampling.lambda0),
+                                    "beta": float(r.cfg.sampling.beta),
+                                    "num_steps": int(r.cfg.sampling.num_steps)} for r in runs},
+        "runs": {}, "skipped": [],
+    }
+    finished = {r.name: runner.finished_result(r) for r in runs}
+    todo = [r for r in runs if finished[r.name] is None]
+    log(f"{len(runs)} runs ({len(runs) - len(todo)} finished already, {len(todo)} to do) "
+        f"under {os.path.join(out, 'runs')}")
+    for r in runs:
+        if finished[r.name] is not None:
+            record["runs"][r.name] = finished[r.name]
+            record["skipped"].append(r.name)
+    write_outputs(out, record)
+    if args.tables_only:
+        missing = [r.name for r in todo]
+        log(f"tables of {len(runs) - len(todo)} finished runs written to {out}"
+            + (f"; not finished (left out): {', '.join(missing)}" if missing else ""))
+        return record
+    t_start = time.perf_counter()
+    runner.execute(todo, record, out, args.eval_workers, log)
+    outputs = ", ".join(os.path.join(out, n)
+                        for n in ("main.md", "ablations.md", "jerk.md", "results.json"))
+    log(f"all {len(runs)} runs finished in "
+        f"{runner.format_duration(time.perf_counter() - t_start)}: {outputs}")
+    return record

@@ -1,0 +1,263 @@
+"""The plan: one Run per (variant, backbone, seed), every name, override and setting checked
+before anything is trained, and the settings a run on disk is matched against."""
+import json
+import os
+
+from freqfm_jax import config as config_lib
+from freqfm_jax.evaluation import report
+from freqfm_jax.evaluation.sweep import DEFAULT_BETAS, DEFAULT_LAMBDA0S
+
+BACKBONES = ("pi0", "pi05")
+MAIN_VARIANTS = ("temporal", "freqfm")  # main.md: the paired baseline and the method
+REFERENCE, METHOD = MAIN_VARIANTS
+JERK_GUIDANCES = ("cfg", "stb")  # jerk.md: the METHOD policy under both, at the same lambda0
+# Set by the command's own flags; --set may not touch them.
+RESERVED = {"variant": "--variants", "model.backbone": "--backbones", "seed": "--seeds",
+            "train.steps": "--steps", "train.workdir": "--out", "resume": "(always resumed)",
+            "eval.final_episodes": "--episodes (this script runs the evaluations)"}
+
+
+class UsageError(ValueError):
+    """A bad command line: raised before anything is trained."""
+
+
+def round_trip(x):
+    """The value as it reads back from a JSON file (tuples -> lists, nan -> None, inf -> "inf")."""
+    return json.loads(json.dumps(report.json_plain(x)))
+
+
+def read_json(path):
+    with open(path) as f:
+        return json.load(f)
+
+
+def settings_match(saved, wanted):
+    """An evaluation's saved settings (pipeline.run's, a superset) against the wanted ones; a
+    sweep's grids must match too, so a swept evaluation never stands in for an unswept one."""
+    return wanted is not None and saved.get("sweep") == wanted.get("sweep") and all(
+        saved.get(k) == v for k, v in wanted.items())
+
+
+def _diff(a, b, prefix=""):
+    """Paths where two JSON values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix[:-1]}: on disk {a!r}, now {b!r}"]
+
+
+class Run:
+    def __init__(self, variant, backbone, seed, cfg, directory, selection, sweep=None):
+        self.variant, self.backbone, self.seed, self.cfg = variant, backbone, seed, cfg
+        self.sweep = sweep  # None, or {"lambda0s", "betas"}: guidance scales chosen on validation
+        self.name = f"{variant}_{backbone}_s{seed}"
+        self.dir = directory
+        self.main_guidance = cfg.sampling.guidance
+        guidances = [self.main_guidance] + (list(JERK_GUIDANCES) if variant == METHOD else [])
+        self.guidances = tuple(dict.fromkeys(guidances))
+        self.selection = selection  # task_ids, episodes, split, max_steps
+        self.trained_by = None  # an earlier Run whose training is identical (make_plan)
+        from freqfm_jax.train import checkpoint as ckpt_lib
+
+        # What fixes the trained weights. sampling.* and eval.* are read only at inference
+        # (their values go to pipeline.run explicitly), so changing them re-evaluates a finished
+        # run instead of refusing it.
+        train_cfg = ckpt_lib.config_to_json(cfg)
+        for key in ("resume", "sampling", "eval"):
+            train_cfg.pop(key, None)
+        train_cfg["train"].pop("workdir", None)
+        self.spec = round_trip({"train_config": train_cfg})
+
+    def eval_settings(self, guidance):
+        """The settings an evaluation under `guidance` must have (its saved settings are
+        compared); None while it waits for the sweep that chooses its lambda0."""
+        s = self.cfg.sampling
+        base = {**self.selection, "guidance": guidance, "num_steps": int(s.num_steps)}
+        if self.sweep is None or guidance == "none":
+            return round_trip({**base, "lambda0": float(s.lambda0), "beta": float(s.beta)})
+        if guidance == "stb":  # lambda0 and beta are the sweep's outcome, not settings
+            return round_trip({**base, "sweep": self.sweep})
+        selected = self.selected_scales()  # cfg: STB-CFG's lambda0 (the sweep's stage 1 is CFG)
+        return None if selected is None else round_trip({**base, "lambda0": selected["lambda0"]})
+
+    def selected_scales(self):
+        """{"lambda0", "beta"} the sweep of this run's policy selected, or None before it ran."""
+        source = self.trained_by or self
+        saved = source.path("eval_stb", "results.json")
+        if not os.path.exists(saved):
+            return None
+        result = read_json(saved)
+        if not settings_match(result["settings"], source.eval_settings("stb")):
+            return None
+        return result["sweep"]["selected"]
+
+    def path(self, *parts):
+        return os.path.join(self.dir, *parts)
+
+
+def _names(flag, text, known):
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    if not names:
+        raise UsageError(f"{flag}: give at least one name (known: {', '.join(known)})")
+    for n in names:
+        if n not in known:
+            raise UsageError(f"{flag}: unknown name {n!r}; choose from {', '.join(known)}")
+    if len(set(names)) != len(names):
+        raise UsageError(f"{flag}: names repeat: {names}")
+    return names
+
+
+def _list(text):
+    return [x.strip() for x in text.split(",") if x.strip()]
+
+
+def _distinct(flag, text, kind, what):
+    """A comma list of distinct `kind` values (`what`: their name in the error)."""
+    try:
+        values = [kind(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UsageError(f"{flag}: expected {what} separated by commas, got {text!r}") from None
+    if not values or len(set(values)) != len(values):
+        raise UsageError(f"{flag}: expected distinct {what}, got {text!r}")
+    return values
+
+
+def _scales(flag, text, default):
+    """A --sweep grid: distinct numbers (their ranges: agents.check_guidance_scales)."""
+    if text is None:
+        return [float(x) for x in default]
+    return _distinct(flag, text, float, "numbers")
+
+
+def _sweep_grids(args):
+    """--sweep's {"lambda0s", "betas"} (checked), or None without --sweep."""
+    if not args.sweep and (args.lambda0s is not None or args.betas is not None):
+        raise UsageError("--lambda0s / --betas are --sweep's grids; add --sweep")
+    if not args.sweep:
+        return None
+    sweep = {"lambda0s": _scales("--lambda0s", args.lambda0s, DEFAULT_LAMBDA0S),
+             "betas": _scales("--betas", args.betas, DEFAULT_BETAS)}
+    from freqfm_jax.evaluation import agents
+
+    try:
+        for lam in sweep["lambda0s"]:
+            agents.check_guidance_scales(lam, 0.0)
+        for beta in sweep["betas"]:
+            agents.check_guidance_scales(0.0, beta)
+    except ValueError as e:
+        raise UsageError(f"--lambda0s / --betas: {e}") from None
+    return sweep
+
+
+def _load_config(args, variant, backbone, seed, run_dir):
+    """The run's config: --config's, --set, then the settings this command owns."""
+    for item in args.overrides:
+        field = item.partition("=")[0].strip()
+        if field in RESERVED:
+            raise UsageError(f"--set {field}: set by {RESERVED[field]}, not by --set")
+    own = [f"seed={seed}", f"train.workdir={run_dir}",
+           "resume=True",  # start fresh, or continue a killed run from its checkpoint
+           "eval.final_episodes=0"]  # not the loop's own test run: ours, per guidance
+    if args.steps is not None:
+        own.append(f"train.steps={args.steps}")
+    try:
+        return config_lib.load(args.config, f"{variant},{backbone}", [*args.overrides, *own])
+    except config_lib.OverrideError as e:
+        raise UsageError(f"--set {e}") from None
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def make_plan(args):
+    """Checks every name, override, config and the evaluation selection; -> ([Run] in run order
+    (the main pair first, so an interrupted job has the main table soonest), the plan's record)."""
+    variants = _names("--variants", args.variants, config_lib.VARIANTS)
+    backbones = _names("--backbones", args.backbones, BACKBONES)
+    seeds = _distinct("--seeds", args.seeds, int, "integers")
+    if args.steps is not None and args.steps < 1:
+        raise UsageError(f"--steps must be a positive integer, got {args.steps}")
+    if args.eval_workers < 0:
+        raise UsageError(f"--eval_workers must be >= 0, got {args.eval_workers}")
+    sweep = _sweep_grids(args)
+    from freqfm_jax.evaluation import pipeline
+    from freqfm_jax.evaluation import rollout as rollout_lib
+
+    out = os.path.abspath(args.out)
+    selection = None
+
+    def build(variant, backbone, seed):
+        nonlocal selection
+        run_dir = os.path.join(out, "runs", f"{variant}_{backbone}_s{seed}")
+        cfg = _load_config(args, variant, backbone, seed, run_dir)
+        try:
+            suites = _list(args.suites) if args.suites is not None else list(cfg.eval.suites)
+            tasks = _list(args.tasks) if args.tasks is not None else list(cfg.eval.tasks)
+            task_ids = rollout_lib.select_tasks(suites or None, tasks or None)
+            rollout_lib.check_selection(task_ids, args.episodes, args.split)
+            pipeline.check_settings(cfg.sampling.guidance, cfg.sampling.lambda0,
+                                    cfg.sampling.beta, cfg.sampling.num_steps,
+                                    cfg.eval.max_steps or None, 0, rollout_lib.REPLAN_EVERY)
+            if not cfg.train.export:
+                raise ValueError("config field 'train.export': the evaluations read "
+                                 "the exported bundle; keep it True")
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        sel = {"task_ids": task_ids, "episodes_per_task": args.episodes,
+               "split": args.split, "max_steps": int(cfg.eval.max_steps) or None}
+        if selection is not None and sel != selection:
+            raise UsageError(f"the evaluation selection differs between runs ({sel} vs "
+                             f"{selection}); give --tasks / --suites explicitly")
+        selection = sel
+        return Run(variant, backbone, seed, cfg, run_dir, sel, round_trip(sweep))
+
+    runs = [build(v, b, s) for v in variants for b in backbones for s in seeds]
+    _share_training(runs, build)
+    order = {v: i for i, v in enumerate(variants)}
+    runs.sort(key=lambda r: (r.variant not in MAIN_VARIANTS, seeds.index(r.seed),
+                             backbones.index(r.backbone), order[r.variant]))
+    runs.sort(key=lambda r: r.trained_by is not None)  # stable: shared runs after their source
+    return runs, {"variants": variants, "backbones": backbones, "seeds": seeds,
+                  "selection": selection, "sweep": round_trip(sweep)}
+
+
+def _share_training(runs, build):
+    """Variants that differ only in inference switches (no_budget is freqfm sampled with plain
+    CFG) train identical weights: one policy, trained in the directory of the first variant in
+    config_lib.VARIANTS order that trains them, whether or not this plan names it (so plans of
+    separate calls share it too), and evaluated under each guidance. Sets Run.trained_by, and
+    refuses a different run already on disk under a plan's name (losing nothing)."""
+    def training(run):
+        return json.dumps({k: v for k, v in run.spec["train_config"].items() if k != "variant"},
+                          sort_keys=True)
+    by_name = {run.name: run for run in runs}
+    for run in runs:
+        for variant in config_lib.VARIANTS[:config_lib.VARIANTS.index(run.variant)]:
+            name = f"{variant}_{run.backbone}_s{run.seed}"
+            source = by_name.get(name) or build(variant, run.backbone, run.seed)
+            if training(source) == training(run):
+                run.trained_by = by_name.setdefault(name, source)
+                break
+    for run in by_name.values():
+        for name in ("spec.json", "result.json"):
+            if os.path.exists(run.path(name)):
+                saved = read_json(run.path(name))
+                saved = saved["spec"] if name == "result.json" else saved
+                diffs = _diff(saved["train_config"], run.spec["train_config"])
+                if diffs:
+                    raise UsageError(
+                        f"{run.path(name)} was trained with other settings ({'; '.join(diffs)}); "
+                        "use another --out or remove that run")
+
+
+def suite_of(task_id):
+    from freqfm_jax.sim import tasks as tasks_lib
+
+    return tasks_lib.get(task_id).suite
+
+
+def suite_order(suite):
+    from freqfm_jax.sim import tasks as tasks_lib
+
+    return tasks_lib.SUITES.index(suite)

@@ -1,0 +1,159 @@
+"""Running the plan: each run trains (or resumes a killed training, or reuses a finished one),
+then its evaluations run, in this thread or in a pool while the next runs train. A run is done
+when its result.json exists; evaluations whose saved settings match are not repeated."""
+import concurrent.futures
+import json
+import os
+import time
+
+from freqfm_jax.evaluation import report
+from freqfm_jax.paper.plan import read_json, round_trip, settings_match
+from freqfm_jax.paper.render import write_outputs
+
+
+def finished_result(run):
+    """The run's result.json if it matches the current evaluation settings, else None."""
+    if not os.path.exists(run.path("result.json")):
+        return None
+    result = read_json(run.path("result.json"))
+    evals = result.get("evals", {})
+    if all(g in evals and evals[g]["settings"] == run.eval_settings(g) for g in run.guidances):
+        return result
+    return None
+
+
+def train_run(run, log):
+    """The run's train.json record: trained now, resumed, or read back (trained before, or by
+    the run it shares its training with)."""
+    if run.trained_by is not None:
+        log(f"{run.name}: trains exactly as {run.trained_by.name}; reusing its policy")
+        return train_run(run.trained_by, log)
+    if os.path.exists(run.path("train.json")) and os.path.exists(run.path("export")):
+        log(f"{run.name}: already trained ({run.path('train.json')})")
+        return read_json(run.path("train.json"))
+    from freqfm_jax.train import loop
+
+    os.makedirs(run.dir, exist_ok=True)
+    with open(run.path("spec.json"), "w") as f:
+        json.dump(run.spec, f, indent=2)
+    t0 = time.perf_counter()
+    result = loop.train(run.cfg)  # trains and exports (train.export)
+    record = round_trip({"step": result["step"], "metrics": result["metrics"],
+                         "export": result.get("export"), "wall_s": time.perf_counter() - t0})
+    with open(run.path("train.json"), "w") as f:
+        json.dump(record, f, indent=2)
+    return record
+
+
+def evaluate_run(run, guidance, log):
+    """One evaluation of the run's exported policy through pipeline.run; reuses eval_<g>/ when
+    its settings match. -> {"dir", "settings", "summary", "wall_s"} as read back from JSON."""
+    if run.trained_by is not None:  # the source's policy; its eval_<g>/ if already there
+        return evaluate_run(run.trained_by, guidance, log)
+    if run.sweep is not None and guidance == "cfg":
+        evaluate_run(run, "stb", log)  # its sweep selects the lambda0 standard CFG runs at
+    out = run.path(f"eval_{guidance}")
+    wanted = run.eval_settings(guidance)
+    saved = os.path.join(out, "results.json")
+
+    def record(result):
+        rec = {"dir": out, "settings": wanted, "summary": result["summary"],
+               "wall_s": result["settings"].get("wall_s"),
+               "scales": {k: result["settings"][k] for k in ("lambda0", "beta")}}
+        if "sweep" in result:
+            rec["sweep"] = result["sweep"]
+        return rec
+
+    if os.path.exists(saved):
+        result = read_json(saved)
+        if settings_match(result["settings"], wanted):
+            log(f"{run.name}: {guidance} evaluation already done ({saved})")
+            return record(result)
+    from freqfm_jax.evaluation import pipeline
+
+    sel, s = run.selection, run.cfg.sampling
+    scales = ({"do_sweep": True, "lambda0s": [float(x) for x in run.sweep["lambda0s"]],
+               "betas": [float(x) for x in run.sweep["betas"]]}  # "inf" as JSON writes it
+              if "sweep" in wanted else
+              {"lambda0": float(wanted["lambda0"]), "beta": float(s.beta)})
+    pipeline.run(run.dir, tasks=sel["task_ids"], episodes=sel["episodes_per_task"],
+                 guidance=guidance, num_steps=int(s.num_steps), split=sel["split"],
+                 max_steps=sel["max_steps"], out=out,
+                 log=lambda m: log(f"{run.name} [{guidance}] {m}"), **scales)
+    return record(read_json(saved))  # the summary exactly as written (nan -> None) for all
+
+
+def submit_evaluations(pool, run, log):
+    """[future of {guidance: evaluation}]: one per guidance, or under --sweep one for all of
+    them in turn (standard CFG waits for STB-CFG's sweep; no two writers of one eval dir)."""
+    if run.sweep is None:
+        return [pool.submit(lambda g=g: {g: evaluate_run(run, g, log)}) for g in run.guidances]
+    return [pool.submit(lambda: {g: evaluate_run(run, g, log) for g in run.guidances})]
+
+
+def run_record(run, train, evals, made_by):
+    return {"name": run.name, "variant": run.variant, "backbone": run.backbone,
+            "seed": run.seed, "dir": run.dir, "main_guidance": run.main_guidance,
+            "spec": run.spec, "train": train, "evals": evals, "made_by": made_by}
+
+
+def execute(todo, record, out, eval_workers, log):
+    """Trains and evaluates the runs of `todo` in order, adding each finished one to
+    record["runs"] and rewriting the outputs; with eval_workers, evaluations run in that many
+    threads while the next runs train."""
+    made_by = {"command": record["command"], "commit": record["git"]["commit"],
+               "date": record["date"]}
+    pool = (concurrent.futures.ThreadPoolExecutor(eval_workers)
+            if eval_workers and todo else None)
+    pending = {}  # name -> (run, train record, [future of {guidance: evaluation}], t0)
+    t_start, done = time.perf_counter(), 0
+
+    def finish(run, train, evals, t0):
+        result = run_record(run, train, evals, made_by)
+        result["wall_s"] = time.perf_counter() - t0
+        with open(run.path("result.json"), "w") as f:
+            json.dump(report.json_plain(result), f, indent=2)
+        record["runs"][run.name] = round_trip(result)
+        write_outputs(out, record)
+        log(f"{run.name}: done in {format_duration(result['wall_s'])}; tables updated in {out}")
+
+    def collect(wait=False):
+        for name in list(pending):
+            run, train, futures, t0 = pending[name]
+            if wait or all(f.done() for f in futures):
+                evals = {}
+                for f in futures:
+                    evals.update(f.result())  # re-raises a failure
+                evals = {g: evals[g] for g in run.guidances}
+                del pending[name]
+                finish(run, train, evals, t0)
+
+    try:
+        for i, run in enumerate(todo):
+            elapsed = time.perf_counter() - t_start
+            eta = (f"ETA ~{format_duration(elapsed / done * (len(todo) - done))}" if done
+                   else "ETA after the first run")
+            log(f"run {i + 1}/{len(todo)} {run.name}: train {run.cfg.train.steps} steps, "
+                f"evaluate {', '.join(run.guidances)} | elapsed {format_duration(elapsed)} | "
+                f"{eta}")
+            t0 = time.perf_counter()
+            if run.trained_by is not None:  # its source's evaluations first (no two writers)
+                collect(wait=True)
+            os.makedirs(run.dir, exist_ok=True)
+            train = train_run(run, log)
+            if pool is None or run.trained_by is not None:
+                evals = {g: evaluate_run(run, g, log) for g in run.guidances}
+                finish(run, train, evals, t0)
+            else:
+                pending[run.name] = (run, train, submit_evaluations(pool, run, log), t0)
+                collect()
+            done += 1
+        collect(wait=True)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def format_duration(s):
+    s = round(s)
+    return f"{s // 3600}h{s // 60 % 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
