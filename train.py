@@ -1,6 +1,7 @@
 """Train a FreqFM (or baseline) action expert.
 
-    python train.py --config configs/libero.py[:VARIANT[,BACKBONE]] [--config.FIELD=VALUE ...]
+    python train.py --config configs/libero.py[:VARIANT[,BACKBONE[,SIZE]]] \\
+        [--config.FIELD=VALUE ...]
 
 Fields are documented in freqfm_jax/config.py; an override is typed like the field's default
 (freqfm_jax.config.load: --config.resume=True, --config.eval.tasks=0,4). The run writes

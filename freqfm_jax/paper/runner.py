@@ -80,7 +80,7 @@ def evaluate_run(run, guidance, log):
                  guidance=guidance, num_steps=int(s.num_steps), split=sel["split"],
                  max_steps=sel["max_steps"], out=out,
                  log=lambda m: log(f"{run.name} [{guidance}] {m}"), **scales)
-    return record(read_json(saved))  # the summary exactly as written (nan -> None) for all
+    return record(read_json(saved))  # as written (nan -> None), as every reader sees it
 
 
 def submit_evaluations(pool, run, log):
