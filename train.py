@@ -16,12 +16,12 @@ def main(argv):
     del argv
     if not flags.FLAGS["verbosity"].present:  # orbax / tfds log every file at INFO
         logging.set_verbosity(logging.WARNING)
-    from freqfm_jax.train import loop  # after flag parsing: JAX starts only for a valid run
+    from freqfm_jax import experiment  # after flag parsing: JAX starts only for a valid run
     from freqfm_jax import compile_cache
 
     compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
-    result = loop.train(_CONFIG.value)
+    result = experiment.run(_CONFIG.value)
     print(f"trained {result['step']} steps; workdir {result['workdir']}")
     if "export" in result:
         print(f"inference bundle: {result['export']}")

@@ -8,23 +8,19 @@
 for embedding in larger jitted programs (batched evaluation rollouts).
 """
 import functools
-import json
-import os
 
 import jax
 import jax.numpy as jnp
 import ml_collections
-import orbax.checkpoint as ocp
 from flax import nnx
 
+from freqfm_jax import bundle
 from freqfm_jax import embodiment
 from freqfm_jax import flow
 from freqfm_jax import sampling
 from freqfm_jax import spectrum
 from freqfm_jax.model import ActionExpert, ModelConfig, make_velocity_fn
 from freqfm_jax.model.tokenizer import Tokenizer
-from freqfm_jax.train import checkpoint as ckpt_lib
-from freqfm_jax.train import export as export_lib
 
 
 def sample_actions(model_state, observation, rng, lambda0, beta, *, graphdef, stats, spec,
@@ -102,20 +98,12 @@ class Policy:
 
 
 def load(directory: str) -> Policy:
-    directory = os.path.abspath(directory)
-    cfg_path = os.path.join(directory, export_lib.CONFIG_FILE)
-    if not os.path.exists(cfg_path):
-        raise FileNotFoundError(f"no inference bundle at {directory} (missing "
-                                f"{export_lib.CONFIG_FILE}); export one with train.py")
-    with open(cfg_path) as f:
-        cfg_dict = json.load(f)
-    cfg = ml_collections.ConfigDict(cfg_dict)
-    stats = spectrum.DatasetStats.load(os.path.join(directory, export_lib.STATS_FILE))
+    """The policy of the bundle at `directory` (freqfm_jax.bundle)."""
+    cfg = bundle.read_config(directory)
+    stats = bundle.read_stats(directory)
     tokenizer = Tokenizer.load()
     model_cfg = ModelConfig.from_config(cfg, tokenizer.vocab_size)
     abstract = nnx.eval_shape(lambda: ActionExpert(model_cfg, rngs=nnx.Rngs(0)))
     graphdef, abstract_state = nnx.split(abstract)
-    with ocp.StandardCheckpointer() as ckptr:
-        model_state = ckptr.restore(os.path.join(directory, export_lib.PARAMS_DIR),
-                                    ckpt_lib.abstract_like(abstract_state))
+    model_state = bundle.read_params(directory, abstract_state)
     return Policy(cfg, stats, graphdef, model_state, tokenizer)

@@ -329,6 +329,7 @@ def make_plan(args):
     module = load_config_module(args.config)
     from freqfm_jax.evaluation import pipeline
     from freqfm_jax.evaluation import rollout as rollout_lib
+    from freqfm_jax.sim import tasks as tasks_lib
 
     out = os.path.abspath(args.out)
     selection = None
@@ -348,8 +349,8 @@ def make_plan(args):
             config_lib.validate(cfg)
             suites = _list(args.suites) if args.suites is not None else list(cfg.eval.suites)
             tasks = _list(args.tasks) if args.tasks is not None else list(cfg.eval.tasks)
-            task_ids = rollout_lib.select_tasks(suites or None, tasks or None)
-            rollout_lib.check_selection(task_ids, args.episodes, args.split)
+            task_ids = tasks_lib.select_tasks(suites or None, tasks or None)
+            tasks_lib.check_selection(task_ids, args.episodes, args.split)
             pipeline.check_settings(cfg.sampling.guidance, cfg.sampling.lambda0,
                                     cfg.sampling.beta, cfg.sampling.num_steps,
                                     cfg.eval.max_steps or None, 0, rollout_lib.REPLAN_EVERY)

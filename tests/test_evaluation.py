@@ -10,13 +10,13 @@ import pytest
 from flax import struct
 
 from configs import debug
+from freqfm_jax import experiment
 from freqfm_jax.evaluation import agents, metrics, pipeline, report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import tasks
 from freqfm_jax.train import logging as log_lib
-from freqfm_jax.train import loop
 
 SHORT = 100  # agent steps per episode on the CPU (the spatial experts finish within it)
 
@@ -222,7 +222,7 @@ def trained_with_eval(tmp_path_factory):
     cfg.eval.episodes_per_task = 2
     cfg.eval.max_steps = 10
     cfg.eval.final_episodes = 2
-    return cfg, loop.train(cfg)
+    return cfg, experiment.run(cfg)
 
 
 @pytest.mark.slow

@@ -2,5 +2,4 @@
 from freqfm_jax.evaluation.agents import (Agent, chunk_agent, expert_agent, policy_agent,
                                           random_agent)
 from freqfm_jax.evaluation.metrics import summarize, trajectory_jerk, wilson_interval
-from freqfm_jax.evaluation.rollout import (EnvCache, Rollouts, evaluate, rollout_scene,
-                                           select_tasks)
+from freqfm_jax.evaluation.rollout import EnvCache, Rollouts, evaluate, rollout_scene

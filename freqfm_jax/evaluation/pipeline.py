@@ -1,29 +1,21 @@
 """Evaluate an exported policy end to end: check settings, (sweep,) roll out, report, videos.
 
-`run(...)` is eval.py's body; `evaluate_policy` is what training calls every `eval.every` steps.
+`run(...)` is eval.py's body; `train_evaluator(cfg)` builds what training calls every
+`eval.every` steps.
 """
 import os
 import time
 
+from freqfm_jax import bundle as bundle_lib
+from freqfm_jax import policy as policy_lib
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.evaluation import metrics
 from freqfm_jax.evaluation import report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
+from freqfm_jax.sim import tasks as tasks_lib
 
 GUIDANCES = ("none", "cfg", "stb")
-
-
-def resolve_bundle(checkpoint: str) -> str:
-    """An export bundle dir, or a train workdir holding export/ -> the bundle dir."""
-    from freqfm_jax.train import export as export_lib
-
-    checkpoint = os.path.abspath(checkpoint)
-    for d in (checkpoint, os.path.join(checkpoint, "export")):
-        if os.path.exists(os.path.join(d, export_lib.CONFIG_FILE)):
-            return d
-    raise ValueError(f"--checkpoint {checkpoint}: neither an export bundle nor a train workdir "
-                     f"with export/ (no {export_lib.CONFIG_FILE} found); export one with train.py")
 
 
 def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every):
@@ -60,15 +52,13 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
         betas=sweep_lib.DEFAULT_BETAS, log=print) -> dict:
     """Everything is checked before JAX compiles anything. Returns the result dict (summary,
     settings, optional sweep, paths) and writes it to `out` as JSON + markdown (+ GIFs)."""
-    task_ids = rollout_lib.select_tasks(suites, tasks)
-    rollout_lib.check_selection(task_ids, episodes, split)
+    task_ids = tasks_lib.select_tasks(suites, tasks)
+    tasks_lib.check_selection(task_ids, episodes, split)
     check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every)
     if do_sweep and guidance not in (None, "stb"):
         raise ValueError(f"--sweep selects STB-CFG's lambda0 then beta; guidance must be 'stb', "
                          f"got {guidance!r}")
-    bundle = resolve_bundle(checkpoint)
-    from freqfm_jax import policy as policy_lib
-
+    bundle = bundle_lib.locate(checkpoint)
     t0 = time.perf_counter()
     policy = policy_lib.load(bundle)
     log(f"[eval] loaded {bundle} (variant {policy.config.variant})")
@@ -110,28 +100,33 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
     return result
 
 
-def train_evaluator(cfg, graphdef, stats, tokenizer, log=None):
-    """For train/loop.py: fn(ema_model_state) -> flat {"eval/success", "eval/success/<suite>",
-    "eval/jerk", "eval/length"} on cfg.eval's selection, with cfg.sampling's scales. Checks the
-    selection now (before any compilation); the rollout compiles on the first call and is
-    reused afterwards (the weights are traced)."""
-    from freqfm_jax import policy as policy_lib
-
+def train_evaluator(cfg, log=None):
+    """Training's evaluator, built from cfg.eval (as big_vision builds its evaluators): checks the
+    selection now, before training starts, and returns
+    `make(graphdef, stats, tokenizer) -> evaluate(ema_model_state) -> flat metrics`, which
+    train/loop.py calls once it knows the run's model and statistics. The metrics are
+    {"eval/success", "eval/success/<suite>", "eval/jerk", "eval/length"} on cfg.eval's selection
+    with cfg.sampling's scales; the rollout compiles on the first call and is reused afterwards
+    (the weights are traced)."""
     e = cfg.eval
-    task_ids = rollout_lib.select_tasks(tuple(e.suites), tuple(e.tasks))
-    rollout_lib.check_selection(task_ids, int(e.episodes_per_task), e.split)
-    policy = policy_lib.Policy(cfg, stats, graphdef, None, tokenizer)
+    task_ids = tasks_lib.select_tasks(tuple(e.suites), tuple(e.tasks))
+    tasks_lib.check_selection(task_ids, int(e.episodes_per_task), e.split)
     envs = rollout_lib.EnvCache()
 
-    def evaluate(model_state):
-        summary, _ = evaluate_policy(
-            policy, task_ids, int(e.episodes_per_task), e.split, e.guidance or None,
-            max_steps=int(e.max_steps) or None, model_state=model_state, envs=envs, log=log)
-        out = {"eval/success": summary["overall"]["success_rate"],
-               "eval/jerk": summary["overall"]["mean_jerk"],
-               "eval/length": summary["overall"]["mean_length"]}
-        for suite, row in summary["suites"].items():
-            out[f"eval/success/{suite}"] = row["success_rate"]
-        return out
+    def make(graphdef, stats, tokenizer):
+        policy = policy_lib.Policy(cfg, stats, graphdef, None, tokenizer)
 
-    return evaluate
+        def evaluate(model_state):
+            summary, _ = evaluate_policy(
+                policy, task_ids, int(e.episodes_per_task), e.split, e.guidance or None,
+                max_steps=int(e.max_steps) or None, model_state=model_state, envs=envs, log=log)
+            out = {"eval/success": summary["overall"]["success_rate"],
+                   "eval/jerk": summary["overall"]["mean_jerk"],
+                   "eval/length": summary["overall"]["mean_length"]}
+            for suite, row in summary["suites"].items():
+                out[f"eval/success/{suite}"] = row["success_rate"]
+            return out
+
+        return evaluate
+
+    return make

@@ -83,45 +83,6 @@ class EnvCache:
         return self._envs[scene]
 
 
-def check_selection(task_ids, episodes: int, split: str) -> list:
-    """Validates a selection before anything compiles; returns the task ids as ints."""
-    if split not in ("validation", "test"):
-        raise ValueError(f"split must be 'validation' or 'test', got {split!r}")
-    if not isinstance(episodes, (int, np.integer)) or not 1 <= episodes <= tasks_lib.SEEDS_PER_TASK:
-        raise ValueError(f"episodes per task must be an integer in [1, "
-                         f"{tasks_lib.SEEDS_PER_TASK}], got {episodes!r}")
-    ids = [int(t) for t in task_ids]
-    if not ids:
-        raise ValueError("no tasks selected")
-    for t in ids:
-        tasks_lib.get(t)  # raises naming the bad id
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"task ids repeat: {ids}")
-    return ids
-
-
-def select_tasks(suites=None, tasks=None) -> list:
-    """Task ids from suite names and/or task ids or bddl names (None: all built suites)."""
-    if tasks:
-        by_name = {t.name: t.id for t in tasks_lib.TASKS}
-        out = []
-        for t in tasks:
-            if isinstance(t, str) and not t.strip().lstrip("-").isdigit():
-                if t not in by_name:
-                    raise ValueError(f"unknown task {t!r}; give a task id in [0, "
-                                     f"{len(tasks_lib.TASKS)}) or a bddl name")
-                out.append(by_name[t])
-            else:
-                out.append(tasks_lib.get(int(t)).id)
-        if suites:
-            for s in suites:
-                tasks_lib.tasks_of_suite(s)
-            out = [t for t in out if tasks_lib.get(t).suite in suites]
-        return out
-    suites = tasks_lib.SUITES if not suites else tuple(suites)
-    return [t.id for s in suites for t in tasks_lib.tasks_of_suite(s)]
-
-
 _RESETS = {}
 _PROGRAMS = {}
 _TRACE_LOCK = threading.Lock()  # one scene traces at a time (see the module docstring)
@@ -301,7 +262,7 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     `task_ids` (split "test" or "validation"), one program per scene, `scene_workers` scenes at
     once in threads (default_scene_workers). videos: record qpos of the first episode of the
     first `videos` tasks."""
-    ids = check_selection(task_ids, episodes, split)
+    ids = tasks_lib.check_selection(task_ids, episodes, split)
     if int(videos) < 0:
         raise ValueError(f"videos must be >= 0, got {videos}")
     envs = envs or EnvCache()

@@ -10,6 +10,7 @@ import numpy as np
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.evaluation import metrics
 from freqfm_jax.evaluation import rollout as rollout_lib
+from freqfm_jax.sim import tasks as tasks_lib
 
 DEFAULT_LAMBDA0S = (0.0, 0.5, 1.0, 2.0, 3.0)
 DEFAULT_BETAS = (0.25, 0.5, 1.0, 2.0, 4.0)
@@ -27,7 +28,7 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
         agents_lib.check_guidance_scales(lam, 0.0)
     for b in betas:
         agents_lib.check_guidance_scales(0.0, b)
-    rollout_lib.check_selection(task_ids, episodes, "validation")
+    tasks_lib.check_selection(task_ids, episodes, "validation")
     envs = envs or rollout_lib.EnvCache()
     agent = agents_lib.policy_agent(policy, "stb", num_steps=num_steps)
 

@@ -173,6 +173,45 @@ def tasks_of_scene(scene: str) -> tuple:
     return tuple(t for t in TASKS if t.scene == scene)
 
 
+def select_tasks(suites=None, tasks=None) -> list:
+    """Task ids from suite names and/or task ids or bddl names (None: all built suites)."""
+    if tasks:
+        by_name = {t.name: t.id for t in TASKS}
+        out = []
+        for t in tasks:
+            if isinstance(t, str) and not t.strip().lstrip("-").isdigit():
+                if t not in by_name:
+                    raise ValueError(f"unknown task {t!r}; give a task id in [0, "
+                                     f"{len(TASKS)}) or a bddl name")
+                out.append(by_name[t])
+            else:
+                out.append(get(int(t)).id)
+        if suites:
+            for s in suites:
+                tasks_of_suite(s)
+            out = [t for t in out if get(t).suite in suites]
+        return out
+    suites = SUITES if not suites else tuple(suites)
+    return [t.id for s in suites for t in tasks_of_suite(s)]
+
+
+def check_selection(task_ids, episodes: int, split: str) -> list:
+    """Validates an evaluation's selection before anything compiles; returns the ids as ints."""
+    if split not in ("validation", "test"):
+        raise ValueError(f"split must be 'validation' or 'test', got {split!r}")
+    if not isinstance(episodes, (int, np.integer)) or not 1 <= episodes <= SEEDS_PER_TASK:
+        raise ValueError(f"episodes per task must be an integer in [1, "
+                         f"{SEEDS_PER_TASK}], got {episodes!r}")
+    ids = [int(t) for t in task_ids]
+    if not ids:
+        raise ValueError("no tasks selected")
+    for t in ids:
+        get(t)  # raises naming the bad id
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"task ids repeat: {ids}")
+    return ids
+
+
 def seeds(task_id: int, split: str, n: int) -> np.ndarray:
     """[n] int seeds of `task_id` in `split` (disjoint across tasks and splits)."""
     ranges = {"demo": DEMO_SEEDS, "validation": VALIDATION_SEEDS, "test": TEST_SEEDS}

@@ -6,7 +6,6 @@ never leaves a checkpoint that `latest_step` would pick up.
 import json
 import os
 
-import jax
 import orbax.checkpoint as ocp
 
 # The config fields that fix the parameter shapes and the meaning of the learned function: a
@@ -80,7 +79,3 @@ class Checkpointer:
     def close(self) -> None:
         self.manager.wait_until_finished()
         self.manager.close()
-
-
-def abstract_like(tree):
-    return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)

@@ -1,4 +1,8 @@
-"""The training loop: data -> statistics -> model -> sharded, jitted steps -> checkpoints -> export."""
+"""The training loop: data -> statistics -> model -> sharded, jitted steps -> checkpoints -> export.
+
+Evaluation during training is handed in (`train(cfg, make_evaluator)`), so this package never
+depends on the evaluation code; freqfm_jax.experiment wires the two together.
+"""
 import json
 import os
 import time
@@ -8,6 +12,7 @@ import jax.numpy as jnp
 from flax import nnx
 from tqdm import tqdm
 
+from freqfm_jax import bundle
 from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment
 from freqfm_jax import flow
@@ -16,7 +21,6 @@ from freqfm_jax.train import data as data_lib
 from freqfm_jax.model import ActionExpert, ModelConfig
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import checkpoint as ckpt_lib
-from freqfm_jax.train import export as export_lib
 from freqfm_jax.train import logging as log_lib
 from freqfm_jax.train import optimizer as optimizer_lib
 from freqfm_jax.train import sharding as sharding_lib
@@ -63,8 +67,21 @@ def progress_write(message: str) -> None:
     tqdm.write(message)
 
 
-def train(cfg) -> dict:
-    """Runs (or resumes) cfg.train.steps updates; returns final metrics and paths."""
+def train(cfg, make_evaluator=None) -> dict:
+    """Runs (or resumes) cfg.train.steps updates and, if cfg.train.export, writes the inference
+    bundle to workdir/export. -> {"workdir", "step", "metrics"(, "export")}.
+
+    make_evaluator: required when cfg.eval.every > 0; called once before the first step as
+    `make_evaluator(graphdef, stats, tokenizer)` (the run's model structure, dataset statistics
+    and tokenizer exist only here) and returning `evaluate(ema_model_state) -> flat metrics`,
+    which runs every cfg.eval.every steps and after the last one; its metrics are logged with
+    the training metrics. freqfm_jax.evaluation.pipeline.train_evaluator(cfg) builds one.
+    cfg.eval.final_episodes is not read here: the final test evaluation is
+    freqfm_jax.experiment.run's."""
+    if cfg.eval.every and make_evaluator is None:
+        raise ValueError("config field 'eval.every': training evaluates through the evaluator "
+                         "it is handed; run freqfm_jax.experiment.run (train.py), or set "
+                         "eval.every=0")
     run = prepare_run(cfg)
     workdir = os.path.abspath(cfg.train.workdir)
     cfg_dict = ckpt_lib.config_to_json(cfg)
@@ -79,7 +96,7 @@ def train(cfg) -> dict:
     if cfg.resume and latest is not None:
         ckpt_lib.check_model_config(checkpointer.read_config(latest), cfg_dict,
                                     checkpointer.directory)
-        restored, data_state = checkpointer.restore(latest, ckpt_lib.abstract_like(state))
+        restored, data_state = checkpointer.restore(latest, bundle.abstract_like(state))
         state = jax.device_put(restored, step_lib.state_shardings(run["mesh"], state))
         sampler.load_state_dict(data_state)
         print(f"resumed from step {latest} of {checkpointer.directory}")
@@ -94,16 +111,8 @@ def train(cfg) -> dict:
                            title=cfg.data.name)
 
     evaluator = None
-    if cfg.eval.every or cfg.eval.final_episodes:
-        from freqfm_jax.evaluation import pipeline as eval_lib
-        from freqfm_jax.evaluation import rollout as rollout_lib
-
-        final_tasks = rollout_lib.select_tasks(tuple(cfg.eval.suites), tuple(cfg.eval.tasks))
-        if cfg.eval.final_episodes:  # checked now, so a bad selection fails before training
-            rollout_lib.check_selection(final_tasks, int(cfg.eval.final_episodes), "test")
-    if cfg.eval.every:  # built (and its selection checked) before the first step
-        evaluator = eval_lib.train_evaluator(cfg, run["graphdef"], stats, run["tokenizer"],
-                                             log=progress_write)
+    if cfg.eval.every:  # built before the first step
+        evaluator = make_evaluator(run["graphdef"], stats, run["tokenizer"])
     logger = log_lib.MetricsLogger(workdir, resume_from=start if cfg.resume else None)
     batch_sharding = sharding_lib.batch_sharding(run["mesh"])
     last = {}
@@ -135,14 +144,6 @@ def train(cfg) -> dict:
                          title=f"{cfg.variant}, {cfg.model.backbone}")
     result = {"workdir": workdir, "step": int(state.step), "metrics": last}
     if cfg.train.export:
-        result["export"] = export_lib.export_bundle(
-            os.path.join(workdir, "export"), state.ema["model"], cfg_dict, stats)
-    if cfg.eval.final_episodes:  # the test evaluation of the bundle, exactly as eval.py runs it
-        final = eval_lib.run(result["export"], tasks=final_tasks,
-                             episodes=int(cfg.eval.final_episodes), split="test",
-                             guidance=cfg.eval.guidance or None,
-                             max_steps=int(cfg.eval.max_steps) or None,
-                             out=os.path.join(workdir, "eval"), log=progress_write)
-        result["eval"] = final["summary"]["overall"]
-        result["eval_report"] = final["paths"]
+        result["export"] = bundle.write(os.path.join(workdir, bundle.WORKDIR_EXPORT),
+                                        state.ema["model"], cfg_dict, stats)
     return result

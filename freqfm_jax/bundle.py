@@ -1,0 +1,89 @@
+"""The inference bundle: what a trained policy needs at inference, in one directory.
+
+    bundle/params/       the EMA model state (an Orbax checkpoint)
+    bundle/config.json   the run's config (model shape, flow coordinates, sampling defaults)
+    bundle/stats.json    the dataset statistics (normalisation, coordinate power)
+
+Training writes it (`write`), eval.py finds it (`locate`), `policy.load` reads it; this module is
+the only one that knows the file names, so the format changes in one place.
+"""
+import json
+import os
+import shutil
+import tempfile
+
+import jax
+import ml_collections
+import orbax.checkpoint as ocp
+
+from freqfm_jax import spectrum
+
+PARAMS_DIR = "params"
+CONFIG_FILE = "config.json"
+STATS_FILE = "stats.json"
+WORKDIR_EXPORT = "export"  # where training writes the bundle inside its workdir
+
+
+def abstract_like(tree):
+    """Shapes, dtypes and shardings of `tree` (arrays or ShapeDtypeStructs): a restore target."""
+    return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
+
+
+def write(directory, ema_model_state, cfg_dict: dict, stats: spectrum.DatasetStats) -> str:
+    """Writes the bundle into a sibling temp dir, then renames it into place: a reader sees the
+    old bundle or the new one, never a partial one (a failed write leaves the old one). -> the
+    absolute bundle dir."""
+    directory = os.path.abspath(os.fspath(directory))
+    parent = os.path.dirname(directory)
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".bundle-", dir=parent)
+    try:
+        with ocp.StandardCheckpointer() as ckptr:  # leaving the block waits for the async save
+            ckptr.save(os.path.join(tmp, PARAMS_DIR), ema_model_state)
+        with open(os.path.join(tmp, CONFIG_FILE), "w") as f:
+            json.dump(cfg_dict, f, indent=2)
+        stats.save(os.path.join(tmp, STATS_FILE))
+        if os.path.exists(directory):  # moved aside, not deleted first: no moment without one
+            old = tempfile.mkdtemp(prefix=".bundle-old-", dir=parent)
+            os.replace(directory, os.path.join(old, "bundle"))
+            os.replace(tmp, directory)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return directory
+
+
+def locate(path) -> str:
+    """A bundle dir, or a train workdir holding export/ -> the absolute bundle dir."""
+    path = os.path.abspath(os.fspath(path))
+    for d in (path, os.path.join(path, WORKDIR_EXPORT)):
+        if os.path.isfile(os.path.join(d, CONFIG_FILE)):
+            return d
+    raise ValueError(f"{path}: neither an export bundle nor a train workdir with "
+                     f"{WORKDIR_EXPORT}/ (no {CONFIG_FILE} in either); train.py writes one")
+
+
+def _require(directory, name: str) -> str:
+    path = os.path.join(os.path.abspath(os.fspath(directory)), name)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no inference bundle at {os.path.dirname(path)} (missing "
+                                f"{name}); export one with train.py")
+    return path
+
+
+def read_config(directory) -> ml_collections.ConfigDict:
+    with open(_require(directory, CONFIG_FILE)) as f:
+        return ml_collections.ConfigDict(json.load(f))
+
+
+def read_stats(directory) -> spectrum.DatasetStats:
+    return spectrum.DatasetStats.load(_require(directory, STATS_FILE))
+
+
+def read_params(directory, abstract_state):
+    """The EMA model state, restored into the structure (and shardings) of `abstract_state`."""
+    with ocp.StandardCheckpointer() as ckptr:
+        return ckptr.restore(_require(directory, PARAMS_DIR), abstract_like(abstract_state))

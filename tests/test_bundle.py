@@ -1,0 +1,102 @@
+"""The inference bundle: write, locate, read round-trip; errors name the path; writes are atomic."""
+import json
+import os
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from configs import debug
+from freqfm_jax import bundle
+from freqfm_jax import embodiment
+from freqfm_jax import policy as policy_lib
+from freqfm_jax import spectrum
+from freqfm_jax.model import ActionExpert, ModelConfig
+from freqfm_jax.model.tokenizer import Tokenizer
+
+
+@pytest.fixture(scope="module")
+def parts():
+    """A debug model's state, its config as JSON and statistics of random chunks."""
+    cfg = debug.get_config()
+    model = ActionExpert(ModelConfig.from_config(cfg, Tokenizer.load().vocab_size),
+                         rngs=nnx.Rngs(params=3))
+    _, state = nnx.split(model)
+    rng = np.random.default_rng(0)
+    batches = [{"actions": rng.normal(size=(16, cfg.data.horizon, embodiment.ACTION_DIM)),
+                "state": rng.normal(size=(16, embodiment.STATE_DIM))} for _ in range(2)]
+    stats = spectrum.compute_stats(iter(batches), embodiment.SMOOTH_DIMS, cfg.data.normalization,
+                                   cfg.data.horizon)
+    return json.loads(cfg.to_json()), state, stats
+
+
+def assert_same_tree(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_write_locate_read_round_trip(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    workdir = tmp_path / "run"
+    written = bundle.write(workdir / "export", state, cfg_dict, stats)
+    assert written == os.path.join(str(workdir), "export")
+    assert sorted(os.listdir(written)) == [bundle.CONFIG_FILE, bundle.PARAMS_DIR,
+                                           bundle.STATS_FILE]
+    assert bundle.locate(workdir) == bundle.locate(written) == written
+    assert bundle.read_config(written).to_dict() == cfg_dict
+    assert bundle.read_stats(written) == stats
+    assert_same_tree(bundle.read_params(written, bundle.abstract_like(state)), state)
+    # policy.load builds the model from the bundle's config and reads the same weights.
+    assert_same_tree(policy_lib.load(written).model_state, state)
+
+
+def test_a_second_write_replaces_the_bundle(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    small = {"w": jnp.arange(3.0)}
+    bundle.write(tmp_path / "export", small, cfg_dict, stats)
+    bundle.write(tmp_path / "export", {"w": jnp.arange(3.0) + 1}, {"changed": 1}, stats)
+    assert os.listdir(tmp_path) == ["export"]  # nothing left beside it
+    assert bundle.read_config(tmp_path / "export").to_dict() == {"changed": 1}
+    np.testing.assert_array_equal(
+        bundle.read_params(tmp_path / "export", bundle.abstract_like(small))["w"], [1, 2, 3])
+
+
+def test_a_failed_write_leaves_no_partial_bundle(parts, tmp_path):
+    cfg_dict, _, stats = parts
+    small = {"w": jnp.arange(3.0)}
+    unserialisable = {"model": object()}  # json.dump fails after the params are written
+    with pytest.raises(TypeError):
+        bundle.write(tmp_path / "export", small, unserialisable, stats)
+    assert os.listdir(tmp_path) == []
+    bundle.write(tmp_path / "export", small, cfg_dict, stats)
+    with pytest.raises(TypeError):
+        bundle.write(tmp_path / "export", {"w": jnp.zeros(3)}, unserialisable, stats)
+    assert os.listdir(tmp_path) == ["export"]  # the old bundle, whole
+    assert bundle.read_config(tmp_path / "export").to_dict() == cfg_dict
+    np.testing.assert_array_equal(
+        bundle.read_params(tmp_path / "export", bundle.abstract_like(small))["w"], [0, 1, 2])
+
+
+def test_locate_names_the_path_it_could_not_use(tmp_path):
+    (tmp_path / "run").mkdir()
+    for path in (tmp_path / "run", tmp_path / "missing"):
+        with pytest.raises(ValueError, match=re.escape(f"{path}: neither an export bundle nor a "
+                                                       "train workdir with export/")):
+            bundle.locate(path)
+
+
+def test_reading_names_the_missing_file(parts, tmp_path):
+    cfg_dict, _, stats = parts
+    with pytest.raises(FileNotFoundError,
+                       match=re.escape(f"no inference bundle at {tmp_path} (missing config.json")):
+        bundle.read_config(tmp_path)
+    written = bundle.write(tmp_path / "export", {"w": jnp.zeros(2)}, cfg_dict, stats)
+    os.remove(os.path.join(written, bundle.STATS_FILE))
+    with pytest.raises(FileNotFoundError, match="missing stats.json"):
+        bundle.read_stats(written)
+    with pytest.raises(FileNotFoundError, match="missing stats.json"):
+        policy_lib.load(written)
