@@ -174,6 +174,18 @@ def test_bad_selections_fail_before_compiling(tmp_path):
         config_lib.validate(cfg)
 
 
+def test_an_experiment_checks_its_selections_before_training(tmp_path):
+    cfg = debug.get_config()
+    cfg.data.dir = str(tmp_path / "data")
+    cfg.train.workdir = str(tmp_path / "run")
+    cfg.eval.tasks = (99,)  # past the registry: only the registry knows
+    for every, final in ((0, 2), (5, 0)):  # the final test evaluation's, the evaluator's
+        cfg.eval.every, cfg.eval.final_episodes = every, final
+        with pytest.raises(ValueError, match="task_id must be in"):
+            experiment.run(cfg)
+    assert not os.listdir(tmp_path)  # no dataset built, no workdir
+
+
 # --- real MJX rollouts (one env per scene, shared) -------------------------------------------
 @pytest.fixture(scope="module")
 def envs():

@@ -159,3 +159,36 @@ def test_goal_table_shapes():
         n = len(tasks.tasks_of_scene(scene))
         assert g.kind.shape == (n, tasks.MAX_GOAL_TERMS) and g.mask.shape == g.kind.shape
         assert np.asarray(g.mask).sum() == sum(len(t.goal) for t in tasks.tasks_of_scene(scene))
+
+
+def test_select_tasks_by_suite_id_and_bddl_name():
+    assert tasks.select_tasks() == list(range(20))
+    assert tasks.select_tasks(["goal"]) == list(range(10, 20))
+    name = tasks.get(12).name
+    assert tasks.select_tasks(tasks=[name, "3", 7]) == [12, 3, 7]
+    assert tasks.select_tasks(["goal"], tasks=[name, "3"]) == [12]  # suites filter the tasks
+    with pytest.raises(ValueError, match="unknown suite 'long'"):
+        tasks.select_tasks(["long"])
+    with pytest.raises(ValueError, match="unknown task 'pick_up_the_moon'"):
+        tasks.select_tasks(tasks=["pick_up_the_moon"])
+    with pytest.raises(ValueError, match=r"task_id must be in \[0, 20\), got 20"):
+        tasks.select_tasks(tasks=["20"])
+
+
+@pytest.mark.parametrize("ids, episodes, split, error", [
+    ([0], 1, "demo", "split must be 'validation' or 'test'"),
+    ([0], 0, "test", "episodes per task"),
+    ([0], tasks.SEEDS_PER_TASK + 1, "test", "episodes per task"),
+    ([0], 2.0, "test", "episodes per task"),
+    ([], 1, "test", "no tasks selected"),
+    ([0, 99], 1, "test", "task_id must be in"),
+    ([3, 3], 1, "test", "task ids repeat"),
+])
+def test_check_selection_names_what_is_wrong(ids, episodes, split, error):
+    with pytest.raises(ValueError, match=error):
+        tasks.check_selection(ids, episodes, split)
+
+
+def test_check_selection_returns_int_ids():
+    ids = tasks.check_selection(np.array([4, 11]), np.int64(tasks.SEEDS_PER_TASK), "validation")
+    assert ids == [4, 11] and all(type(i) is int for i in ids)

@@ -103,6 +103,32 @@ def test_existing_workdir_needs_resume(trained):
         loop.train(cfg)
 
 
+def test_training_calls_the_evaluator_it_is_handed(trained, tmp_path):
+    """make_evaluator runs once, before the first step, with the run's model and statistics; its
+    evaluate(ema_model_state) runs every eval.every steps and its metrics join the log."""
+    reference_cfg, _ = trained
+    cfg = small_config(str(tmp_path))
+    cfg.data.dir = reference_cfg.data.dir
+    cfg.eval.every = 2 * LOG_EVERY
+    made, seen = [], []
+
+    def make_evaluator(graphdef, stats, tokenizer):
+        made.append((graphdef, stats, tokenizer.vocab_size))
+        return lambda model_state: seen.append(model_state) or {"eval/calls": len(seen)}
+
+    loop.train(cfg, make_evaluator)
+    assert len(made) == 1 and made[0][1].horizon == cfg.data.horizon
+    assert len(seen) == STEPS // cfg.eval.every
+    records = log_lib.read_metrics(cfg.train.workdir)
+    assert [(r["step"], r.get("eval/calls")) for r in records] == [
+        (10, None), (20, 1), (30, None), (40, 2), (50, None), (60, 3)]
+    unhanded = small_config(str(tmp_path), name="no_evaluator")
+    unhanded.eval.every = LOG_EVERY
+    with pytest.raises(ValueError, match="eval.every"):  # asked to evaluate, handed nothing
+        loop.train(unhanded)
+    assert not os.path.exists(unhanded.train.workdir)
+
+
 def test_missing_dataset_fails_fast(tmp_path):
     cfg = small_config(str(tmp_path))
     cfg.data.generate_if_missing = False

@@ -30,11 +30,7 @@ import mujoco
 import numpy as np
 
 from freqfm_jax.sim import objects, physics, predicates, scenes
-
-try:  # the robot's home pose (freqfm_jax.sim.robot); without it the robot keeps model.qpos0
-    from freqfm_jax.sim.robot import (FINGER_JOINTS, GRIPPER_OPEN, HOME_QPOS, ARM_JOINTS)
-except ImportError:  # pragma: no cover
-    HOME_QPOS = None
+from freqfm_jax.sim.robot import ARM_JOINTS, FINGER_JOINTS, GRIPPER_OPEN, HOME_QPOS
 
 SUITES = ("spatial", "goal")
 SUITE_SCENE = {"spatial": "kitchen_table", "goal": "kitchen_goal"}
@@ -358,11 +354,10 @@ def _qpos_index(model, scene):
     free = np.array([model.jnt_qposadr[jid(f"{n}_free")] for _, n in scenes.FREE_OBJECTS[scene]])
     art = np.array([model.jnt_qposadr[jid(n)] for n in articulated_joints(scene)])
     base = np.array(model.qpos0, np.float64)
-    if HOME_QPOS is not None:
-        for n, v in zip(ARM_JOINTS + FINGER_JOINTS, list(HOME_QPOS) + list(GRIPPER_OPEN)):
-            i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
-            if i >= 0:
-                base[model.jnt_qposadr[i]] = v
+    for n, v in zip(ARM_JOINTS + FINGER_JOINTS, list(HOME_QPOS) + list(GRIPPER_OPEN)):
+        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
+        if i >= 0:
+            base[model.jnt_qposadr[i]] = v
     out = (free, art, base)
     _QPOS_CACHE[key] = (model, out)
     return out
