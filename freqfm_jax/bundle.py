@@ -30,29 +30,29 @@ def abstract_like(tree):
 
 
 def write(directory, ema_model_state, cfg_dict: dict, stats: spectrum.DatasetStats) -> str:
-    """Writes the bundle into a sibling temp dir, then renames it into place: a reader sees the
-    old bundle or the new one, never a partial one (a failed write leaves the old one). -> the
-    absolute bundle dir."""
+    """Writes the bundle into a sibling temp dir, then renames it into place, so that no reader
+    ever sees a partial bundle and a failed write leaves the old one as it was. -> the absolute
+    bundle dir."""
     directory = os.path.abspath(os.fspath(directory))
     parent = os.path.dirname(directory)
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=".bundle-", dir=parent)
+    old = None
     try:
         with ocp.StandardCheckpointer() as ckptr:  # leaving the block waits for the async save
             ckptr.save(os.path.join(tmp, PARAMS_DIR), ema_model_state)
         with open(os.path.join(tmp, CONFIG_FILE), "w") as f:
             json.dump(cfg_dict, f, indent=2)
         stats.save(os.path.join(tmp, STATS_FILE))
-        if os.path.exists(directory):  # moved aside, not deleted first: no moment without one
+        if os.path.exists(directory):  # moved aside, not deleted first: no bundle for one rename
             old = tempfile.mkdtemp(prefix=".bundle-old-", dir=parent)
             os.replace(directory, os.path.join(old, "bundle"))
-            os.replace(tmp, directory)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, directory)
+        os.replace(tmp, directory)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if old:
+        shutil.rmtree(old, ignore_errors=True)
     return directory
 
 

@@ -75,7 +75,7 @@ def train(cfg, make_evaluator=None) -> dict:
     `make_evaluator(graphdef, stats, tokenizer)` (the run's model structure, dataset statistics
     and tokenizer exist only here) and returning `evaluate(ema_model_state) -> flat metrics`,
     which runs every cfg.eval.every steps and after the last one; its metrics are logged with
-    the training metrics. freqfm_jax.evaluation.pipeline.train_evaluator(cfg) builds one.
+    the training metrics. freqfm_jax.experiment hands in the one built from cfg.eval.
     cfg.eval.final_episodes is not read here: the final test evaluation is
     freqfm_jax.experiment.run's."""
     if cfg.eval.every and make_evaluator is None:
