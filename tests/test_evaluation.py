@@ -10,13 +10,13 @@ import pytest
 from flax import struct
 
 from configs import debug
+from freqfm_jax import experiment
 from freqfm_jax.evaluation import agents, metrics, pipeline, report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import tasks
 from freqfm_jax.train import logging as log_lib
-from freqfm_jax.train import loop
 
 SHORT = 100  # agent steps per episode on the CPU (the spatial experts finish within it)
 
@@ -174,6 +174,18 @@ def test_bad_selections_fail_before_compiling(tmp_path):
         config_lib.validate(cfg)
 
 
+def test_an_experiment_checks_its_selections_before_training(tmp_path):
+    cfg = debug.get_config()
+    cfg.data.dir = str(tmp_path / "data")
+    cfg.train.workdir = str(tmp_path / "run")
+    cfg.eval.tasks = (99,)  # past the registry: only the registry knows
+    for every, final in ((0, 2), (5, 0)):  # the final test evaluation's, the evaluator's
+        cfg.eval.every, cfg.eval.final_episodes = every, final
+        with pytest.raises(ValueError, match="task_id must be in"):
+            experiment.run(cfg)
+    assert not os.listdir(tmp_path)  # no dataset built, no workdir
+
+
 # --- real MJX rollouts (one env per scene, shared) -------------------------------------------
 @pytest.fixture(scope="module")
 def envs():
@@ -222,7 +234,7 @@ def trained_with_eval(tmp_path_factory):
     cfg.eval.episodes_per_task = 2
     cfg.eval.max_steps = 10
     cfg.eval.final_episodes = 2
-    return cfg, loop.train(cfg)
+    return cfg, experiment.run(cfg)
 
 
 @pytest.mark.slow

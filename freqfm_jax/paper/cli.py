@@ -7,7 +7,7 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
         [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4] \\
         [--sweep [--lambda0s 0,0.5,1,2,3] [--betas 0.25,0.5,1,2,4]] [--tables_only]
 
-For every (variant, backbone, seed) the run trains with `freqfm_jax.train.loop.train` into
+For every (variant, backbone, seed) the run trains with `freqfm_jax.experiment.run` into
 OUT/runs/<variant>_<backbone>_s<seed>/ (checkpoints, export/, metrics.jsonl) and evaluates the
 exported policy with `freqfm_jax.evaluation.pipeline.run` under the guidance its variant's config
 sets (freqfm: stb, temporal: none, ...; flow.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm

@@ -31,13 +31,13 @@ def train_run(run, log):
     if os.path.exists(run.path("train.json")) and os.path.exists(run.path("export")):
         log(f"{run.name}: already trained ({run.path('train.json')})")
         return read_json(run.path("train.json"))
-    from freqfm_jax.train import loop
+    from freqfm_jax import experiment
 
     os.makedirs(run.dir, exist_ok=True)
     with open(run.path("spec.json"), "w") as f:
         json.dump(run.spec, f, indent=2)
     t0 = time.perf_counter()
-    result = loop.train(run.cfg)  # trains and exports (train.export)
+    result = experiment.run(run.cfg)  # trains and exports; eval.final_episodes is 0 here
     record = round_trip({"step": result["step"], "metrics": result["metrics"],
                          "export": result.get("export"), "wall_s": time.perf_counter() - t0})
     with open(run.path("train.json"), "w") as f:
