@@ -12,16 +12,19 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (sim
 
 from absl import app, flags, logging  # noqa: E402
 
+from freqfm_jax import sampling  # noqa: E402
+from freqfm_jax.sim import tasks as tasks_lib  # noqa: E402
+
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "export bundle dir or train workdir")
 _SUITES = flags.DEFINE_list("suites", [], "suites to evaluate (default: all built)")
 _TASKS = flags.DEFINE_list("tasks", [], "task ids or bddl names (default: all of --suites)")
 _EPISODES = flags.DEFINE_integer("episodes", 50, "episodes (fixed initial states) per task")
-_GUIDANCE = flags.DEFINE_enum("guidance", None, ["none", "cfg", "stb"],
+_GUIDANCE = flags.DEFINE_enum("guidance", None, list(sampling.GUIDANCES),
                               "guidance (default: the bundle's sampling.guidance)")
 _LAMBDA0 = flags.DEFINE_float("lambda0", None, "CFG lambda0 (default: the bundle's)")
 _BETA = flags.DEFINE_float("beta", None, "STB budget multiplier beta (default: the bundle's)")
 _NUM_STEPS = flags.DEFINE_integer("num_steps", None, "Euler steps (default: the bundle's)")
-_SPLIT = flags.DEFINE_enum("split", "test", ["test", "validation"], "initial-state split")
+_SPLIT = flags.DEFINE_enum("split", "test", list(tasks_lib.SPLITS), "initial-state split")
 _SWEEP = flags.DEFINE_bool("sweep", False, "select lambda0 then beta on the validation split "
                            "(STB-CFG), then evaluate on --split with them")
 _VIDEOS = flags.DEFINE_integer("videos", 0, "render the first episode of this many tasks to GIF")

@@ -48,7 +48,8 @@ def eval_program(env, states, ids, rngs):
     from freqfm_jax import policy as policy_lib
     from freqfm_jax.evaluation import agents, rollout
 
-    agent = agents.policy_agent(policy_lib.load(untrained_bundle(tempfile.mkdtemp())), "stb")
+    policy = policy_lib.load(untrained_bundle(tempfile.mkdtemp()))
+    agent = agents.policy_agent(policy, policy.guidance.replace(kind="stb"))
     limits = rollout.episode_limits(ids, None, rollout.NUM_WAIT_STEPS)
     fn = rollout.make_program(env, agent, int(limits.max()), rollout.NUM_WAIT_STEPS, ())
     return fn, (agent.params, states, ids, rngs, jnp.asarray(limits))

@@ -26,6 +26,7 @@ from bench import jax_compat  # noqa: F401  (before flax)
 import jax
 from bench import common
 from bench.train_step import load_config
+from freqfm_jax import sampling
 
 
 def untrained_bundle(workdir: str) -> str:
@@ -45,7 +46,7 @@ def untrained_bundle(workdir: str) -> str:
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--guidance", default="stb", choices=["none", "cfg", "stb"])
+    p.add_argument("--guidance", default="stb", choices=sampling.GUIDANCES)
     p.add_argument("--bundle", default=None)
     p.add_argument("--compile_cache", default="",
                    help="JAX persistent compilation cache directory ('' : off, a cold run)")

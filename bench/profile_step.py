@@ -51,7 +51,7 @@ def main():
     state = jax.device_put(state, step_lib.state_shardings(mesh, state))
     power = jnp.ones((cfg.data.horizon, embodiment.ACTION_DIM), jnp.float32)
     batch = random_batch(cfg, tokenizer.vocab_size, args.batch, np.random.default_rng(0))
-    batch = jax.device_put({k: v[None] for k, v in batch.items()},  # one update per call
+    batch = jax.device_put(jax.tree.map(lambda v: v[None], batch),  # one update per call
                            sharding.batch_sharding(mesh))
     for _ in range(5):
         state, m = step_fn(state, batch, power)

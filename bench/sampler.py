@@ -20,7 +20,7 @@ from flax import nnx
 
 from bench import common
 from bench.train_step import load_config, random_batch
-from freqfm_jax import embodiment, flow, spectrum
+from freqfm_jax import embodiment, flow, sampling, spectrum
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.policy import sample_actions
 from freqfm_jax.train import loop
@@ -54,8 +54,8 @@ def main():
     rows, times = [], {}
     for batch in (args.batch, 1):
         obs = random_batch(cfg, tokenizer.vocab_size, batch, np.random.default_rng(0))
-        obs = {k: jnp.asarray(v) for k, v in obs.items() if k != "actions"}
-        for guidance in ("none", "cfg", "stb"):
+        obs = jax.tree.map(jnp.asarray, obs.observation)
+        for guidance in sampling.GUIDANCES:
             if batch == 1 and guidance == "cfg":
                 continue
             fn = jax.jit(lambda s, o, r, lam, b, g=guidance: sample_actions(

@@ -36,7 +36,9 @@ import numpy as np
 
 from bench import common
 from freqfm_jax import config as config_lib
+from freqfm_jax import data as data_lib
 from freqfm_jax import embodiment, flow
+from freqfm_jax.observation import Observation
 from freqfm_jax.model import flops_per_sample, ModelConfig
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
@@ -55,18 +57,18 @@ def load_config(path, arg, sets=()):
     return cfg
 
 
-def random_batch(cfg, vocab_size, batch, rng):
+def random_batch(cfg, vocab_size, batch, rng) -> data_lib.Batch:
+    """A training Batch of random values of the real shapes (some padding, 70% objects)."""
     H, D = cfg.data.horizon, embodiment.ACTION_DIM
     obj = rng.normal(size=(batch, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES))
     obj[..., embodiment.OBJECT_PRESENT_COLUMN] = rng.random((batch, embodiment.MAX_OBJECTS)) < 0.7
-    return {
-        "tokens": rng.integers(2, vocab_size, (batch, cfg.data.max_tokens)).astype(np.int32),
-        "token_mask": np.arange(cfg.data.max_tokens)[None] < rng.integers(6, cfg.data.max_tokens,
-                                                                          (batch, 1)),
-        "state": rng.normal(size=(batch, embodiment.STATE_DIM)).astype(np.float32),
-        "object_state": obj.astype(np.float32),
-        "actions": rng.uniform(-1, 1, (batch, H, D)).astype(np.float32),
-    }
+    observation = Observation(
+        tokens=rng.integers(2, vocab_size, (batch, cfg.data.max_tokens)).astype(np.int32),
+        token_mask=np.arange(cfg.data.max_tokens)[None] < rng.integers(6, cfg.data.max_tokens,
+                                                                       (batch, 1)),
+        state=rng.normal(size=(batch, embodiment.STATE_DIM)).astype(np.float32),
+        object_state=obj.astype(np.float32))
+    return data_lib.Batch(observation, rng.uniform(-1, 1, (batch, H, D)).astype(np.float32))
 
 
 def peak_memory_gib(devices):
@@ -111,7 +113,7 @@ def bench_variant(variant, args, steps, devices=0):
 
     def stacked_batch():  # [k, B, ...]: the batches of k updates
         flat = random_batch(cfg, tokenizer.vocab_size, k * batch, rng)
-        return {key: v.reshape((k, batch) + v.shape[1:]) for key, v in flat.items()}
+        return jax.tree.map(lambda v: v.reshape((k, batch) + v.shape[1:]), flat)
     batches = [jax.device_put(stacked_batch(), sharding.batch_sharding(mesh))
                for _ in range(4)]
     compiled = step_fn.lower(state, batches[0], power).compile()

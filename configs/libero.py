@@ -11,7 +11,6 @@ freqfm_jax.config.MODEL_PRESETS (`small`, the default; `base`; `paper`). Every f
 in freqfm_jax/config.py; override any on the command line (--config.train.steps=100).
 """
 from freqfm_jax import config as config_lib
-from freqfm_jax import flow
 
 
 def get_config(arg: str = "freqfm"):
@@ -28,7 +27,7 @@ def get_config(arg: str = "freqfm"):
         cfg.model.backbone = backbone
     size = size or config_lib.MODEL_PRESET_DEFAULT
     config_lib.apply_model_preset(cfg, size)
-    flow.apply_variant(cfg)
+    config_lib.apply_variant(cfg)
     suffix = "" if size == config_lib.MODEL_PRESET_DEFAULT else f"_{size}"
     cfg.train.workdir = f"runs/libero_{variant}_{cfg.model.backbone}{suffix}"
     return cfg

@@ -3,13 +3,26 @@
 Every field is defined and documented here once; `configs/*.py` only override values. `validate`
 runs before anything is compiled and names the offending field in its error.
 """
-import math
-
 import ml_collections
 
 from freqfm_jax import embodiment
+from freqfm_jax import flow
+from freqfm_jax import sampling
+from freqfm_jax.sim import tasks as tasks_lib
 
-VARIANTS = ("freqfm", "temporal", "time_components", "no_source", "no_objective", "no_budget")
+# The named variants: each fixes the three FreqFM stages (flow.coords / source / objective) and
+# the guidance. `time_components` is the paper's time-domain control: time coordinates with the
+# per-timestep counterparts of all three stages (power_time for P).
+VARIANT_SWITCHES: dict[str, dict] = {
+    "freqfm": dict(coords="dct", source="matched", objective="adaptive", guidance="stb"),
+    "temporal": dict(coords="time", source="white", objective="mse", guidance="none"),
+    "time_components": dict(coords="time", source="matched", objective="adaptive",
+                            guidance="stb"),
+    "no_source": dict(coords="dct", source="white", objective="adaptive", guidance="stb"),
+    "no_objective": dict(coords="dct", source="matched", objective="mse", guidance="stb"),
+    "no_budget": dict(coords="dct", source="matched", objective="adaptive", guidance="cfg"),
+}
+VARIANTS = tuple(VARIANT_SWITCHES)
 
 # Named model sizes: values of the model.* shape fields (documented in default_config), selected
 # by configs/libero.py:VARIANT,BACKBONE,SIZE (`apply_model_preset`). The prefix (condition) stream
@@ -36,7 +49,7 @@ MODEL_PRESET_DEFAULT = "small"
 def default_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0  # one seed drives init, data order, dropout and evaluation keys (folded per use)
-    c.variant = "freqfm"  # a name from VARIANTS; sets flow.* and sampling.guidance (see flow.py)
+    c.variant = "freqfm"  # a name from VARIANTS; sets flow.* and sampling.guidance (apply_variant)
     c.resume = False  # continue the identical run from the latest checkpoint in train.workdir
 
     c.data = ml_collections.ConfigDict()
@@ -74,7 +87,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.model.remat = "none"
 
     c.flow = ml_collections.ConfigDict()
-    # The switches of DESIGN.md section 3; `variant` fills them in (flow.VARIANT_SWITCHES).
+    # The switches of DESIGN.md section 3; `variant` fills them in (VARIANT_SWITCHES).
     c.flow.coords = "dct"  # "dct" (frequency coordinates on smooth dims) or "time"
     c.flow.source = "matched"  # "matched" (sqrt(P) eps, eq. colored_source) or "white"
     c.flow.objective = "adaptive"  # "adaptive" (eq. adaptive_loss) or "mse"
@@ -141,6 +154,22 @@ def apply_model_preset(cfg, name: str) -> None:
         cfg.model[field] = value
 
 
+def apply_variant(config, variant: str | None = None):
+    """Writes VARIANT_SWITCHES[variant] into config.flow.{coords, source, objective} and
+    config.sampling.guidance (variant defaults to config.variant; if given, config.variant is set
+    too). Mutates and returns `config` (an ml_collections ConfigDict of default_config())."""
+    name = config.variant if variant is None else variant
+    if name not in VARIANT_SWITCHES:
+        raise ValueError(f"variant {name!r} is not one of {VARIANTS}")
+    switches = VARIANT_SWITCHES[name]
+    config.variant = name
+    config.flow.coords = switches["coords"]
+    config.flow.source = switches["source"]
+    config.flow.objective = switches["objective"]
+    config.sampling.guidance = switches["guidance"]
+    return config
+
+
 def _fail(field, msg):
     raise ValueError(f"config field '{field}': {msg}")
 
@@ -173,16 +202,16 @@ def validate(cfg) -> None:
     _one_of(cfg, "model.backbone", ("pi0", "pi05"))
     _one_of(cfg, "model.compute_dtype", ("bfloat16", "float32"))
     _one_of(cfg, "model.remat", ("none", "dots", "full"))
-    _one_of(cfg, "flow.coords", ("dct", "time"))
-    _one_of(cfg, "flow.source", ("matched", "white"))
-    _one_of(cfg, "flow.objective", ("adaptive", "mse"))
-    _one_of(cfg, "flow.time_sampling", ("beta", "uniform"))
-    _one_of(cfg, "sampling.guidance", ("none", "cfg", "stb"))
+    _one_of(cfg, "flow.coords", flow.COORDS)
+    _one_of(cfg, "flow.source", flow.SOURCES)
+    _one_of(cfg, "flow.objective", flow.OBJECTIVES)
+    _one_of(cfg, "flow.time_sampling", flow.TIME_SAMPLINGS)
+    _validate_sampling(cfg)
     if cfg.data.horizon < 2:
         _fail("data.horizon", f"H must be >= 2 for a DCT along the horizon, got {cfg.data.horizon}")
     for field in ("data.batch_size", "data.max_tokens", "model.depth", "model.num_heads",
                   "model.head_dim", "model.width", "model.mlp_dim", "model.expert_width",
-                  "model.expert_mlp_dim", "sampling.num_steps", "train.steps", "train.log_every",
+                  "model.expert_mlp_dim", "train.steps", "train.log_every",
                   "train.steps_per_call", "train.ckpt_every", "train.keep_checkpoints",
                   "data.demos_per_task"):
         group, name = field.split(".")
@@ -200,10 +229,6 @@ def validate(cfg) -> None:
         _fail("flow.p_drop", f"must lie in [0, 1), got {cfg.flow.p_drop}")
     if not cfg.flow.eps > 0:
         _fail("flow.eps", f"must be > 0, got {cfg.flow.eps}")
-    if cfg.sampling.lambda0 < 0:
-        _fail("sampling.lambda0", f"lambda0 must be >= 0, got {cfg.sampling.lambda0}")
-    if cfg.sampling.beta < 0 or math.isnan(cfg.sampling.beta):
-        _fail("sampling.beta", f"beta must be >= 0 (inf is standard CFG), got {cfg.sampling.beta}")
     if not 0.0 <= cfg.optim.ema_decay < 1.0:
         _fail("optim.ema_decay", f"must lie in [0, 1), got {cfg.optim.ema_decay}")
     if cfg.optim.lr <= 0:
@@ -211,8 +236,8 @@ def validate(cfg) -> None:
     if cfg.optim.warmup_steps < 0:
         _fail("optim.warmup_steps", f"must be >= 0, got {cfg.optim.warmup_steps}")
     for suite in cfg.data.suites:
-        if suite not in ("spatial", "goal"):
-            _fail("data.suites", f"unknown suite {suite!r} (built: spatial, goal)")
+        if suite not in tasks_lib.SUITES:
+            _fail("data.suites", f"unknown suite {suite!r} (built: {', '.join(tasks_lib.SUITES)})")
     _validate_eval(cfg)
     if int(cfg.train.devices) < 0:
         _fail("train.devices", f"must be >= 0 (0: all devices), got {cfg.train.devices}")
@@ -220,13 +245,23 @@ def validate(cfg) -> None:
         _fail("embodiment.SMOOTH_DIMS", "smooth mask length differs from ACTION_DIM")
 
 
+def _validate_sampling(cfg) -> None:
+    """The sampling group is a sampling.Guidance: its checks, reported field by field."""
+    for field, name in (("guidance", "kind"), ("lambda0", "lambda0"), ("beta", "beta"),
+                        ("num_steps", "num_steps")):
+        try:
+            sampling.Guidance(**{name: cfg.sampling[field]})
+        except ValueError as e:
+            _fail(f"sampling.{field}", str(e))
+
+
 def _validate_eval(cfg) -> None:
     e = cfg.eval
     if int(e.every) < 0:
         _fail("eval.every", f"must be >= 0 (0: off), got {e.every}")
     for suite in e.suites:
-        if suite not in ("spatial", "goal"):
-            _fail("eval.suites", f"unknown suite {suite!r} (built: spatial, goal)")
+        if suite not in tasks_lib.SUITES:
+            _fail("eval.suites", f"unknown suite {suite!r} (built: {', '.join(tasks_lib.SUITES)})")
     if not e.suites and not e.tasks:
         _fail("eval.suites", "select at least one suite (or eval.tasks)")
     for t in e.tasks:
@@ -239,7 +274,7 @@ def _validate_eval(cfg) -> None:
     if e.final_episodes and not cfg.train.export:
         _fail("eval.final_episodes", "the final evaluation reads the exported bundle; set "
               "train.export=True or eval.final_episodes=0")
-    _one_of(cfg, "eval.split", ("validation", "test"))
-    _one_of(cfg, "eval.guidance", ("", "none", "cfg", "stb"))
+    _one_of(cfg, "eval.split", tasks_lib.SPLITS)
+    _one_of(cfg, "eval.guidance", ("",) + sampling.GUIDANCES)
     if int(e.max_steps) < 0:
         _fail("eval.max_steps", f"must be >= 0 (0: the registry's), got {e.max_steps}")

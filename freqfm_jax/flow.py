@@ -14,38 +14,10 @@ import numpy as np
 
 from freqfm_jax import dct
 
-# The named variants of configs/libero.py. `time_components` is the paper's time-domain control:
-# time coordinates with the per-timestep counterparts of all three stages (power_time for P).
-VARIANT_SWITCHES: dict[str, dict] = {
-    "freqfm": dict(coords="dct", source="matched", objective="adaptive", guidance="stb"),
-    "temporal": dict(coords="time", source="white", objective="mse", guidance="none"),
-    "time_components": dict(coords="time", source="matched", objective="adaptive",
-                            guidance="stb"),
-    "no_source": dict(coords="dct", source="white", objective="adaptive", guidance="stb"),
-    "no_objective": dict(coords="dct", source="matched", objective="mse", guidance="stb"),
-    "no_budget": dict(coords="dct", source="matched", objective="adaptive", guidance="cfg"),
-}
-
 COORDS = ("dct", "time")
 SOURCES = ("matched", "white")
 OBJECTIVES = ("adaptive", "mse")
 TIME_SAMPLINGS = ("beta", "uniform")
-
-
-def apply_variant(config, variant: str | None = None):
-    """Writes VARIANT_SWITCHES[variant] into config.flow.{coords, source, objective} and
-    config.sampling.guidance (variant defaults to config.variant; if given, config.variant is set
-    too). Mutates and returns `config` (an ml_collections ConfigDict of config.default_config())."""
-    name = config.variant if variant is None else variant
-    if name not in VARIANT_SWITCHES:
-        raise ValueError(f"variant {name!r} is not one of {tuple(VARIANT_SWITCHES)}")
-    switches = VARIANT_SWITCHES[name]
-    config.variant = name
-    config.flow.coords = switches["coords"]
-    config.flow.source = switches["source"]
-    config.flow.objective = switches["objective"]
-    config.sampling.guidance = switches["guidance"]
-    return config
 
 
 def _one_of(name, value, options):

@@ -20,6 +20,7 @@ from flax import nnx
 from freqfm_jax import embodiment
 from freqfm_jax import flow
 from freqfm_jax import sampling
+from freqfm_jax.observation import Observation
 from freqfm_jax import spectrum
 from freqfm_jax.model import ActionExpert, ModelConfig, make_velocity_fn
 from freqfm_jax.model.tokenizer import Tokenizer
@@ -27,24 +28,24 @@ from freqfm_jax.train import checkpoint as ckpt_lib
 from freqfm_jax.train import export as export_lib
 
 
-def sample_actions(model_state, observation, rng, lambda0, beta, *, graphdef, stats, spec,
-                   guidance, num_steps):
-    """observation: tokens [B,L], token_mask [B,L], state [B,8] raw, object_state [B,N,F].
+def sample_actions(model_state, observation: Observation, rng, lambda0, beta, *, graphdef, stats,
+                   spec, guidance, num_steps):
+    """observation: an Observation with the raw (un-normalised) state.
 
     Returns un-normalised actions [B, H, 7]. lambda0 and beta are traced: sweeping them does not
     recompile; guidance ("none" | "cfg" | "stb") and num_steps are static.
     """
     model = nnx.merge(graphdef, model_state)
-    obs = dict(observation)
-    obs["state"] = stats.state.normalize(obs["state"], stats.normalization)
-    batch = obs["state"].shape[0]
+    obs = observation._replace(state=stats.state.normalize(observation.state, stats.normalization))
+    batch = obs.state.shape[0]
     velocity_fn = make_velocity_fn(model, obs, guided=guidance != "none")
     power = jnp.asarray(stats.coordinate_power(spec.coords), jnp.float32)
-    return sampling.sample_chunk(
+    chunk = sampling.sample_chunk(
         velocity_fn, rng, batch,
         horizon=power.shape[0], action_dim=power.shape[1], power=power, spec=spec,
         smooth_mask=embodiment.SMOOTH_DIMS, guidance=guidance, lambda0=lambda0, beta=beta,
-        num_steps=num_steps, action_stats=stats.action, normalization=stats.normalization)
+        num_steps=num_steps)
+    return stats.action.unnormalize(chunk, stats.normalization)
 
 
 class Policy:
@@ -55,27 +56,30 @@ class Policy:
         self.config, self.stats, self.tokenizer = cfg, stats, tokenizer
         self.graphdef, self.model_state = graphdef, model_state
         self.spec = flow.FlowSpec.from_config(cfg.flow)
+        self.guidance = sampling.Guidance.from_config(cfg.sampling)  # the bundle's defaults
         self._jitted = {}
 
-    def sample_fn(self, guidance=None, num_steps=None):
-        """The pure sampler with this bundle's static settings bound (see sample_actions)."""
+    def sample_fn(self, guidance: sampling.Guidance):
+        """The pure sampler with this bundle's and `guidance`'s static settings bound
+        (see sample_actions); lambda0 and beta stay arguments."""
         return functools.partial(
             sample_actions, graphdef=self.graphdef, stats=self.stats, spec=self.spec,
-            guidance=guidance or self.config.sampling.guidance,
-            num_steps=int(num_steps or self.config.sampling.num_steps))
+            guidance=guidance.kind, num_steps=guidance.num_steps)
 
-    def prepare(self, observation) -> dict:
-        """Host side: tokenise instructions and add a batch axis to unbatched inputs."""
+    def prepare(self, observation) -> Observation:
+        """Host side: the public input dict {"instruction" (or "tokens" and "token_mask"),
+        "state", "object_state"} -> an Observation; tokenises instructions and adds a batch
+        axis to unbatched inputs."""
         obs = dict(observation)
         if "instruction" in obs:
             text = obs.pop("instruction")
             ids, mask = self.tokenizer.encode_batch(
                 [text] if isinstance(text, str) else list(text), self.config.data.max_tokens)
             obs["tokens"], obs["token_mask"] = ids, mask
-        missing = {"tokens", "token_mask", "state", "object_state"} - set(obs)
+        missing = set(Observation._fields) - set(obs)
         if missing:
             raise ValueError(f"observation lacks {sorted(missing)} (give 'instruction' or tokens)")
-        obs = {k: jnp.asarray(v) for k, v in obs.items()}
+        obs = {k: jnp.asarray(obs[k]) for k in Observation._fields}
         if obs["state"].ndim == 1:
             obs["state"] = obs["state"][None]
             obs["object_state"] = obs["object_state"][None]
@@ -87,18 +91,18 @@ class Policy:
         if obs["state"].shape[-1] != embodiment.STATE_DIM:
             raise ValueError(f"observation 'state' must have {embodiment.STATE_DIM} values, "
                              f"got shape {obs['state'].shape}")
-        return obs
+        return Observation(**obs)
 
     def sample(self, observation, rng, *, guidance=None, lambda0=None, beta=None,
                num_steps=None):
-        key = (guidance or self.config.sampling.guidance,
-               int(num_steps or self.config.sampling.num_steps))
+        """Actions [B, H, 7] for the public observation dict (see prepare); None keeps the
+        bundle's sampling setting."""
+        g = self.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
+        key = (g.kind, g.num_steps)
         if key not in self._jitted:
-            self._jitted[key] = jax.jit(self.sample_fn(*key))
-        lam = self.config.sampling.lambda0 if lambda0 is None else lambda0
-        b = self.config.sampling.beta if beta is None else beta
+            self._jitted[key] = jax.jit(self.sample_fn(g))
         return self._jitted[key](self.model_state, self.prepare(observation), rng,
-                                 jnp.float32(lam), jnp.float32(b))
+                                 jnp.float32(g.lambda0), jnp.float32(g.beta))
 
 
 def load(directory: str) -> Policy:

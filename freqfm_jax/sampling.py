@@ -5,26 +5,82 @@ Guidance kinds: "none" (conditional), "cfg" (standard: v_cond + lambda0 (v_cond 
 w0 = lambda0 (v_cond - v_uncond) is clipped per sample and per frequency into the reference
 transport ball of radius beta R_k under M_k = diag(P[k, :] + eps); non-smooth dims use standard
 CFG. `guidance` and `num_steps` are static; `lambda0` and `beta` may be traced scalars, so a sweep
-over them reuses one compiled sampler.
+over them reuses one compiled sampler. `Guidance` is the checked, host-side record of all four.
 """
+import dataclasses
 import numbers
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from freqfm_jax import dct, flow, spectrum
+from freqfm_jax import dct, flow
 
 GUIDANCES = ("none", "cfg", "stb")
 
 
-def _check_nonneg(name, value):
+def _is_concrete(value) -> bool:
+    return isinstance(value, (numbers.Real, np.generic)) or (
+        isinstance(value, np.ndarray) and value.ndim == 0)
+
+
+def _check_lambda0(value):
+    if not np.isfinite(value) or value < 0:
+        raise ValueError(f"lambda0 must be a finite number >= 0, got {value}")
+
+
+def _check_beta(value):
+    if np.isnan(value) or value < 0:
+        raise ValueError(f"beta must be >= 0 (inf is standard CFG), got {value}")
+
+
+def _check_scales(lambda0=None, beta=None):
     # Only concrete Python / numpy scalars are checked: traced values are the caller's sweep.
-    if isinstance(value, (numbers.Real, np.generic)) or (
-            isinstance(value, np.ndarray) and value.ndim == 0):
-        value = float(value)
-        if np.isnan(value) or value < 0:
-            raise ValueError(f"{name} must be >= 0, got {value}")
+    if lambda0 is not None and _is_concrete(lambda0):
+        _check_lambda0(float(lambda0))
+    if beta is not None and _is_concrete(beta):
+        _check_beta(float(beta))
+
+
+@dataclasses.dataclass(frozen=True)
+class Guidance:
+    """How a chunk is guided: the kind, its scales and the Euler steps, checked once here.
+
+    `from_config(cfg.sampling)` gives a run's defaults and `replace(...)` a caller's overrides, so
+    each default is resolved in one place. Jitted samplers take `kind` and `num_steps` as static
+    and lambda0 / beta as traced arguments (a sweep over them does not recompile).
+    """
+
+    kind: str = "stb"
+    lambda0: float = 1.0
+    beta: float = 1.0
+    num_steps: int = 10
+
+    def __post_init__(self):
+        if self.kind not in GUIDANCES:
+            raise ValueError(f"guidance must be one of {GUIDANCES}, got {self.kind!r}")
+        for field in ("lambda0", "beta"):
+            value = getattr(self, field)
+            if not _is_concrete(value) or isinstance(value, bool):
+                raise ValueError(f"{field} must be a number, got {value!r}")
+            object.__setattr__(self, field, float(value))
+        _check_lambda0(self.lambda0)
+        _check_beta(self.beta)
+        steps = self.num_steps
+        if (isinstance(steps, bool) or not isinstance(steps, numbers.Real)
+                or int(steps) != steps or steps < 1):
+            raise ValueError(f"num_steps must be a positive integer, got {steps!r}")
+        object.__setattr__(self, "num_steps", int(steps))
+
+    @classmethod
+    def from_config(cls, sampling_cfg) -> "Guidance":
+        """From the `config.sampling` group."""
+        return cls(kind=sampling_cfg.guidance, lambda0=sampling_cfg.lambda0,
+                   beta=sampling_cfg.beta, num_steps=sampling_cfg.num_steps)
+
+    def replace(self, **overrides) -> "Guidance":
+        """A copy with the given fields changed; None keeps a field (an unset command-line flag)."""
+        return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def _check_eps(eps):
@@ -61,7 +117,7 @@ def stb_scale(w0, power, beta, eps, smooth_mask):
     _, horizon, action_dim = _check_velocity(w0, "w0")
     mask = dct.check_smooth_mask(smooth_mask, action_dim)
     flow.check_power(power, horizon, action_dim)
-    _check_nonneg("beta", beta)
+    _check_scales(beta=beta)
     _check_eps(eps)
     p = jnp.asarray(power, jnp.float32)
     w0 = jnp.asarray(w0, jnp.float32)
@@ -89,7 +145,7 @@ def guided_velocity(v_cond, v_uncond, guidance, lambda0, beta, power, eps, smoot
     if tuple(np.shape(v_uncond)) != shape:
         raise ValueError(f"v_uncond must have the shape of v_cond {shape}, "
                          f"got {tuple(np.shape(v_uncond))}")
-    _check_nonneg("lambda0", lambda0)
+    _check_scales(lambda0=lambda0)
     w0 = jnp.asarray(lambda0, jnp.float32) * (v_cond - jnp.asarray(v_uncond, jnp.float32))
     if guidance == "cfg":
         return v_cond + w0
@@ -116,15 +172,14 @@ def euler_integrate(velocity_fn, z0, num_steps: int):
 
 
 def sample_chunk(velocity_fn, rng, batch_size: int, *, horizon: int, action_dim: int, power, spec,
-                 smooth_mask, guidance: str, lambda0, beta, num_steps: int,
-                 action_stats: "spectrum.NormStats", normalization: str):
-    """Samples un-normalised action chunks [B, H, D] in time coordinates (traceable; jit it with
+                 smooth_mask, guidance: str, lambda0, beta, num_steps: int):
+    """Samples normalised action chunks [B, H, D] in time coordinates (traceable; jit it with
     guidance / num_steps / spec static and lambda0 / beta as arguments to sweep them).
 
     z0 = flow.sample_source(rng, [B, H, D], power, spec, smooth_mask) in model coordinates (power is
     the P of those coordinates, `DatasetStats.coordinate_power(spec.coords)`), Euler-integrated in
-    `num_steps`, mapped back with flow.from_model_coords and un-normalised with
-    `action_stats.unnormalize(., normalization)`.
+    `num_steps` and mapped back with flow.from_model_coords. Un-normalising is the policy's: the
+    flow lives in the normalised space the statistics define.
 
     velocity_fn contract: `velocity_fn(z [N, H, D], t [N]) -> v [N, H, D]` (model coordinates, any
     float dtype), with the prefix keys / values already cached by the model.
@@ -144,14 +199,7 @@ def sample_chunk(velocity_fn, rng, batch_size: int, *, horizon: int, action_dim:
     horizon = dct.check_horizon(horizon)
     mask = dct.check_smooth_mask(smooth_mask, action_dim)
     flow.check_power(power, horizon, action_dim)
-    _check_nonneg("lambda0", lambda0)
-    _check_nonneg("beta", beta)
-    if normalization not in spectrum.NORMALIZATIONS:
-        raise ValueError(f"normalization must be one of {spectrum.NORMALIZATIONS}, "
-                         f"got {normalization!r}")
-    if action_stats.mean.shape != (action_dim,):
-        raise ValueError(f"action_stats are for D={action_stats.mean.shape[0]}, "
-                         f"action_dim is {action_dim}")
+    _check_scales(lambda0, beta)
     batch_size = int(batch_size)
     shape = (batch_size, horizon, action_dim)
 
@@ -168,4 +216,4 @@ def sample_chunk(velocity_fn, rng, batch_size: int, *, horizon: int, action_dim:
 
     z0 = flow.sample_source(rng, shape, power, spec, mask)
     z1 = euler_integrate(velocity, z0, num_steps)
-    return action_stats.unnormalize(flow.from_model_coords(z1, spec, mask), normalization)
+    return flow.from_model_coords(z1, spec, mask)

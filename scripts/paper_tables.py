@@ -10,7 +10,7 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
 For every (variant, backbone, seed) the run trains with `freqfm_jax.train.loop.train` into
 OUT/runs/<variant>_<backbone>_s<seed>/ (checkpoints, export/, metrics.jsonl) and evaluates the
 exported policy with `freqfm_jax.evaluation.pipeline.run` under the guidance its variant's config
-sets (freqfm: stb, temporal: none, ...; flow.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm
+sets (freqfm: stb, temporal: none, ...; config.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm
 policy is also evaluated with standard CFG at the same lambda0 (eval_cfg/) for the jerk table.
 Variants that train identical weights share one policy: no_budget (FreqFM sampled with standard
 CFG) reads freqfm's runs/freqfm_<backbone>_s<seed>/, trained there if no earlier command did.
@@ -152,7 +152,7 @@ def _ints(flag, text):
 
 
 def _scales(flag, text, default):
-    """A --sweep grid: distinct numbers (their ranges: agents.check_guidance_scales)."""
+    """A --sweep grid: distinct numbers (their ranges: sampling.Guidance)."""
     if text is None:
         return [float(x) for x in default]
     return _distinct(flag, text, float, "numbers")
@@ -317,13 +317,13 @@ def make_plan(args):
     sweep = ({"lambda0s": _scales("--lambda0s", args.lambda0s, DEFAULT_LAMBDA0S),
               "betas": _scales("--betas", args.betas, DEFAULT_BETAS)} if args.sweep else None)
     if sweep:
-        from freqfm_jax.evaluation import agents
+        from freqfm_jax import sampling
 
         try:
             for lam in sweep["lambda0s"]:
-                agents.check_guidance_scales(lam, 0.0)
+                sampling.Guidance(lambda0=lam)
             for beta in sweep["betas"]:
-                agents.check_guidance_scales(0.0, beta)
+                sampling.Guidance(beta=beta)
         except ValueError as e:
             raise UsageError(f"--lambda0s / --betas: {e}") from None
     module = load_config_module(args.config)
@@ -653,7 +653,7 @@ def ablations_markdown(record, tables):
         "Success rate (%) [95% Wilson interval]; mean ± sd over seeds when several. Δ columns: "
         "percentage points of overall success, paired by seed, [95% Newcombe interval]. "
         "Time-Domain Components: time coordinates with the per-timestep counterparts of all "
-        "three stages; each w/o variant removes one component from FreqFM (flow.VARIANT_SWITCHES);"
+        "three stages; each w/o variant removes one component from FreqFM (config.VARIANT_SWITCHES);"
         " w/o Transport Budget is standard CFG, the β → ∞ limit of STB-CFG at the same λ0.\n")
 
 

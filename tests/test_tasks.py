@@ -51,10 +51,10 @@ def test_instructions_exact_and_registry():
 
 def test_seeds_disjoint():
     seen = {}
-    for t, split in itertools.product(tasks.TASKS, tasks.SPLITS):
+    assert set(tasks.SPLITS) < set(tasks.SEED_RANGES) == {"demo", "validation", "test"}
+    for t, split in itertools.product(tasks.TASKS, tasks.SEED_RANGES):
         s = tasks.seeds(t.id, split, tasks.SEEDS_PER_TASK)
-        rng = {"demo": tasks.DEMO_SEEDS, "validation": tasks.VALIDATION_SEEDS,
-               "test": tasks.TEST_SEEDS}[split]
+        rng = tasks.SEED_RANGES[split]
         assert s.min() >= rng.start and s.max() < rng.stop
         for x in s:
             assert x not in seen

@@ -10,16 +10,29 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Callable, Iterable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
 from freqfm_jax import embodiment, spectrum
+from freqfm_jax.observation import Observation
 from freqfm_jax.data import chunks, schema
 from freqfm_jax.data.builder import check_name
 from freqfm_jax.data.reader import Episode, load_episodes
 
 Tokenize = Callable[[str], tuple]  # str -> (ids [L] int, mask [L] bool)
 _STATS_BATCH = 8192  # chunks per batch of the statistics pass
+
+
+class Batch(NamedTuple):
+    """A training batch: what the model conditions on and the chunks it learns to generate.
+
+    observation: Observation with the state normalised (object_state raw);
+    actions: float32 [B, H, 7], normalised, time coordinates.
+    """
+
+    observation: Observation
+    actions: np.ndarray
 
 
 def stats_path(data_dir: str, name: str, horizon: int, normalization: str,
@@ -147,20 +160,20 @@ class TrainData:
         """Raw action chunks float32 [B, H, 7] of chunk indices [B, 2]."""
         return chunks.gather_chunks(self.episodes, indices, self.horizon)
 
-    def batch(self, indices: np.ndarray) -> dict:
+    def batch(self, indices: np.ndarray) -> Batch:
         """The model batch of chunk indices [B, 2] (episode, t); see BatchSampler.next_batch."""
         indices = np.asarray(indices, np.int64)
         rows = chunks.step_rows(self.episodes, indices)
         episode = indices[:, 0]
         mode = self.normalization
-        return {
-            "tokens": self.tokens[episode],
-            "token_mask": self.token_mask[episode],
-            "state": np.asarray(self.stats.state.normalize(self.state[rows], mode), np.float32),
-            "object_state": self.object_state[rows],
-            "actions": np.asarray(self.stats.action.normalize(self.raw_chunks(indices), mode),
-                                  np.float32),
-        }
+        observation = Observation(
+            tokens=self.tokens[episode],
+            token_mask=self.token_mask[episode],
+            state=np.asarray(self.stats.state.normalize(self.state[rows], mode), np.float32),
+            object_state=self.object_state[rows])
+        actions = np.asarray(self.stats.action.normalize(self.raw_chunks(indices), mode),
+                             np.float32)
+        return Batch(observation=observation, actions=actions)
 
 
 def _raw_batches(episodes, state, index, horizon) -> Iterable[dict]:
@@ -238,19 +251,18 @@ class BatchSampler:
         local = self.batch_size // self.process_count
         return ids[self.process_index * local:(self.process_index + 1) * local]
 
-    def next_batch(self) -> dict:
-        """tokens int32 [B, L], token_mask bool [B, L], state float32 [B, 8] (normalised),
-        object_state float32 [B, N_obj, F] (raw), actions float32 [B, H, 7] (normalised);
-        B = batch_size / process_count."""
+    def next_batch(self) -> Batch:
+        """A Batch of B = batch_size / process_count chunks."""
         return self.data.batch(self.data.chunk_index[self.next_indices()])
 
-    def next_batches(self, k: int) -> dict:
+    def next_batches(self, k: int) -> Batch:
         """The next k batches stacked on a leading axis (fields [k, B, ...]), in order: exactly
         k calls of next_batch."""
         if not isinstance(k, (int, np.integer)) or k < 1:
             raise ValueError(f"k must be a positive int, got {k!r}")
         batches = [self.next_batch() for _ in range(int(k))]
-        return {key: np.stack([b[key] for b in batches]) for key in batches[0]}
+        return Batch(Observation(*(np.stack(f) for f in zip(*(b.observation for b in batches)))),
+                     np.stack([b.actions for b in batches]))
 
     def __iter__(self):
         while True:

@@ -16,9 +16,10 @@ from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from freqfm_jax import embodiment
+from freqfm_jax import sampling
+from freqfm_jax.observation import Observation
 from freqfm_jax.sim import batching
 from freqfm_jax.sim import experts as experts_lib
 from freqfm_jax.sim import tasks as tasks_lib
@@ -74,8 +75,8 @@ def task_tokens(tokenizer, max_tokens: int):
 def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_every: int = 5,
                 key=None) -> Agent:
     """Replans every `replan_every` steps and executes the first `replan_every` actions of each
-    chunk (openpi's LIBERO protocol). sample_fn(params, obs{tokens [B,L], token_mask [B,L],
-    state [B,8], object_state [B,N,F]}, rngs [B] keys) -> actions [B, H, 7].
+    chunk (openpi's LIBERO protocol). sample_fn(params, Observation [B] (raw state), rngs [B]
+    keys) -> actions [B, H, 7].
 
     Carry: chunk [H, 7] (the current chunk) and t [] (steps this agent has acted). Replanning is
     decided per episode, but all episodes of a rollout start together, so in practice they replan
@@ -90,8 +91,9 @@ def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_ever
                 "t": jnp.zeros((), jnp.int32)}
 
     def observe(env_state, task_id):
-        return {"tokens": tokens[task_id], "token_mask": token_mask[task_id],
-                "state": env_state.obs["state"], "object_state": env_state.obs["object_state"]}
+        return Observation(tokens=tokens[task_id], token_mask=token_mask[task_id],
+                           state=env_state.obs["state"],
+                           object_state=env_state.obs["object_state"])
 
     def act_batch(params, carry, env_state, task_id, rng):
         need = carry["t"] % replan_every == 0  # [B]
@@ -114,21 +116,15 @@ def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_ever
     return Agent(init, act, params, act_batch, key)
 
 
-def policy_agent(policy, guidance=None, lambda0=None, beta=None, num_steps=None,
-                 replan_every: int = 5, model_state=None) -> Agent:
-    """A trained freqfm_jax.policy.Policy as an Agent. params = {model_state, lambda0, beta} are
-    traced (a sweep or a new EMA reuses the program); guidance / num_steps are static. Each
-    episode's chunk is sampled with its own key (batch 1 under vmap): results do not depend on
-    which episodes share a batch, and the vmapped model runs as one batched call."""
-    cfg = policy.config.sampling
-    guidance = guidance or cfg.guidance
-    if guidance not in ("none", "cfg", "stb"):
-        raise ValueError(f"guidance must be 'none', 'cfg' or 'stb', got {guidance!r}")
-    num_steps = int(num_steps or cfg.num_steps)
-    lam = float(cfg.lambda0 if lambda0 is None else lambda0)
-    b = float(cfg.beta if beta is None else beta)
-    check_guidance_scales(lam, b)
-    sampler = policy.sample_fn(guidance, num_steps)
+def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every: int = 5,
+                 model_state=None) -> Agent:
+    """A trained freqfm_jax.policy.Policy as an Agent (guidance None: the policy's own).
+    params = {model_state, lambda0, beta} are traced (a sweep or a new EMA reuses the program);
+    the guidance kind and num_steps are static. Each episode's chunk is sampled with its own key
+    (batch 1 under vmap): results do not depend on which episodes share a batch, and the vmapped
+    model runs as one batched call."""
+    guidance = policy.guidance if guidance is None else guidance
+    sampler = policy.sample_fn(guidance)
 
     def sample(params, obs, rngs):
         def one(o, r):
@@ -138,15 +134,8 @@ def policy_agent(policy, guidance=None, lambda0=None, beta=None, num_steps=None,
 
     tokens, mask = task_tokens(policy.tokenizer, policy.config.data.max_tokens)
     params = {"model_state": policy.model_state if model_state is None else model_state,
-              "lambda0": jnp.float32(lam), "beta": jnp.float32(b)}
+              "lambda0": jnp.float32(guidance.lambda0), "beta": jnp.float32(guidance.beta)}
     horizon = int(policy.config.data.horizon)
     return chunk_agent(sample, params, tokens, mask, horizon, replan_every,
-                       key=("policy", id(policy.graphdef), guidance, num_steps, replan_every,
-                            horizon))
-
-
-def check_guidance_scales(lambda0, beta) -> None:
-    if not np.isfinite(lambda0) or lambda0 < 0:
-        raise ValueError(f"lambda0 must be a finite number >= 0, got {lambda0}")
-    if np.isnan(beta) or beta < 0:
-        raise ValueError(f"beta must be >= 0 (inf is standard CFG), got {beta}")
+                       key=("policy", id(policy.graphdef), guidance.kind, guidance.num_steps,
+                            replan_every, horizon))

@@ -5,14 +5,12 @@
 import os
 import time
 
+from freqfm_jax import sampling as sampling_lib
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.evaluation import metrics
 from freqfm_jax.evaluation import report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
-
-GUIDANCES = ("none", "cfg", "stb")
-
 
 def resolve_bundle(checkpoint: str) -> str:
     """An export bundle dir, or a train workdir holding export/ -> the bundle dir."""
@@ -27,15 +25,11 @@ def resolve_bundle(checkpoint: str) -> str:
 
 
 def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every):
-    if guidance is not None and guidance not in GUIDANCES:
-        raise ValueError(f"guidance must be one of {GUIDANCES}, got {guidance!r}")
-    if lambda0 is not None:
-        agents_lib.check_guidance_scales(lambda0, 0.0)
-    if beta is not None:
-        agents_lib.check_guidance_scales(0.0, beta)
-    for name, v in (("num_steps", num_steps), ("max_steps", max_steps)):
-        if v is not None and int(v) < 1:
-            raise ValueError(f"{name} must be a positive integer, got {v}")
+    """Checks the overrides (None: the bundle's) before the bundle is even read."""
+    sampling_lib.Guidance().replace(kind=guidance, lambda0=lambda0, beta=beta,
+                                    num_steps=num_steps)
+    if max_steps is not None and int(max_steps) < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
     if int(videos) < 0:
         raise ValueError(f"videos must be >= 0, got {videos}")
     if int(replan_every) < 1:
@@ -45,10 +39,11 @@ def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan
 def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lambda0=None,
                     beta=None, num_steps=None, max_steps=None, videos=0, model_state=None,
                     replan_every=rollout_lib.REPLAN_EVERY, envs=None, log=None):
-    """-> (summary (metrics.summarize), Rollouts). model_state: weights other than the bundle's
-    (training's current EMA), traced, so repeated calls reuse the compiled rollout."""
-    agent = agents_lib.policy_agent(policy, guidance, lambda0, beta, num_steps, replan_every,
-                                    model_state=model_state)
+    """-> (summary (metrics.summarize), Rollouts). guidance, lambda0, beta, num_steps: None keeps
+    the bundle's. model_state: weights other than the bundle's (training's current EMA), traced,
+    so repeated calls reuse the compiled rollout."""
+    spec = policy.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
+    agent = agents_lib.policy_agent(policy, spec, replan_every, model_state=model_state)
     rollouts = rollout_lib.evaluate(lambda env: agent, task_ids, episodes, split, max_steps,
                                     videos=videos, envs=envs, log=log)
     return metrics.summarize(rollouts), rollouts
@@ -80,13 +75,11 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
                                           num_steps, max_steps, envs, log)
         lambda0 = result["sweep"]["selected"]["lambda0"]
         beta = result["sweep"]["selected"]["beta"]
-    sampling = policy.config.sampling
-    guidance = guidance or sampling.guidance
+    spec = policy.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
+    guidance = spec.kind
     settings = {"checkpoint": bundle, "variant": policy.config.variant, "split": split,
                 "episodes_per_task": int(episodes), "task_ids": task_ids, "guidance": guidance,
-                "lambda0": float(sampling.lambda0 if lambda0 is None else lambda0),
-                "beta": float(sampling.beta if beta is None else beta),
-                "num_steps": int(num_steps or sampling.num_steps),
+                "lambda0": spec.lambda0, "beta": spec.beta, "num_steps": spec.num_steps,
                 "max_steps": max_steps, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
                 "replan_every": int(replan_every),
                 # the grids the validation sweep chose lambda0 and beta from (None: given)

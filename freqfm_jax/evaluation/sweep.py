@@ -7,6 +7,7 @@ Ties go to the smaller value (less guidance).
 """
 import numpy as np
 
+from freqfm_jax import sampling
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.evaluation import metrics
 from freqfm_jax.evaluation import rollout as rollout_lib
@@ -24,12 +25,13 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
     if not lambda0s or not betas:
         raise ValueError("sweep needs at least one lambda0 and one beta")
     for lam in lambda0s:
-        agents_lib.check_guidance_scales(lam, 0.0)
+        sampling.Guidance(lambda0=lam)
     for b in betas:
-        agents_lib.check_guidance_scales(0.0, b)
+        sampling.Guidance(beta=b)
     rollout_lib.check_selection(task_ids, episodes, "validation")
     envs = envs or rollout_lib.EnvCache()
-    agent = agents_lib.policy_agent(policy, "stb", num_steps=num_steps)
+    agent = agents_lib.policy_agent(policy, policy.guidance.replace(kind="stb",
+                                                                    num_steps=num_steps))
 
     def score(lam, beta):
         params = {**agent.params, "lambda0": np.float32(lam), "beta": np.float32(beta)}

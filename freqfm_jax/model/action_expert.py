@@ -46,6 +46,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from freqfm_jax import embodiment
+from freqfm_jax import observation as observation_lib
 from freqfm_jax.model.layers import (AdaRMSNorm, GatedMLP, RMSNorm, apply_rope, attention,
                                      fused_projection, linear, rope_table,
                                      sinusoidal_time_embedding)
@@ -287,26 +288,15 @@ class ActionExpert(nnx.Module):
     # ----------------------------------------------------------------------------- input checks
     def _check_prefix_obs(self, obs, drop_mask):
         c = self.config
-        for key in ("tokens", "token_mask", "object_state"):
-            if key not in obs:
-                raise ValueError(f"observation is missing {key!r} (has {sorted(obs)})")
-        batch = obs["tokens"].shape[0] if obs["tokens"].ndim else None
-        expected = {"tokens": (batch, c.max_tokens), "token_mask": (batch, c.max_tokens),
-                    "object_state": (batch, c.max_objects, c.object_features)}
-        if c.backbone == "pi05":
-            expected["state"] = (batch, c.state_dim)
-        for key, shape in expected.items():
-            if key not in obs:
-                raise ValueError(f"observation is missing {key!r} (has {sorted(obs)})")
-            if tuple(obs[key].shape) != shape:
-                raise ValueError(f"observation[{key!r}] has shape {tuple(obs[key].shape)}, "
-                                 f"expected {shape} ([B, ...] with B = {batch})")
+        batch = observation_lib.check(obs, max_tokens=c.max_tokens, state_dim=c.state_dim,
+                                      max_objects=c.max_objects,
+                                      object_features=c.object_features)
         if tuple(jnp.shape(drop_mask)) != (batch,):
             raise ValueError(f"drop_mask has shape {tuple(jnp.shape(drop_mask))}, "
                              f"expected ({batch},)")
         return batch
 
-    def _check_suffix_inputs(self, obs, z_t, t):
+    def _check_suffix_inputs(self, state, z_t, t):
         c = self.config
         if z_t.ndim != 3 or tuple(z_t.shape[1:]) != (c.horizon, c.action_dim):
             raise ValueError(f"z_t has shape {tuple(z_t.shape)}, expected [B, {c.horizon}, "
@@ -318,10 +308,10 @@ class ActionExpert(nnx.Module):
         if tuple(t.shape) != (batch,):
             raise ValueError(f"t has shape {tuple(t.shape)}, expected ({batch},) or ()")
         if c.backbone == "pi0":
-            if obs is None or "state" not in obs:
-                raise ValueError("observation is missing 'state' (pi0's suffix state token)")
-            if tuple(obs["state"].shape) != (batch, c.state_dim):
-                raise ValueError(f"observation['state'] has shape {tuple(obs['state'].shape)}, "
+            if state is None:
+                raise ValueError("state is required (pi0's suffix state token)")
+            if tuple(state.shape) != (batch, c.state_dim):
+                raise ValueError(f"state has shape {tuple(state.shape)}, "
                                  f"expected ({batch}, {c.state_dim})")
         return t
 
@@ -333,17 +323,17 @@ class ActionExpert(nnx.Module):
         """
         c = self.config
         self._check_prefix_obs(obs, drop_mask)
-        objects = obs["object_state"]
+        objects = obs.object_state
         object_mask = embodiment.object_mask(objects)
         # where, not multiply: an absent slot may hold anything (even NaN) and must not leak into
         # the output or, through the projection's kernel gradient, into the parameters.
         objects = jnp.where(object_mask[..., None], objects, 0.0)
         obj = self.object_in_proj(objects).astype(jnp.float32) + self.object_slot_embed[...]
         obj = jnp.where(object_mask[..., None], obj, 0.0)
-        parts = [self.token_embed(obs["tokens"]).astype(jnp.float32), obj]
-        masks = [obs["token_mask"].astype(bool), object_mask]
+        parts = [self.token_embed(obs.tokens).astype(jnp.float32), obj]
+        masks = [obs.token_mask.astype(bool), object_mask]
         if c.backbone == "pi05":
-            parts.append(self.state_token_proj(obs["state"])[:, None].astype(jnp.float32))
+            parts.append(self.state_token_proj(obs.state)[:, None].astype(jnp.float32))
             masks.append(jnp.ones((objects.shape[0], 1), bool))
         tokens = jnp.concatenate(parts, axis=1)
         mask = jnp.concatenate(masks, axis=1)
@@ -352,10 +342,10 @@ class ActionExpert(nnx.Module):
         mask = mask | drop[:, None]  # the null prefix is all valid
         return tokens, mask
 
-    def embed_suffix(self, obs, z_t, t):
+    def embed_suffix(self, state, z_t, t):
         """-> suffix tokens [B, S, expert_width] float32, adaRMS condition [B, ew] or None."""
         c = self.config
-        t = self._check_suffix_inputs(obs, z_t, t)
+        t = self._check_suffix_inputs(state, z_t, t)
         actions = self.action_in_proj(z_t)
         time_emb = sinusoidal_time_embedding(t, c.expert_width)
         if c.backbone == "pi05":
@@ -364,7 +354,7 @@ class ActionExpert(nnx.Module):
         time_tokens = jnp.broadcast_to(time_emb[:, None].astype(actions.dtype), actions.shape)
         fused = self.action_time_mlp_out(
             nnx.swish(self.action_time_mlp_in(jnp.concatenate([actions, time_tokens], -1))))
-        state = self.state_token_proj(obs["state"])[:, None]
+        state = self.state_token_proj(state)[:, None]
         return jnp.concatenate([state, fused], axis=1).astype(jnp.float32), None
 
     def _decode(self, suffix, cond):
@@ -375,16 +365,16 @@ class ActionExpert(nnx.Module):
     def __call__(self, obs, z_t, t, drop_mask):
         """Training pass over the concatenated [prefix; suffix] sequence.
 
-        obs: dict of [B, ...]; z_t [B, H, D]; t [B]; drop_mask bool [B] -> velocity [B, H, D] f32.
+        obs: Observation [B, ...]; z_t [B, H, D]; t [B]; drop_mask bool [B] -> velocity [B, H, D].
         """
         self._check_prefix_obs(obs, drop_mask)  # all inputs checked before any work
-        self._check_suffix_inputs(obs, z_t, t)
-        if z_t.shape[0] != obs["tokens"].shape[0]:
+        self._check_suffix_inputs(obs.state, z_t, t)
+        if z_t.shape[0] != obs.tokens.shape[0]:
             raise ValueError(f"z_t batch {z_t.shape[0]} != observation batch "
-                             f"{obs['tokens'].shape[0]}")
+                             f"{obs.tokens.shape[0]}")
         c = self.config
         prefix, prefix_mask = self.embed_prefix(obs, drop_mask)
-        suffix, cond = self.embed_suffix(obs, z_t, t)
+        suffix, cond = self.embed_suffix(obs.state, z_t, t)
         lp, s = prefix.shape[1], suffix.shape[1]
         suffix_pos, suffix_mask = _suffix_positions_and_mask(prefix_mask, s)
         # RoPE angles once for all layers.
@@ -425,11 +415,10 @@ class ActionExpert(nnx.Module):
         cache = self._encode_prefix(self.null_prefix[...][None], jnp.ones((1, lp), bool))
         return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch_size,) + x.shape[1:]), cache)
 
-    def velocity(self, cache: PrefixCache, obs, z_t, t):
+    def velocity(self, cache: PrefixCache, state, z_t, t):
         """Suffix-only pass against a cached prefix: z_t [N, H, D], t [N] -> v [N, H, D] f32.
 
-        obs only supplies pi0's suffix state token (`obs["state"]` [N, state_dim]); pi05 ignores
-        it (None is fine).
+        state [N, state_dim] is pi0's suffix state token; pi05 ignores it (None is fine).
         """
         c = self.config
         if not isinstance(cache, PrefixCache):
@@ -440,7 +429,7 @@ class ActionExpert(nnx.Module):
             raise ValueError(f"cache.k has shape {tuple(cache.k.shape)}, expected "
                              f"[N, {c.depth}, {c.prefix_length}, {c.num_kv_heads}, "
                              f"{c.head_dim}]")
-        suffix, cond = self.embed_suffix(obs, z_t, t)
+        suffix, cond = self.embed_suffix(state, z_t, t)
         positions, mask = _suffix_positions_and_mask(cache.mask, suffix.shape[1])
         rope = rope_table(positions, c.head_dim)  # once for all layers
         for i, layer in enumerate(self.layers):
@@ -458,7 +447,7 @@ def _concat_batch(a, b):
 def doubled_cache(model: ActionExpert, obs) -> PrefixCache:
     """Cache for the doubled batch concat([cond, null]) of size 2B: rows [:B] conditional, rows
     [B:] the null prefix (as drop_mask=True), so one velocity call evaluates both CFG branches."""
-    batch = obs["tokens"].shape[0]
+    batch = obs.tokens.shape[0]
     cond = model.prefix_cache(obs, jnp.zeros((batch,), bool))
     return _concat_batch(cond, model.null_prefix_cache(batch))
 
@@ -471,13 +460,13 @@ def make_velocity_fn(model: ActionExpert, obs, guided: bool):
     """
     if guided:
         cache = doubled_cache(model, obs)
-        suffix_obs = {"state": jnp.concatenate([obs["state"], obs["state"]], axis=0)}
+        state = jnp.concatenate([obs.state, obs.state], axis=0)
     else:
-        batch = obs["tokens"].shape[0]
+        batch = obs.tokens.shape[0]
         cache = model.prefix_cache(obs, jnp.zeros((batch,), bool))
-        suffix_obs = {"state": obs["state"]}
+        state = obs.state
 
     def velocity_fn(z, t):
-        return model.velocity(cache, suffix_obs, z, t)
+        return model.velocity(cache, state, z, t)
 
     return velocity_fn

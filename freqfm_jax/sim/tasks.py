@@ -40,10 +40,11 @@ SUITES = ("spatial", "goal")
 SUITE_SCENE = {"spatial": "kitchen_table", "goal": "kitchen_goal"}
 MAX_STEPS = {"spatial": 220, "goal": 300}  # LIBERO's (openpi's LIBERO example)
 MAX_GOAL_TERMS = 2
-SPLITS = ("demo", "validation", "test")
+SPLITS = ("validation", "test")  # the evaluation initial states; demonstrations use "demo"
 DEMO_SEEDS = range(0, 10_000)
 VALIDATION_SEEDS = range(10_000, 20_000)
 TEST_SEEDS = range(20_000, 30_000)
+SEED_RANGES = {"demo": DEMO_SEEDS, "validation": VALIDATION_SEEDS, "test": TEST_SEEDS}
 SEEDS_PER_TASK = 250  # 40 tasks (all four LIBERO suites) x 250 = one split's 10_000 seeds
 NUM_EVAL_STATES = 50
 PLACE_CLEARANCE = 0.002  # m, objects start this far above their support
@@ -175,19 +176,18 @@ def tasks_of_scene(scene: str) -> tuple:
 
 def seeds(task_id: int, split: str, n: int) -> np.ndarray:
     """[n] int seeds of `task_id` in `split` (disjoint across tasks and splits)."""
-    ranges = {"demo": DEMO_SEEDS, "validation": VALIDATION_SEEDS, "test": TEST_SEEDS}
-    if split not in ranges:
-        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if split not in SEED_RANGES:
+        raise ValueError(f"split must be one of {tuple(SEED_RANGES)}, got {split!r}")
     if not 0 < n <= SEEDS_PER_TASK:
         raise ValueError(f"n must be in [1, {SEEDS_PER_TASK}], got {n}")
-    start = ranges[split].start + get(task_id).id * SEEDS_PER_TASK
+    start = SEED_RANGES[split].start + get(task_id).id * SEEDS_PER_TASK
     return np.arange(start, start + n)
 
 
 def eval_seeds(task_id: int, split: str = "test", n: int = NUM_EVAL_STATES) -> np.ndarray:
     """[n] the fixed evaluation seeds of a task (validation or test split)."""
-    if split == "demo":
-        raise ValueError("evaluation seeds come from 'validation' or 'test', not 'demo'")
+    if split not in SPLITS:
+        raise ValueError(f"evaluation seeds come from one of {SPLITS}, not {split!r}")
     return seeds(task_id, split, n)
 
 

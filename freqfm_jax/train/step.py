@@ -17,8 +17,6 @@ from freqfm_jax import flow
 from freqfm_jax.train import optimizer as optimizer_lib
 from freqfm_jax.train import sharding as sharding_lib
 
-OBS_KEYS = ("tokens", "token_mask", "state", "object_state")
-
 
 @flax.struct.dataclass
 class TrainState:
@@ -58,10 +56,9 @@ def per_example_flow(key, actions, power, spec: flow.FlowSpec, smooth_mask):
 
 def loss_fn(params, graphdef, batch, keys, power, spec, smooth_mask):
     z_t, t, u, drop = jax.vmap(per_example_flow, in_axes=(0, 0, None, None, None))(
-        keys, batch["actions"], power, spec, smooth_mask)
+        keys, batch.actions, power, spec, smooth_mask)
     model = nnx.merge(graphdef, params["model"])
-    obs = {k: batch[k] for k in OBS_KEYS}
-    v = model(obs, z_t, t, drop)
+    v = model(batch.observation, z_t, t, drop)
     loss, aux = flow.flow_loss(v, u, power, params[optimizer_lib.LOG_SCALE_KEY], spec,
                                smooth_mask)
     return loss, aux
@@ -69,7 +66,7 @@ def loss_fn(params, graphdef, batch, keys, power, spec, smooth_mask):
 
 def train_step(state: TrainState, batch, power, *, graphdef, spec, smooth_mask, optimizer,
                ema_decay):
-    batch_size = batch["actions"].shape[0]
+    batch_size = batch.actions.shape[0]
     step_key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     keys = jax.vmap(jax.random.fold_in, (None, 0))(step_key, jnp.arange(batch_size))
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
