@@ -1,4 +1,5 @@
 """Config validation: every bad field fails before any compilation, naming the field."""
+import dataclasses
 import math
 import subprocess
 import sys
@@ -7,6 +8,8 @@ import pytest
 
 from configs import debug, libero
 from freqfm_jax import config as config_lib
+from freqfm_jax import flow, sampling
+from freqfm_jax.sim import tasks
 
 
 @pytest.mark.parametrize("variant", config_lib.VARIANTS)
@@ -30,8 +33,44 @@ def test_variant_switches():
     assert (tc.flow.coords, tc.flow.source, tc.flow.objective) == ("time", "matched", "adaptive")
 
 
+@pytest.mark.parametrize("variant", list(config_lib.VARIANT_SWITCHES))
+def test_apply_variant(variant):
+    cfg = config_lib.default_config()
+    cfg.variant = variant
+    config_lib.apply_variant(cfg)
+    config_lib.validate(cfg)
+    want = config_lib.VARIANT_SWITCHES[variant]
+    assert (cfg.flow.coords, cfg.flow.source, cfg.flow.objective, cfg.sampling.guidance) == (
+        want["coords"], want["source"], want["objective"], want["guidance"])
+    spec = flow.FlowSpec.from_config(cfg.flow)
+    assert hash(spec) == hash(flow.FlowSpec.from_config(cfg.flow))
+    assert spec.coords == want["coords"] and spec.rho == 0.25
+    assert sampling.Guidance.from_config(cfg.sampling).kind == want["guidance"]
+
+
+def test_variant_table():
+    assert config_lib.VARIANTS == tuple(config_lib.VARIANT_SWITCHES)
+    assert config_lib.VARIANTS[:2] == ("freqfm", "temporal")  # the paper tables' run order
+    assert config_lib.VARIANT_SWITCHES["temporal"] == dict(coords="time", source="white",
+                                                           objective="mse", guidance="none")
+    assert config_lib.VARIANT_SWITCHES["no_budget"]["guidance"] == "cfg"
+    for switches in config_lib.VARIANT_SWITCHES.values():  # every switch a valid option
+        flow.FlowSpec(coords=switches["coords"], source=switches["source"],
+                      objective=switches["objective"])
+        sampling.Guidance(kind=switches["guidance"])
+    with pytest.raises(ValueError, match="variant"):
+        config_lib.apply_variant(config_lib.default_config(), "nope")
+
+
 @pytest.mark.parametrize("field,value,needle", [
     ("sampling.beta", -1.0, "sampling.beta"),
+    ("sampling.beta", math.nan, "sampling.beta"),
+    ("sampling.lambda0", math.inf, "sampling.lambda0"),
+    ("sampling.guidance", "pid", "sampling.guidance"),
+    ("sampling.num_steps", 0, "sampling.num_steps"),
+    ("flow.time_sampling", "logit", "flow.time_sampling"),
+    ("data.suites", ("spatial", "long"), "data.suites"),
+    ("eval.suites", ("long",), "eval.suites"),
     ("flow.rho", 1.5, "flow.rho"),
     ("flow.rho", -0.1, "flow.rho"),
     ("data.horizon", 1, "data.horizon"),
@@ -54,6 +93,40 @@ def test_invalid_values_name_the_field(field, value, needle):
         cfg[group][name] = value
     with pytest.raises(ValueError, match=needle.replace(".", r"\.")):
         config_lib.validate(cfg)
+
+
+def test_option_lists_have_one_source():
+    """The config accepts exactly the options the modules that read them define."""
+    cfg = libero.get_config("freqfm")
+    for split in tasks.SPLITS:
+        cfg.eval.split = split
+        config_lib.validate(cfg)
+    for guidance in sampling.GUIDANCES:
+        cfg.sampling.guidance = cfg.eval.guidance = guidance
+        config_lib.validate(cfg)
+    for coords in flow.COORDS:
+        cfg.flow.coords = coords
+        config_lib.validate(cfg)
+    cfg.data.suites = cfg.eval.suites = tasks.SUITES
+    config_lib.validate(cfg)
+
+
+def test_guidance_checks_once():
+    g = sampling.Guidance.from_config(libero.get_config("no_budget").sampling)
+    assert g == sampling.Guidance(kind="cfg", lambda0=1.0, beta=1.0, num_steps=10)
+    assert g.replace(lambda0=None, beta=math.inf) == sampling.Guidance("cfg", 1.0, math.inf, 10)
+    assert g.replace(num_steps=4).num_steps == 4 and hash(g) == hash(g.replace())
+    assert isinstance(sampling.Guidance(lambda0=2).lambda0, float)
+    for kwargs, needle in [(dict(kind="pid"), "guidance"), (dict(lambda0=-0.5), "lambda0"),
+                           (dict(lambda0=math.inf), "lambda0"), (dict(beta=-1.0), "beta"),
+                           (dict(beta=math.nan), "beta"), (dict(num_steps=0), "num_steps"),
+                           (dict(num_steps=2.5), "num_steps"), (dict(lambda0="1"), "lambda0")]:
+        with pytest.raises(ValueError, match=needle):
+            sampling.Guidance(**kwargs)
+        with pytest.raises(ValueError, match=needle):
+            g.replace(**kwargs)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        g.lambda0 = 2.0
 
 
 def test_infinite_beta_is_valid_standard_cfg():

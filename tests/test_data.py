@@ -4,11 +4,13 @@ import os
 import numpy as np
 import pytest
 
-from freqfm_jax import embodiment
+from freqfm_jax import embodiment, observation
 from freqfm_jax.data import (BatchSampler, Episode, TrainData, chunk_index, dataset_exists,
                              gather_chunks, load_episodes, stats_path, synthetic_episodes,
                              write_dataset)
 from freqfm_jax.data.chunks import ConcatenatedEpisodes
+from freqfm_jax.data.pipeline import Batch
+from freqfm_jax.observation import Observation
 
 MAX_TOKENS = 8
 H = 10
@@ -149,6 +151,10 @@ def test_sampler_visits_every_chunk_once_per_epoch(train_data):
     assert sampler.epoch == sampler.state_dict()["position"] // n
 
 
+def _leaves(batch):
+    return [*batch.observation, batch.actions]
+
+
 def test_sampler_resume_continues_identically(train_data):
     uninterrupted = BatchSampler(train_data, batch_size=16, seed=4)
     reference = [uninterrupted.next_batch() for _ in range(12)]
@@ -161,8 +167,8 @@ def test_sampler_resume_continues_identically(train_data):
     resumed.load_state_dict({"position": np.asarray(state["position"])})  # as restored
     for want in reference[5:]:
         got = resumed.next_batch()
-        for key in want:
-            np.testing.assert_array_equal(got[key], want[key])
+        for a, b in zip(_leaves(got), _leaves(want), strict=True):
+            np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="position"):
         resumed.load_state_dict({"position": -1})
 
@@ -181,24 +187,27 @@ def test_batch_shapes_and_normalisation(train_data):
     batch = train_data.batch(train_data.chunk_index[BatchSampler(
         train_data, batch_size=16, seed=2).next_indices()])
     got = sampler.next_batch()
-    assert got["tokens"].shape == (16, MAX_TOKENS) and got["tokens"].dtype == np.int32
-    assert got["token_mask"].shape == (16, MAX_TOKENS) and got["token_mask"].dtype == bool
-    assert got["state"].shape == (16, 8) and got["state"].dtype == np.float32
-    assert got["object_state"].shape == (16, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)
-    assert got["actions"].shape == (16, H, 7) and got["actions"].dtype == np.float32
-    for key in got:
-        np.testing.assert_array_equal(got[key], batch[key])
+    assert isinstance(got, Batch) and isinstance(got.observation, Observation)
+    obs = got.observation
+    assert obs.tokens.shape == (16, MAX_TOKENS) and obs.tokens.dtype == np.int32
+    assert obs.token_mask.shape == (16, MAX_TOKENS) and obs.token_mask.dtype == bool
+    assert obs.state.shape == (16, 8) and obs.state.dtype == np.float32
+    assert obs.object_state.shape == (16, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)
+    assert got.actions.shape == (16, H, 7) and got.actions.dtype == np.float32
+    assert observation.check(obs, max_tokens=MAX_TOKENS) == 16
+    for a, b in zip(_leaves(got), _leaves(batch), strict=True):
+        np.testing.assert_array_equal(a, b)
     indices = train_data.chunk_index[BatchSampler(train_data, 16, seed=2).next_indices()]
     stats = train_data.stats
     raw = train_data.raw_chunks(indices)
-    np.testing.assert_allclose(got["actions"], stats.action.normalize(raw, "quantile"), atol=1e-6)
+    np.testing.assert_allclose(got.actions, stats.action.normalize(raw, "quantile"), atol=1e-6)
     rows = train_data.episodes.offsets[indices[:, 0]] + indices[:, 1]
-    np.testing.assert_allclose(got["state"], stats.state.normalize(train_data.state[rows],
-                                                                    "quantile"), atol=1e-6)
-    np.testing.assert_array_equal(got["object_state"], train_data.object_state[rows])
+    np.testing.assert_allclose(obs.state, stats.state.normalize(train_data.state[rows],
+                                                                 "quantile"), atol=1e-6)
+    np.testing.assert_array_equal(obs.object_state, train_data.object_state[rows])
     ids, mask = tokenize(train_data.instructions[indices[0, 0]])
-    np.testing.assert_array_equal(got["tokens"][0], ids)
-    np.testing.assert_array_equal(got["token_mask"][0], mask)
+    np.testing.assert_array_equal(obs.tokens[0], ids)
+    np.testing.assert_array_equal(obs.token_mask[0], mask)
     # quantile: q01 -> -1 and q99 -> 1 per dim over all recorded actions.
     all_norm = stats.action.normalize(train_data.episodes.actions, "quantile")
     assert np.all(np.abs(np.quantile(all_norm[:, :6], [0.01, 0.99], axis=0)

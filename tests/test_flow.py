@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from freqfm_jax import config as config_lib
 from freqfm_jax import dct, flow
 
 H, D = 10, 7
@@ -146,27 +145,6 @@ def test_drop_mask_rate():
     assert not np.asarray(flow.drop_mask(jax.random.key(0), 100, 0.0)).any()
 
 
-@pytest.mark.parametrize("variant", list(flow.VARIANT_SWITCHES))
-def test_apply_variant(variant):
-    cfg = config_lib.default_config()
-    cfg.variant = variant
-    flow.apply_variant(cfg)
-    config_lib.validate(cfg)
-    want = flow.VARIANT_SWITCHES[variant]
-    assert (cfg.flow.coords, cfg.flow.source, cfg.flow.objective, cfg.sampling.guidance) == (
-        want["coords"], want["source"], want["objective"], want["guidance"])
-    spec = flow.FlowSpec.from_config(cfg.flow)
-    assert hash(spec) == hash(flow.FlowSpec.from_config(cfg.flow))
-    assert spec.coords == want["coords"] and spec.rho == 0.25
-
-
-def test_variant_table():
-    assert set(flow.VARIANT_SWITCHES) == set(config_lib.VARIANTS)
-    assert flow.VARIANT_SWITCHES["temporal"] == dict(coords="time", source="white",
-                                                     objective="mse", guidance="none")
-    assert flow.VARIANT_SWITCHES["no_budget"]["guidance"] == "cfg"
-
-
 def test_invalid_inputs():
     power = _power()
     spec = flow.FlowSpec()
@@ -195,7 +173,5 @@ def test_invalid_inputs():
         flow.sample_time(jax.random.key(0), 4, "logit")
     with pytest.raises(ValueError, match="p_drop"):
         flow.drop_mask(jax.random.key(0), 4, 1.0)
-    with pytest.raises(ValueError, match="variant"):
-        flow.apply_variant(config_lib.default_config(), "nope")
     with pytest.raises(ValueError, match="smooth_mask"):
         flow.to_model_coords(v, flow.FlowSpec(coords="time"), MASK[:3])

@@ -10,6 +10,7 @@ from flax import nnx
 from configs import libero
 from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment
+from freqfm_jax import observation as observation_lib
 from freqfm_jax.model import (ActionExpert, ModelConfig, PrefixCache, doubled_cache,
                               flops_per_sample, make_velocity_fn, prefix_flops_per_sample,
                               velocity_flops_per_sample)
@@ -49,9 +50,10 @@ def make_obs(cfg, seed=0):
     present = np.stack([np.ones(cfg.max_objects), np.arange(cfg.max_objects) % 2 == 0,
                         np.zeros(cfg.max_objects)])[:B]
     objects[..., embodiment.OBJECT_PRESENT_COLUMN] = present
-    return dict(tokens=jnp.asarray(tokens, jnp.int32), token_mask=jnp.asarray(token_mask),
-                state=jnp.asarray(rng.normal(size=(B, cfg.state_dim)), jnp.float32),
-                object_state=jnp.asarray(objects))
+    return observation_lib.Observation(
+        tokens=jnp.asarray(tokens, jnp.int32), token_mask=jnp.asarray(token_mask),
+        state=jnp.asarray(rng.normal(size=(B, cfg.state_dim)), jnp.float32),
+        object_state=jnp.asarray(objects))
 
 
 def make_suffix(cfg, seed=0):
@@ -67,7 +69,7 @@ def full_pass(model, obs, z, t, drop):
 
 @nnx.jit
 def cached_pass(model, obs, z, t, drop):
-    return model.velocity(model.prefix_cache(obs, drop), obs, z, t)
+    return model.velocity(model.prefix_cache(obs, drop), obs.state, z, t)
 
 
 prefix_cache = nnx.jit(lambda model, obs, drop: model.prefix_cache(obs, drop))
@@ -98,7 +100,7 @@ def test_cache_is_suffix_independent_and_velocity_depends_on_suffix(model):
     c = model.config
     assert cache.k.shape == (B, c.depth, c.prefix_length, c.num_kv_heads, c.head_dim)
     (z1, t1), (z2, t2) = make_suffix(c, 0), make_suffix(c, 1)
-    v = nnx.jit(lambda m, cache, o, z, t: m.velocity(cache, o, z, t))
+    v = nnx.jit(lambda m, cache, o, z, t: m.velocity(cache, o.state, z, t))
     v11, v21 = v(model, cache, obs, z1, t1), v(model, cache, obs, z2, t1)
     v12 = v(model, cache, obs, z1, t2)
     assert float(jnp.abs(v11 - v21).max()) > 1e-3  # depends on z_t
@@ -113,24 +115,23 @@ def test_padded_tokens_and_absent_objects_do_not_change_output(model):
     z, t = make_suffix(c)
     drop = jnp.zeros((B,), bool)
     ref = full_pass(model, obs, z, t, drop)
-    noisy = dict(obs)
-    noisy["tokens"] = jnp.where(obs["token_mask"], obs["tokens"], c.vocab_size - 1)
-    absent = ~embodiment.object_mask(obs["object_state"])
-    garbage = jnp.full_like(obs["object_state"], jnp.nan)
+    absent = ~embodiment.object_mask(obs.object_state)
+    garbage = jnp.full_like(obs.object_state, jnp.nan)
     garbage = garbage.at[..., embodiment.OBJECT_PRESENT_COLUMN].set(0.0)
-    noisy["object_state"] = jnp.where(absent[..., None], garbage, obs["object_state"])
+    noisy = obs._replace(tokens=jnp.where(obs.token_mask, obs.tokens, c.vocab_size - 1),
+                         object_state=jnp.where(absent[..., None], garbage, obs.object_state))
     out = full_pass(model, noisy, z, t, drop)
     assert bool(jnp.all(jnp.isfinite(out)))
     np.testing.assert_allclose(out, ref, atol=1e-6, rtol=1e-6)
     # Sanity: a real token does matter.
-    changed = dict(obs, tokens=obs["tokens"].at[:, 0].set((obs["tokens"][:, 0] + 1) % c.vocab_size))
+    changed = obs._replace(tokens=obs.tokens.at[:, 0].set((obs.tokens[:, 0] + 1) % c.vocab_size))
     assert float(jnp.abs(full_pass(model, changed, z, t, drop) - ref)[0].max()) > 1e-4
 
 
 def test_dropped_condition_ignores_observation_prefix(model):
     c = model.config
     obs_a, obs_b = make_obs(c, 0), make_obs(c, 1)
-    obs_b["state"] = obs_a["state"]  # pi0's suffix state token is never dropped
+    obs_b = obs_b._replace(state=obs_a.state)  # pi0's suffix state token is never dropped
     z, t = make_suffix(c)
     on, off = jnp.ones((B,), bool), jnp.zeros((B,), bool)
     np.testing.assert_allclose(full_pass(model, obs_a, z, t, on), full_pass(model, obs_b, z, t, on),
@@ -321,9 +322,9 @@ def test_flops_per_sample_matches_xla_cost_analysis():
         graphdef, params = nnx.split(build(cfg))
         obs = make_obs(cfg)
         # NaN in absent object slots must not reach the gradients (checked on "train" below).
-        absent = ~embodiment.object_mask(obs["object_state"])
-        obs["object_state"] = jnp.where(absent[..., None] & (jnp.arange(cfg.object_features) < 3),
-                                        jnp.nan, obs["object_state"])
+        absent = ~embodiment.object_mask(obs.object_state)
+        obs = obs._replace(object_state=jnp.where(
+            absent[..., None] & (jnp.arange(cfg.object_features) < 3), jnp.nan, obs.object_state))
         z, t = make_suffix(cfg)
         drop = jnp.zeros((B,), bool)
         forward = lambda p: nnx.merge(graphdef, p)(obs, z, t, drop)  # noqa: E731
@@ -334,7 +335,7 @@ def test_flops_per_sample_matches_xla_cost_analysis():
                       flops_per_sample(cfg, True)),
             "prefix": (lambda p: nnx.merge(graphdef, p).prefix_cache(obs, drop), params,
                        prefix_flops_per_sample(cfg)),
-            "velocity": (lambda c: nnx.merge(graphdef, params).velocity(c, obs, z, t), cache,
+            "velocity": (lambda c: nnx.merge(graphdef, params).velocity(c, obs.state, z, t), cache,
                          velocity_flops_per_sample(cfg)),
         }
         for name in passes:
@@ -368,10 +369,29 @@ def test_from_config_and_validation():
     z, t = make_suffix(model.config)
     drop = jnp.zeros((B,), bool)
     with pytest.raises(ValueError, match="tokens"):
-        model(dict(obs, tokens=obs["tokens"][:, :2]), z, t, drop)
+        model(obs._replace(tokens=obs.tokens[:, :2]), z, t, drop)
     with pytest.raises(ValueError, match="z_t"):
         model(obs, z[:, :2], t, drop)
     with pytest.raises(ValueError, match="object_state"):
-        model({k: v for k, v in obs.items() if k != "object_state"}, z, t, drop)
+        model(obs._replace(object_state=obs.object_state[:, :1]), z, t, drop)
+    with pytest.raises(ValueError, match="state"):
+        model(obs._replace(state=obs.state[:, :3]), z, t, drop)
+    with pytest.raises(ValueError, match="Observation"):
+        model(obs._asdict(), z, t, drop)
     with pytest.raises(ValueError, match="drop_mask"):
         model(obs, z, t, drop[:2])
+
+
+def test_fake_observation_fits_the_default_model():
+    cfg = ModelConfig.from_config(config_lib.default_config(), vocab_size=71)
+    obs = observation_lib.fake(2, cfg.max_tokens)
+    assert observation_lib.check(obs, max_tokens=cfg.max_tokens) == 2
+    assert (obs.tokens.dtype, obs.token_mask.dtype, obs.state.dtype, obs.object_state.dtype) == (
+        np.int32, bool, np.float32, np.float32)
+    assert not embodiment.object_mask(obs.object_state).any()
+    model = nnx.eval_shape(lambda: ActionExpert(cfg, rngs=nnx.Rngs(0)))
+    z = jnp.zeros((2, cfg.horizon, cfg.action_dim))
+    v = nnx.eval_shape(lambda m: m(obs, z, jnp.zeros(2), jnp.zeros(2, bool)), model)
+    assert v.shape == (2, cfg.horizon, cfg.action_dim)
+    with pytest.raises(ValueError, match=r"observation\.tokens"):
+        observation_lib.check(obs, max_tokens=cfg.max_tokens + 1)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import scipy.optimize
 
-from freqfm_jax import flow, sampling, spectrum
+from freqfm_jax import flow, sampling
 
 H, D = 10, 7
 MASK = np.array([True] * 6 + [False])
@@ -127,13 +127,6 @@ def test_euler_exact_on_linear_fields():
     np.testing.assert_allclose(np.asarray(z1 - z0), (n - 1) / n, rtol=1e-6)
 
 
-def _stats():
-    rng = np.random.default_rng(5)
-    return spectrum.NormStats(mean=rng.normal(size=D), std=np.exp(rng.normal(size=D)),
-                              q01=-1 - np.exp(rng.normal(size=D)),
-                              q99=1 + np.exp(rng.normal(size=D)))
-
-
 def _straight_to(target_model):
     """Exact straight-line velocity to a fixed target (per row of the possibly doubled batch)."""
     def velocity_fn(z, t):
@@ -142,30 +135,30 @@ def _straight_to(target_model):
 
 
 @pytest.mark.parametrize("coords", ["dct", "time"])
-@pytest.mark.parametrize("normalization", ["zscore", "quantile"])
-def test_sample_chunk_reaches_target(coords, normalization):
+def test_sample_chunk_reaches_target(coords):
+    """The sampler returns NORMALISED chunks in time coordinates (the policy un-normalises)."""
     rng = np.random.default_rng(6)
-    norm, power = _stats(), _power()
+    power = _power()
     spec = flow.FlowSpec(coords=coords)
     batch = 3
-    target_raw = rng.normal(size=(batch, H, D)) * 2 + 1
-    target_model = flow.to_model_coords(norm.normalize(target_raw, normalization), spec, MASK)
+    target = rng.normal(size=(batch, H, D))
+    target_model = flow.to_model_coords(target, spec, MASK)
     common = dict(horizon=H, action_dim=D, power=power, spec=spec, smooth_mask=MASK,
-                  num_steps=10, action_stats=norm, normalization=normalization, beta=1.0)
+                  num_steps=10, beta=1.0)
     out = sampling.sample_chunk(_straight_to(target_model.astype(np.float32)), jax.random.key(0),
                                 batch, guidance="none", lambda0=0.0, **common)
     assert out.shape == (batch, H, D)
-    np.testing.assert_allclose(np.asarray(out), target_raw, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(out), target, rtol=1e-4, atol=1e-4)
     # Doubled-batch contract: rows [0, B) conditional -> A, rows [B, 2B) unconditional -> B_;
     # CFG's field is then the straight line to (1 + lam) A - lam B_.
-    other_raw = target_raw + rng.normal(size=target_raw.shape) * 0.3
-    other_model = flow.to_model_coords(norm.normalize(other_raw, normalization), spec, MASK)
+    other = target + rng.normal(size=target.shape) * 0.3
+    other_model = flow.to_model_coords(other, spec, MASK)
     doubled = np.concatenate([target_model, other_model]).astype(np.float32)
     lam = 0.5
     out = sampling.sample_chunk(_straight_to(doubled), jax.random.key(0), batch, guidance="cfg",
                                 lambda0=lam, **common)
     want_model = (1 + lam) * target_model - lam * other_model
-    want = norm.unnormalize(flow.from_model_coords(want_model, spec, MASK), normalization)
+    want = flow.from_model_coords(want_model, spec, MASK)
     np.testing.assert_allclose(np.asarray(out), want, rtol=1e-4, atol=1e-4)
     common["beta"] = np.inf
     out_stb = sampling.sample_chunk(_straight_to(doubled), jax.random.key(0), batch,
@@ -174,7 +167,7 @@ def test_sample_chunk_reaches_target(coords, normalization):
 
 
 def test_lambda_beta_sweep_does_not_retrace():
-    norm, power = _stats(), _power()
+    power = _power()
     spec = flow.FlowSpec()
     traces = []
 
@@ -187,8 +180,7 @@ def test_lambda_beta_sweep_does_not_retrace():
     def run(rng, lambda0, beta):
         return sampling.sample_chunk(velocity_fn, rng, 2, horizon=H, action_dim=D, power=power,
                                      spec=spec, smooth_mask=MASK, guidance="stb", lambda0=lambda0,
-                                     beta=beta, num_steps=4, action_stats=norm,
-                                     normalization="zscore")
+                                     beta=beta, num_steps=4)
 
     outs = [run(jax.random.key(0), lam, beta)
             for lam, beta in [(0.0, 1.0), (1.0, 0.5), (2.0, np.inf), (3.0, 0.0)]]
@@ -217,8 +209,7 @@ def test_invalid_inputs():
     with pytest.raises(ValueError, match="num_steps"):
         sampling.euler_integrate(lambda z, t: z, v_cond, 0)
     kwargs = dict(horizon=H, action_dim=D, power=power, spec=flow.FlowSpec(), smooth_mask=MASK,
-                  guidance="stb", lambda0=1.0, beta=1.0, num_steps=4, action_stats=_stats(),
-                  normalization="zscore")
+                  guidance="stb", lambda0=1.0, beta=1.0, num_steps=4)
     f = _straight_to(np.zeros((4, H, D), np.float32))
     with pytest.raises(ValueError, match="horizon"):
         sampling.sample_chunk(f, jax.random.key(0), 2, **{**kwargs, "horizon": 1,
@@ -227,7 +218,7 @@ def test_invalid_inputs():
         sampling.sample_chunk(f, jax.random.key(0), 2, **{**kwargs, "smooth_mask": MASK[:6]})
     with pytest.raises(ValueError, match="beta"):
         sampling.sample_chunk(f, jax.random.key(0), 2, **{**kwargs, "beta": -0.5})
-    with pytest.raises(ValueError, match="normalization"):
-        sampling.sample_chunk(f, jax.random.key(0), 2, **{**kwargs, "normalization": "minmax"})
+    with pytest.raises(ValueError, match="lambda0"):
+        sampling.sample_chunk(f, jax.random.key(0), 2, **{**kwargs, "lambda0": np.inf})
     with pytest.raises(ValueError, match="velocity_fn"):
         sampling.sample_chunk(lambda z, t: z[:2], jax.random.key(0), 2, **kwargs)
