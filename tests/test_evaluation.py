@@ -13,6 +13,7 @@ from configs import debug
 from freqfm_jax.evaluation import agents, metrics, pipeline, report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
+from freqfm_jax.observation import Observation
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import tasks
 from freqfm_jax.train import logging as log_lib
@@ -127,8 +128,8 @@ def test_replan_every_5_executes_the_first_5_actions():
     def fake_sampler(params, obs, rngs):
         # chunk[h] = 100 * (the step it was sampled at, read from obs state[0]) + h
         h = jnp.arange(horizon, dtype=jnp.float32)[None, :, None]
-        return jnp.broadcast_to(100 * obs["state"][:, :1, None] + h, (obs["state"].shape[0],
-                                                                      horizon, 7))
+        assert isinstance(obs, Observation)
+        return jnp.broadcast_to(100 * obs.state[:, :1, None] + h, (obs.state.shape[0], horizon, 7))
 
     tokens, mask = np.zeros((len(tasks.TASKS), 4), np.int32), np.ones((len(tasks.TASKS), 4), bool)
     agent = agents.chunk_agent(fake_sampler, (), tokens, mask, horizon, replan_every=5)
@@ -161,6 +162,10 @@ def test_bad_selections_fail_before_compiling(tmp_path):
         pipeline.run(missing, beta=-1.0)
     with pytest.raises(ValueError, match="lambda0"):
         pipeline.run(missing, lambda0=-0.5)
+    with pytest.raises(ValueError, match="guidance"):
+        pipeline.run(missing, guidance="pid")
+    with pytest.raises(ValueError, match="num_steps"):
+        pipeline.run(missing, num_steps=0)
     with pytest.raises(ValueError, match="episodes"):
         pipeline.run(missing, episodes=0)
     with pytest.raises(ValueError, match="split"):

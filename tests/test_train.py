@@ -9,11 +9,16 @@ import time
 import jax
 import numpy as np
 import pytest
+from flax import nnx
 
 from configs import debug
 from freqfm_jax import config as config_lib
 from freqfm_jax import data as data_lib
+from freqfm_jax import embodiment
 from freqfm_jax import policy as policy_lib
+from freqfm_jax import sampling
+from freqfm_jax.model import make_velocity_fn
+from freqfm_jax.observation import Observation
 from freqfm_jax.train import logging as log_lib
 from freqfm_jax.train import loop
 from freqfm_jax.train import sharding as sharding_lib
@@ -86,6 +91,22 @@ def test_exported_policy_samples(trained):
     for guidance in ("none", "cfg"):
         a = np.asarray(policy.sample(obs, jax.random.key(0), guidance=guidance))
         assert a.shape == a1.shape and np.all(np.isfinite(a))
+    with pytest.raises(ValueError, match="lambda0"):
+        policy.sample(obs, jax.random.key(0), lambda0=-1.0)
+    # The sampler returns normalised chunks; the policy un-normalises them with its statistics.
+    prepared = policy.prepare(obs)
+    assert isinstance(prepared, Observation) and prepared.tokens.shape == (3, cfg.data.max_tokens)
+    stats, g = policy.stats, policy.guidance
+    normalised = prepared._replace(state=stats.state.normalize(prepared.state, stats.normalization))
+    model = nnx.merge(policy.graphdef, policy.model_state)
+    power = stats.coordinate_power(policy.spec.coords)
+    chunk = sampling.sample_chunk(
+        make_velocity_fn(model, normalised, guided=True), jax.random.key(0), 3,
+        horizon=cfg.data.horizon, action_dim=7, power=power, spec=policy.spec,
+        smooth_mask=embodiment.SMOOTH_DIMS, guidance=g.kind, lambda0=g.lambda0, beta=g.beta,
+        num_steps=g.num_steps)
+    np.testing.assert_allclose(stats.action.unnormalize(np.asarray(chunk), stats.normalization),
+                               a1, rtol=1e-4, atol=1e-5)
 
 
 def test_resume_refuses_a_different_model(trained):
@@ -246,7 +267,7 @@ def test_next_batches_stacks_the_next_batches_in_order(trained):
     sampler.load_state_dict({"position": 0})
     for i in range(3):
         one = sampler.next_batch()
-        for key, value in one.items():
-            np.testing.assert_array_equal(stacked[key][i], value)
+        for s, value in zip(jax.tree.leaves(stacked), jax.tree.leaves(one), strict=True):
+            np.testing.assert_array_equal(s[i], value)
     with pytest.raises(ValueError, match="positive int"):
         sampler.next_batches(0)
