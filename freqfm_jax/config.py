@@ -8,6 +8,8 @@ import ml_collections
 from freqfm_jax import embodiment
 from freqfm_jax import flow
 from freqfm_jax import sampling
+from freqfm_jax import spectrum
+from freqfm_jax.model import action_expert
 from freqfm_jax.sim import tasks as tasks_lib
 
 # The named variants: each fixes the three FreqFM stages (flow.coords / source / objective) and
@@ -197,11 +199,11 @@ def validate(cfg) -> None:
     """Raises ValueError naming the first unknown or invalid field. Cheap: no JAX work."""
     _check_keys(cfg, default_config())
     _one_of(cfg, "variant", VARIANTS)
-    _one_of(cfg, "data.normalization", ("quantile", "zscore"))
+    _one_of(cfg, "data.normalization", spectrum.NORMALIZATIONS)
     _one_of(cfg, "data.generator", ("mjx", "synthetic"))
-    _one_of(cfg, "model.backbone", ("pi0", "pi05"))
-    _one_of(cfg, "model.compute_dtype", ("bfloat16", "float32"))
-    _one_of(cfg, "model.remat", ("none", "dots", "full"))
+    _one_of(cfg, "model.backbone", action_expert.BACKBONES)
+    _one_of(cfg, "model.compute_dtype", action_expert.COMPUTE_DTYPES)
+    _one_of(cfg, "model.remat", tuple(action_expert.REMAT_POLICIES))
     _one_of(cfg, "flow.coords", flow.COORDS)
     _one_of(cfg, "flow.source", flow.SOURCES)
     _one_of(cfg, "flow.objective", flow.OBJECTIVES)

@@ -20,8 +20,8 @@ from flax import nnx
 from freqfm_jax import embodiment
 from freqfm_jax import flow
 from freqfm_jax import sampling
-from freqfm_jax.observation import Observation
 from freqfm_jax import spectrum
+from freqfm_jax.observation import Observation
 from freqfm_jax.model import ActionExpert, ModelConfig, make_velocity_fn
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import checkpoint as ckpt_lib

@@ -653,7 +653,8 @@ def ablations_markdown(record, tables):
         "Success rate (%) [95% Wilson interval]; mean ± sd over seeds when several. Δ columns: "
         "percentage points of overall success, paired by seed, [95% Newcombe interval]. "
         "Time-Domain Components: time coordinates with the per-timestep counterparts of all "
-        "three stages; each w/o variant removes one component from FreqFM (config.VARIANT_SWITCHES);"
+        "three stages; each w/o variant removes one component from FreqFM "
+        "(config.VARIANT_SWITCHES);"
         " w/o Transport Budget is standard CFG, the β → ∞ limit of STB-CFG at the same λ0.\n")
 
 

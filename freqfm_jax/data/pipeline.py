@@ -15,10 +15,10 @@ from typing import NamedTuple
 import numpy as np
 
 from freqfm_jax import embodiment, spectrum
-from freqfm_jax.observation import Observation
 from freqfm_jax.data import chunks, schema
 from freqfm_jax.data.builder import check_name
 from freqfm_jax.data.reader import Episode, load_episodes
+from freqfm_jax.observation import Observation
 
 Tokenize = Callable[[str], tuple]  # str -> (ids [L] int, mask [L] bool)
 _STATS_BATCH = 8192  # chunks per batch of the statistics pass
