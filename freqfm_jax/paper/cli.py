@@ -10,7 +10,7 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
 For every (variant, backbone, seed) the run trains with `freqfm_jax.experiment.run` into
 OUT/runs/<variant>_<backbone>_s<seed>/ (checkpoints, export/, metrics.jsonl) and evaluates the
 exported policy with `freqfm_jax.evaluation.pipeline.run` under the guidance its variant's config
-sets (freqfm: stb, temporal: none, ...; flow.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm
+sets (freqfm: stb, temporal: none, ...; config.VARIANT_SWITCHES) into eval_<guidance>/; the freqfm
 policy is also evaluated with standard CFG at the same lambda0 (eval_cfg/) for the jerk table.
 Variants that train identical weights share one policy: no_budget (FreqFM sampled with standard
 CFG) reads freqfm's runs/freqfm_<backbone>_s<seed>/, trained there if no earlier command did.

@@ -125,7 +125,7 @@ def _distinct(flag, text, kind, what):
 
 
 def _scales(flag, text, default):
-    """A --sweep grid: distinct numbers (their ranges: agents.check_guidance_scales)."""
+    """A --sweep grid: distinct numbers (their ranges: sampling.Guidance)."""
     if text is None:
         return [float(x) for x in default]
     return _distinct(flag, text, float, "numbers")
@@ -139,13 +139,13 @@ def _sweep_grids(args):
         return None
     sweep = {"lambda0s": _scales("--lambda0s", args.lambda0s, DEFAULT_LAMBDA0S),
              "betas": _scales("--betas", args.betas, DEFAULT_BETAS)}
-    from freqfm_jax.evaluation import agents
+    from freqfm_jax import sampling
 
     try:
         for lam in sweep["lambda0s"]:
-            agents.check_guidance_scales(lam, 0.0)
+            sampling.Guidance(lambda0=lam)
         for beta in sweep["betas"]:
-            agents.check_guidance_scales(0.0, beta)
+            sampling.Guidance(beta=beta)
     except ValueError as e:
         raise UsageError(f"--lambda0s / --betas: {e}") from None
     return sweep
