@@ -25,13 +25,14 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from bench import jax_compat  # noqa: F401  (before flax)
 import jax
 from bench import common
-from bench.train_step import load_config
+from freqfm_jax import config as config_lib
+from freqfm_jax import sampling
 
 
 def untrained_bundle(workdir: str) -> str:
     from freqfm_jax.train import loop
 
-    cfg = load_config("configs/libero.py", "freqfm")
+    cfg = config_lib.load("configs/libero.py", "freqfm")
     cfg.data.dir = os.path.join(workdir, "data")
     cfg.data.generator = "synthetic"
     cfg.data.name = "libero_mjx_synthetic"
@@ -45,7 +46,7 @@ def untrained_bundle(workdir: str) -> str:
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--guidance", default="stb", choices=["none", "cfg", "stb"])
+    p.add_argument("--guidance", default="stb", choices=sampling.GUIDANCES)
     p.add_argument("--bundle", default=None)
     p.add_argument("--compile_cache", default="",
                    help="JAX persistent compilation cache directory ('' : off, a cold run)")

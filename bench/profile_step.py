@@ -19,7 +19,8 @@ import numpy as np
 from flax import nnx
 
 from bench import common
-from bench.train_step import load_config, random_batch
+from bench.train_step import random_batch
+from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment, flow
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
@@ -37,7 +38,7 @@ def main():
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--out", default="/tmp/freqfm_trace")
     args = p.parse_args()
-    cfg = load_config(args.config, f"{args.variant},{args.backbone},{args.preset}", args.set)
+    cfg = config_lib.load(args.config, f"{args.variant},{args.backbone},{args.preset}", args.set)
     tokenizer = Tokenizer.load()
     mesh = sharding.make_mesh(cfg.train)
     model = loop.build_model(cfg, tokenizer, 0)
@@ -51,7 +52,7 @@ def main():
     state = jax.device_put(state, step_lib.state_shardings(mesh, state))
     power = jnp.ones((cfg.data.horizon, embodiment.ACTION_DIM), jnp.float32)
     batch = random_batch(cfg, tokenizer.vocab_size, args.batch, np.random.default_rng(0))
-    batch = jax.device_put({k: v[None] for k, v in batch.items()},  # one update per call
+    batch = jax.device_put(jax.tree.map(lambda v: v[None], batch),  # one update per call
                            sharding.batch_sharding(mesh))
     for _ in range(5):
         state, m = step_fn(state, batch, power)

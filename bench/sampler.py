@@ -19,8 +19,9 @@ import numpy as np
 from flax import nnx
 
 from bench import common
-from bench.train_step import load_config, random_batch
-from freqfm_jax import embodiment, flow, spectrum
+from bench.train_step import random_batch
+from freqfm_jax import config as config_lib
+from freqfm_jax import embodiment, flow, sampling, spectrum
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.policy import sample_actions
 from freqfm_jax.train import loop
@@ -45,7 +46,7 @@ def main():
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--set", action="append", default=[], help="group.field=value override")
     args = p.parse_args()
-    cfg = load_config(args.config, f"freqfm,{args.backbone}", args.set)
+    cfg = config_lib.load(args.config, f"freqfm,{args.backbone}", args.set)
     tokenizer = Tokenizer.load()
     model = loop.build_model(cfg, tokenizer, 0)
     graphdef, model_state = nnx.split(model)
@@ -54,8 +55,8 @@ def main():
     rows, times = [], {}
     for batch in (args.batch, 1):
         obs = random_batch(cfg, tokenizer.vocab_size, batch, np.random.default_rng(0))
-        obs = {k: jnp.asarray(v) for k, v in obs.items() if k != "actions"}
-        for guidance in ("none", "cfg", "stb"):
+        obs = jax.tree.map(jnp.asarray, obs.observation)
+        for guidance in sampling.GUIDANCES:
             if batch == 1 and guidance == "cfg":
                 continue
             fn = jax.jit(lambda s, o, r, lam, b, g=guidance: sample_actions(

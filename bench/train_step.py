@@ -18,7 +18,6 @@ to XLA's plan for the step (per device).
 """
 import argparse
 import gc
-import importlib.util
 import os
 import sys
 import time
@@ -36,37 +35,31 @@ import numpy as np
 
 from bench import common
 from freqfm_jax import config as config_lib
+from freqfm_jax import data as data_lib
 from freqfm_jax import embodiment, flow
+from freqfm_jax.observation import Observation
 from freqfm_jax.model import flops_per_sample, ModelConfig
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
 
 
-def load_config(path, arg, sets=()):
-    """The config of `path:arg` with `--set group.field=value` overrides applied."""
-    spec = importlib.util.spec_from_file_location("cfg", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    cfg = module.get_config(arg)
-    for item in sets:
-        field, value = item.split("=", 1)
-        group, name = field.split(".")
-        cfg[group][name] = type(cfg[group][name])(value)
-    return cfg
+def variant_config(args, variant):
+    """The benchmarked config of `variant`: --config at --backbone and --preset, with --set."""
+    return config_lib.load(args.config, f"{variant},{args.backbone},{args.preset}", args.set)
 
 
-def random_batch(cfg, vocab_size, batch, rng):
+def random_batch(cfg, vocab_size, batch, rng) -> data_lib.Batch:
+    """A training Batch of random values of the real shapes (some padding, 70% objects)."""
     H, D = cfg.data.horizon, embodiment.ACTION_DIM
     obj = rng.normal(size=(batch, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES))
     obj[..., embodiment.OBJECT_PRESENT_COLUMN] = rng.random((batch, embodiment.MAX_OBJECTS)) < 0.7
-    return {
-        "tokens": rng.integers(2, vocab_size, (batch, cfg.data.max_tokens)).astype(np.int32),
-        "token_mask": np.arange(cfg.data.max_tokens)[None] < rng.integers(6, cfg.data.max_tokens,
-                                                                          (batch, 1)),
-        "state": rng.normal(size=(batch, embodiment.STATE_DIM)).astype(np.float32),
-        "object_state": obj.astype(np.float32),
-        "actions": rng.uniform(-1, 1, (batch, H, D)).astype(np.float32),
-    }
+    observation = Observation(
+        tokens=rng.integers(2, vocab_size, (batch, cfg.data.max_tokens)).astype(np.int32),
+        token_mask=np.arange(cfg.data.max_tokens)[None] < rng.integers(6, cfg.data.max_tokens,
+                                                                       (batch, 1)),
+        state=rng.normal(size=(batch, embodiment.STATE_DIM)).astype(np.float32),
+        object_state=obj.astype(np.float32))
+    return data_lib.Batch(observation, rng.uniform(-1, 1, (batch, H, D)).astype(np.float32))
 
 
 def peak_memory_gib(devices):
@@ -78,7 +71,7 @@ def peak_memory_gib(devices):
 
 def bench_variant(variant, args, steps, devices=0):
     """One variant's timing on the first `devices` local devices (0: all of them)."""
-    cfg = load_config(args.config, f"{variant},{args.backbone},{args.preset}", args.set)
+    cfg = variant_config(args, variant)
     cfg.train.devices = devices
     if args.fsdp:
         cfg.train.mesh_fsdp = devices or len(jax.devices())
@@ -111,7 +104,7 @@ def bench_variant(variant, args, steps, devices=0):
 
     def stacked_batch():  # [k, B, ...]: the batches of k updates
         flat = random_batch(cfg, tokenizer.vocab_size, k * batch, rng)
-        return {key: v.reshape((k, batch) + v.shape[1:]) for key, v in flat.items()}
+        return jax.tree.map(lambda v: v.reshape((k, batch) + v.shape[1:]), flat)
     batches = [jax.device_put(stacked_batch(), sharding.batch_sharding(mesh))
                for _ in range(4)]
     compiled = step_fn.lower(state, batches[0], power).compile()
@@ -150,7 +143,7 @@ def bench_variant(variant, args, steps, devices=0):
             "planned_gib": planned_gib, "peak_gib": peak_memory_gib(used)}
 
 
-def main():
+def parse_args(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--config", default="configs/libero.py")
     p.add_argument("--batch", type=int, default=256)
@@ -166,7 +159,7 @@ def main():
                    help="updates per jitted call (0: the config's train.steps_per_call)")
     p.add_argument("--windows", type=int, default=5, help="timed windows (median reported)")
     p.add_argument("--warmup", type=int, default=5, help="untimed calls after the first")
-    p.add_argument("--set", action="append", default=[], help="group.field=value override")
+    p.add_argument("--set", action="append", default=[], help="group.field=value override (freqfm_jax.config.load)")
     p.add_argument("--devices", default="",
                    help="comma-separated device counts, each run on the first n local devices "
                         "(empty: one run on all of them)")
@@ -175,7 +168,11 @@ def main():
                         "0: --batch for every count")
     p.add_argument("--fsdp", action="store_true",
                    help="shard parameters over all devices of each run (train.mesh_fsdp)")
-    args = p.parse_args()
+    return p.parse_args(argv)
+
+
+def main():
+    args = parse_args()
     variants = [v for v in args.variants.split(",") if v]
     counts = [int(n) for n in args.devices.split(",") if n] or [0]
     results = []

@@ -1,15 +1,35 @@
 """The one documented schema of an experiment config, and its validation.
 
 Every field is defined and documented here once; `configs/*.py` only override values. `validate`
-runs before anything is compiled and names the offending field in its error.
+runs before anything is compiled and names the offending field in its error; `load` reads a
+config file with command-line overrides, for every entry point.
 """
-import math
+import ast
+import importlib.util
+import os
 
 import ml_collections
 
 from freqfm_jax import embodiment
+from freqfm_jax import flow
+from freqfm_jax import sampling
+from freqfm_jax import spectrum
+from freqfm_jax.model import action_expert
+from freqfm_jax.sim import tasks as tasks_lib
 
-VARIANTS = ("freqfm", "temporal", "time_components", "no_source", "no_objective", "no_budget")
+# The named variants: each fixes the three FreqFM stages (flow.coords / source / objective) and
+# the guidance. `time_components` is the paper's time-domain control: time coordinates with the
+# per-timestep counterparts of all three stages (power_time for P).
+VARIANT_SWITCHES: dict[str, dict] = {
+    "freqfm": dict(coords="dct", source="matched", objective="adaptive", guidance="stb"),
+    "temporal": dict(coords="time", source="white", objective="mse", guidance="none"),
+    "time_components": dict(coords="time", source="matched", objective="adaptive",
+                            guidance="stb"),
+    "no_source": dict(coords="dct", source="white", objective="adaptive", guidance="stb"),
+    "no_objective": dict(coords="dct", source="matched", objective="mse", guidance="stb"),
+    "no_budget": dict(coords="dct", source="matched", objective="adaptive", guidance="cfg"),
+}
+VARIANTS = tuple(VARIANT_SWITCHES)
 
 # Named model sizes: values of the model.* shape fields (documented in default_config), selected
 # by configs/libero.py:VARIANT,BACKBONE,SIZE (`apply_model_preset`). The prefix (condition) stream
@@ -36,7 +56,7 @@ MODEL_PRESET_DEFAULT = "small"
 def default_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0  # one seed drives init, data order, dropout and evaluation keys (folded per use)
-    c.variant = "freqfm"  # a name from VARIANTS; sets flow.* and sampling.guidance (see flow.py)
+    c.variant = "freqfm"  # a name from VARIANTS; sets flow.* and sampling.guidance (apply_variant)
     c.resume = False  # continue the identical run from the latest checkpoint in train.workdir
 
     c.data = ml_collections.ConfigDict()
@@ -74,7 +94,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.model.remat = "none"
 
     c.flow = ml_collections.ConfigDict()
-    # The switches of DESIGN.md section 3; `variant` fills them in (flow.VARIANT_SWITCHES).
+    # The switches of DESIGN.md section 3; `variant` fills them in (VARIANT_SWITCHES).
     c.flow.coords = "dct"  # "dct" (frequency coordinates on smooth dims) or "time"
     c.flow.source = "matched"  # "matched" (sqrt(P) eps, eq. colored_source) or "white"
     c.flow.objective = "adaptive"  # "adaptive" (eq. adaptive_loss) or "mse"
@@ -141,6 +161,22 @@ def apply_model_preset(cfg, name: str) -> None:
         cfg.model[field] = value
 
 
+def apply_variant(config, variant: str | None = None):
+    """Writes VARIANT_SWITCHES[variant] into config.flow.{coords, source, objective} and
+    config.sampling.guidance (variant defaults to config.variant; if given, config.variant is set
+    too). Mutates and returns `config` (an ml_collections ConfigDict of default_config())."""
+    name = config.variant if variant is None else variant
+    if name not in VARIANT_SWITCHES:
+        raise ValueError(f"variant {name!r} is not one of {VARIANTS}")
+    switches = VARIANT_SWITCHES[name]
+    config.variant = name
+    config.flow.coords = switches["coords"]
+    config.flow.source = switches["source"]
+    config.flow.objective = switches["objective"]
+    config.sampling.guidance = switches["guidance"]
+    return config
+
+
 def _fail(field, msg):
     raise ValueError(f"config field '{field}': {msg}")
 
@@ -168,21 +204,21 @@ def validate(cfg) -> None:
     """Raises ValueError naming the first unknown or invalid field. Cheap: no JAX work."""
     _check_keys(cfg, default_config())
     _one_of(cfg, "variant", VARIANTS)
-    _one_of(cfg, "data.normalization", ("quantile", "zscore"))
+    _one_of(cfg, "data.normalization", spectrum.NORMALIZATIONS)
     _one_of(cfg, "data.generator", ("mjx", "synthetic"))
-    _one_of(cfg, "model.backbone", ("pi0", "pi05"))
-    _one_of(cfg, "model.compute_dtype", ("bfloat16", "float32"))
-    _one_of(cfg, "model.remat", ("none", "dots", "full"))
-    _one_of(cfg, "flow.coords", ("dct", "time"))
-    _one_of(cfg, "flow.source", ("matched", "white"))
-    _one_of(cfg, "flow.objective", ("adaptive", "mse"))
-    _one_of(cfg, "flow.time_sampling", ("beta", "uniform"))
-    _one_of(cfg, "sampling.guidance", ("none", "cfg", "stb"))
+    _one_of(cfg, "model.backbone", action_expert.BACKBONES)
+    _one_of(cfg, "model.compute_dtype", action_expert.COMPUTE_DTYPES)
+    _one_of(cfg, "model.remat", tuple(action_expert.REMAT_POLICIES))
+    _one_of(cfg, "flow.coords", flow.COORDS)
+    _one_of(cfg, "flow.source", flow.SOURCES)
+    _one_of(cfg, "flow.objective", flow.OBJECTIVES)
+    _one_of(cfg, "flow.time_sampling", flow.TIME_SAMPLINGS)
+    _validate_sampling(cfg)
     if cfg.data.horizon < 2:
         _fail("data.horizon", f"H must be >= 2 for a DCT along the horizon, got {cfg.data.horizon}")
     for field in ("data.batch_size", "data.max_tokens", "model.depth", "model.num_heads",
                   "model.head_dim", "model.width", "model.mlp_dim", "model.expert_width",
-                  "model.expert_mlp_dim", "sampling.num_steps", "train.steps", "train.log_every",
+                  "model.expert_mlp_dim", "train.steps", "train.log_every",
                   "train.steps_per_call", "train.ckpt_every", "train.keep_checkpoints",
                   "data.demos_per_task"):
         group, name = field.split(".")
@@ -200,10 +236,6 @@ def validate(cfg) -> None:
         _fail("flow.p_drop", f"must lie in [0, 1), got {cfg.flow.p_drop}")
     if not cfg.flow.eps > 0:
         _fail("flow.eps", f"must be > 0, got {cfg.flow.eps}")
-    if cfg.sampling.lambda0 < 0:
-        _fail("sampling.lambda0", f"lambda0 must be >= 0, got {cfg.sampling.lambda0}")
-    if cfg.sampling.beta < 0 or math.isnan(cfg.sampling.beta):
-        _fail("sampling.beta", f"beta must be >= 0 (inf is standard CFG), got {cfg.sampling.beta}")
     if not 0.0 <= cfg.optim.ema_decay < 1.0:
         _fail("optim.ema_decay", f"must lie in [0, 1), got {cfg.optim.ema_decay}")
     if cfg.optim.lr <= 0:
@@ -211,8 +243,8 @@ def validate(cfg) -> None:
     if cfg.optim.warmup_steps < 0:
         _fail("optim.warmup_steps", f"must be >= 0, got {cfg.optim.warmup_steps}")
     for suite in cfg.data.suites:
-        if suite not in ("spatial", "goal"):
-            _fail("data.suites", f"unknown suite {suite!r} (built: spatial, goal)")
+        if suite not in tasks_lib.SUITES:
+            _fail("data.suites", f"unknown suite {suite!r} (built: {', '.join(tasks_lib.SUITES)})")
     _validate_eval(cfg)
     if int(cfg.train.devices) < 0:
         _fail("train.devices", f"must be >= 0 (0: all devices), got {cfg.train.devices}")
@@ -220,13 +252,23 @@ def validate(cfg) -> None:
         _fail("embodiment.SMOOTH_DIMS", "smooth mask length differs from ACTION_DIM")
 
 
+def _validate_sampling(cfg) -> None:
+    """The sampling group is a sampling.Guidance: its checks, reported field by field."""
+    for field, name in (("guidance", "kind"), ("lambda0", "lambda0"), ("beta", "beta"),
+                        ("num_steps", "num_steps")):
+        try:
+            sampling.Guidance(**{name: cfg.sampling[field]})
+        except ValueError as e:
+            _fail(f"sampling.{field}", str(e))
+
+
 def _validate_eval(cfg) -> None:
     e = cfg.eval
     if int(e.every) < 0:
         _fail("eval.every", f"must be >= 0 (0: off), got {e.every}")
     for suite in e.suites:
-        if suite not in ("spatial", "goal"):
-            _fail("eval.suites", f"unknown suite {suite!r} (built: spatial, goal)")
+        if suite not in tasks_lib.SUITES:
+            _fail("eval.suites", f"unknown suite {suite!r} (built: {', '.join(tasks_lib.SUITES)})")
     if not e.suites and not e.tasks:
         _fail("eval.suites", "select at least one suite (or eval.tasks)")
     for t in e.tasks:
@@ -239,7 +281,116 @@ def _validate_eval(cfg) -> None:
     if e.final_episodes and not cfg.train.export:
         _fail("eval.final_episodes", "the final evaluation reads the exported bundle; set "
               "train.export=True or eval.final_episodes=0")
-    _one_of(cfg, "eval.split", ("validation", "test"))
-    _one_of(cfg, "eval.guidance", ("", "none", "cfg", "stb"))
+    _one_of(cfg, "eval.split", tasks_lib.SPLITS)
+    _one_of(cfg, "eval.guidance", ("",) + sampling.GUIDANCES)
     if int(e.max_steps) < 0:
         _fail("eval.max_steps", f"must be >= 0 (0: the registry's), got {e.max_steps}")
+
+
+class OverrideError(ValueError):
+    """A bad "field=value" override. The message starts with the field, so that a command line
+    can prefix its own flag (`--set`, `--config.`)."""
+
+
+_TRUE, _FALSE = ("true", "t", "yes", "1"), ("false", "f", "no", "0")
+# Relative config paths not found in the working directory are looked up here, so that scripts
+# run from anywhere find configs/.
+_REPOSITORY = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load(path: str, arg: str | None = None, overrides=()) -> ml_collections.ConfigDict:
+    """The validated, locked config of a config file's `get_config(arg)` with `overrides`.
+
+    `path` is a file defining `get_config`, or `FILE:ARG` as on train.py's command line (then
+    `arg` must be None); without an argument `get_config()` is called with none. Each override
+    is "group.field=value", typed like the field's current value: bools take true/false, t/f,
+    yes/no, 1/0 (any case; "False" is False), ints and floats their literals (inf, nan), strings
+    the text as given, tuples a Python literal or a comma list ("0,4" -> (0, 4), "spatial,goal"
+    -> ("spatial", "goal"), "" -> ()). Overrides apply in order, the last one of a field wins.
+    Raises OverrideError for an unknown field or an unparsable value, ValueError for a missing
+    file or an invalid config (`validate`)."""
+    if ":" in path:
+        if arg is not None:
+            raise ValueError(f"config {path!r}: an argument both after ':' and as arg={arg!r}")
+        path, arg = path.split(":", 1)
+    module = _config_module(path)
+    cfg = module.get_config() if arg is None else module.get_config(arg)
+    for item in overrides:
+        field, sep, text = item.partition("=")
+        field = field.strip()
+        if not sep or not field:
+            raise OverrideError(f"expected FIELD=VALUE, got {item!r}")
+        group, name = _field_group(cfg, field)
+        value = parse_value(field, text, group[name])
+        try:
+            group[name] = value
+        except TypeError as e:
+            raise OverrideError(f"{field}={text}: {e}") from None
+    validate(cfg)
+    cfg.lock()  # fields can change, none can be added (a misspelt name fails)
+    return cfg
+
+
+def _config_module(path):
+    """The config file as a module of its own (as ml_collections' config_flags loads it)."""
+    full = os.path.abspath(path)
+    if not os.path.exists(full) and not os.path.isabs(path):
+        full = os.path.join(_REPOSITORY, path)
+    if not os.path.isfile(full):
+        raise ValueError(f"config file {path!r}: no such file")
+    name = "_config_" + os.path.splitext(os.path.basename(full))[0]
+    spec = importlib.util.spec_from_file_location(name, full)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ValueError(f"config file {path!r} defines no get_config(arg)")
+    return module
+
+
+def _field_group(cfg, field):
+    """(the group holding `field`, the field's name in it); OverrideError unless it is a value."""
+    *path, name = field.split(".")
+    group = cfg
+    for part in path:
+        group = group.get(part) if isinstance(group, ml_collections.ConfigDict) else None
+    if isinstance(group, ml_collections.ConfigDict) and isinstance(
+            group.get(name), ml_collections.ConfigDict):
+        raise OverrideError(f"{field}: a group of fields, not a value; set one of its fields "
+                            f"({', '.join(sorted(group[name].keys()))})")
+    if not isinstance(group, ml_collections.ConfigDict) or name not in group:
+        where = ""
+        if isinstance(group, ml_collections.ConfigDict):
+            where = f"; {'.'.join(path) or 'the top level'} has {', '.join(sorted(group.keys()))}"
+        raise OverrideError(f"{field}: unknown config field{where} (fields are documented in "
+                            "freqfm_jax/config.py)")
+    return group, name
+
+
+def parse_value(field: str, text: str, old):
+    """Override text -> a value of the type of the field's current value `old`."""
+    try:
+        if isinstance(old, bool):  # before int: bool is an int
+            if text.strip().lower() in _TRUE:
+                return True
+            if text.strip().lower() in _FALSE:
+                return False
+            raise ValueError(f"expected true or false, got {text!r}")
+        if isinstance(old, tuple):
+            try:
+                value = ast.literal_eval(text)
+            except (ValueError, SyntaxError):
+                value = text
+            if isinstance(value, (list, tuple)):
+                return tuple(value)
+            if isinstance(value, str):
+                return tuple(s.strip() for s in value.split(",") if s.strip())
+            return (value,)
+        if isinstance(old, int):
+            return int(text)
+        if isinstance(old, float):
+            return float(text)
+        if isinstance(old, str):
+            return text
+    except ValueError as e:
+        raise OverrideError(f"{field}={text}: {e}") from None
+    raise OverrideError(f"{field}: a {type(old).__name__} field cannot be set from text")

@@ -10,16 +10,17 @@ import pytest
 from flax import struct
 
 from configs import debug
+from freqfm_jax import experiment
 from freqfm_jax.evaluation import agents, metrics, pipeline, report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
+from freqfm_jax.observation import Observation
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import experts
 from freqfm_jax.sim import rollout as sim_rollout
 from freqfm_jax.sim import tasks
 from freqfm_jax.sim.agent import Agent
 from freqfm_jax.train import logging as log_lib
-from freqfm_jax.train import loop
 
 SHORT = 100  # agent steps per episode on the CPU (the spatial experts finish within it)
 
@@ -184,8 +185,8 @@ def test_replan_every_5_executes_the_first_5_actions():
     def fake_sampler(params, obs, rngs):
         # chunk[h] = 100 * (the step it was sampled at, read from obs state[0]) + h
         h = jnp.arange(horizon, dtype=jnp.float32)[None, :, None]
-        return jnp.broadcast_to(100 * obs["state"][:, :1, None] + h, (obs["state"].shape[0],
-                                                                      horizon, 7))
+        assert isinstance(obs, Observation)
+        return jnp.broadcast_to(100 * obs.state[:, :1, None] + h, (obs.state.shape[0], horizon, 7))
 
     tokens, mask = np.zeros((len(tasks.TASKS), 4), np.int32), np.ones((len(tasks.TASKS), 4), bool)
     agent = agents.chunk_agent(fake_sampler, (), tokens, mask, horizon, replan_every=5)
@@ -218,6 +219,10 @@ def test_bad_selections_fail_before_compiling(tmp_path):
         pipeline.run(missing, beta=-1.0)
     with pytest.raises(ValueError, match="lambda0"):
         pipeline.run(missing, lambda0=-0.5)
+    with pytest.raises(ValueError, match="guidance"):
+        pipeline.run(missing, guidance="pid")
+    with pytest.raises(ValueError, match="num_steps"):
+        pipeline.run(missing, num_steps=0)
     with pytest.raises(ValueError, match="episodes"):
         pipeline.run(missing, episodes=0)
     with pytest.raises(ValueError, match="split"):
@@ -229,6 +234,18 @@ def test_bad_selections_fail_before_compiling(tmp_path):
     from freqfm_jax import config as config_lib
     with pytest.raises(ValueError, match="eval.suites"):
         config_lib.validate(cfg)
+
+
+def test_an_experiment_checks_its_selections_before_training(tmp_path):
+    cfg = debug.get_config()
+    cfg.data.dir = str(tmp_path / "data")
+    cfg.train.workdir = str(tmp_path / "run")
+    cfg.eval.tasks = (99,)  # past the registry: only the registry knows
+    for every, final in ((0, 2), (5, 0)):  # the final test evaluation's, the evaluator's
+        cfg.eval.every, cfg.eval.final_episodes = every, final
+        with pytest.raises(ValueError, match="task_id must be in"):
+            experiment.run(cfg)
+    assert not os.listdir(tmp_path)  # no dataset built, no workdir
 
 
 # --- real MJX rollouts (one env per scene, shared) -------------------------------------------
@@ -279,7 +296,7 @@ def trained_with_eval(tmp_path_factory):
     cfg.eval.episodes_per_task = 2
     cfg.eval.max_steps = 10
     cfg.eval.final_episodes = 2
-    return cfg, loop.train(cfg)
+    return cfg, experiment.run(cfg)
 
 
 @pytest.mark.slow

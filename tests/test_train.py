@@ -9,11 +9,16 @@ import time
 import jax
 import numpy as np
 import pytest
+from flax import nnx
 
 from configs import debug
 from freqfm_jax import config as config_lib
 from freqfm_jax import data as data_lib
+from freqfm_jax import embodiment
 from freqfm_jax import policy as policy_lib
+from freqfm_jax import sampling
+from freqfm_jax.model import make_velocity_fn
+from freqfm_jax.observation import Observation
 from freqfm_jax.train import logging as log_lib
 from freqfm_jax.train import loop
 from freqfm_jax.train import sharding as sharding_lib
@@ -86,6 +91,22 @@ def test_exported_policy_samples(trained):
     for guidance in ("none", "cfg"):
         a = np.asarray(policy.sample(obs, jax.random.key(0), guidance=guidance))
         assert a.shape == a1.shape and np.all(np.isfinite(a))
+    with pytest.raises(ValueError, match="lambda0"):
+        policy.sample(obs, jax.random.key(0), lambda0=-1.0)
+    # The sampler returns normalised chunks; the policy un-normalises them with its statistics.
+    prepared = policy.prepare(obs)
+    assert isinstance(prepared, Observation) and prepared.tokens.shape == (3, cfg.data.max_tokens)
+    stats, g = policy.stats, policy.guidance
+    normalised = prepared._replace(state=stats.state.normalize(prepared.state, stats.normalization))
+    model = nnx.merge(policy.graphdef, policy.model_state)
+    power = stats.coordinate_power(policy.spec.coords)
+    chunk = sampling.sample_chunk(
+        make_velocity_fn(model, normalised, guided=True), jax.random.key(0), 3,
+        horizon=cfg.data.horizon, action_dim=7, power=power, spec=policy.spec,
+        smooth_mask=embodiment.SMOOTH_DIMS, guidance=g.kind, lambda0=g.lambda0, beta=g.beta,
+        num_steps=g.num_steps)
+    np.testing.assert_allclose(stats.action.unnormalize(np.asarray(chunk), stats.normalization),
+                               a1, rtol=1e-4, atol=1e-5)
 
 
 def test_resume_refuses_a_different_model(trained):
@@ -101,6 +122,32 @@ def test_existing_workdir_needs_resume(trained):
     cfg, _ = trained
     with pytest.raises(ValueError, match="resume"):
         loop.train(cfg)
+
+
+def test_training_calls_the_evaluator_it_is_handed(trained, tmp_path):
+    """make_evaluator runs once, before the first step, with the run's model and statistics; its
+    evaluate(ema_model_state) runs every eval.every steps and its metrics join the log."""
+    reference_cfg, _ = trained
+    cfg = small_config(str(tmp_path))
+    cfg.data.dir = reference_cfg.data.dir
+    cfg.eval.every = 2 * LOG_EVERY
+    made, seen = [], []
+
+    def make_evaluator(graphdef, stats, tokenizer):
+        made.append((graphdef, stats, tokenizer.vocab_size))
+        return lambda model_state: seen.append(model_state) or {"eval/calls": len(seen)}
+
+    loop.train(cfg, make_evaluator)
+    assert len(made) == 1 and made[0][1].horizon == cfg.data.horizon
+    assert len(seen) == STEPS // cfg.eval.every
+    records = log_lib.read_metrics(cfg.train.workdir)
+    assert [(r["step"], r.get("eval/calls")) for r in records] == [
+        (10, None), (20, 1), (30, None), (40, 2), (50, None), (60, 3)]
+    unhanded = small_config(str(tmp_path), name="no_evaluator")
+    unhanded.eval.every = LOG_EVERY
+    with pytest.raises(ValueError, match="eval.every"):  # asked to evaluate, handed nothing
+        loop.train(unhanded)
+    assert not os.path.exists(unhanded.train.workdir)
 
 
 def test_missing_dataset_fails_fast(tmp_path):
@@ -246,7 +293,7 @@ def test_next_batches_stacks_the_next_batches_in_order(trained):
     sampler.load_state_dict({"position": 0})
     for i in range(3):
         one = sampler.next_batch()
-        for key, value in one.items():
-            np.testing.assert_array_equal(stacked[key][i], value)
+        for s, value in zip(jax.tree.leaves(stacked), jax.tree.leaves(one), strict=True):
+            np.testing.assert_array_equal(s[i], value)
     with pytest.raises(ValueError, match="positive int"):
         sampler.next_batches(0)
