@@ -45,8 +45,9 @@ from freqfm_jax.sim import tasks as tasks_lib
 NUM_WAIT_STEPS = 10  # openpi's num_steps_wait
 NOOP_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # zero delta pose, gripper open
 REPLAN_EVERY = 5  # openpi's replan_steps
-# XLA options for the rollout programs alone, by backend (`compiler_options`): LLVM's expensive
-# passes cut an evaluation program's GPU compile without slowing its run (docs/decisions.md).
+# XLA options for the rollout programs alone, by backend (`compiler_options`): without LLVM's
+# expensive passes an evaluation program's GPU compile is shorter and its run no slower
+# (docs/decisions.md).
 COMPILER_OPTIONS = {"gpu": {"xla_llvm_disable_expensive_passes": True}}
 
 
