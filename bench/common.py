@@ -1,8 +1,11 @@
 """Timing helpers shared by the benchmarks: warm up, then the median of repeated timed runs."""
+import json
 import statistics
 import time
 
 import jax
+
+from freqfm_jax import provenance
 
 # Dense bf16 tensor-core peaks by the vendors' datasheets (TFLOP/s), for MFU.
 BF16_PEAK_TFLOPS = {"H100": 989.0, "H200": 989.0}
@@ -21,6 +24,12 @@ def bf16_peak() -> float:
     return float("nan")
 
 
+def write_json(path, record: dict):
+    """A benchmark's figures as JSON, with the provenance record under "provenance"."""
+    with open(path, "w") as f:
+        json.dump({**record, "provenance": provenance.record()}, f, indent=1)
+
+
 def time_fn(fn, *args, warmup=3, repeats=20):
     """Median wall time (s) of fn(*args), synchronising on its outputs."""
     for _ in range(warmup):
@@ -34,7 +43,10 @@ def time_fn(fn, *args, warmup=3, repeats=20):
 
 
 def print_table(title, header, rows):
+    """A markdown table under its title and the line of versions and device it was measured on
+    (figures compare only within one such line)."""
     print(f"\n{title}")
+    print(f"({provenance.describe()})")
     print("| " + " | ".join(header) + " |")
     print("|" + "|".join("---" for _ in header) + "|")
     for row in rows:
@@ -46,7 +58,6 @@ def trace_events(trace_dir, device: bool):
     directory): those of GPU processes (device=True) or of host processes (device=False)."""
     import glob
     import gzip
-    import json
     import os
 
     files = glob.glob(os.path.join(trace_dir, "**", "*.trace.json.gz"), recursive=True)

@@ -11,7 +11,6 @@ differ only in how XLA splits the batch and its reductions, so the curves agree 
 at first; over many steps the rounding grows as in any two runs of different reduction order.
 """
 import argparse
-import json
 import os
 import sys
 
@@ -98,8 +97,7 @@ def main():
                "loss_one": b.tolist(), "max_relative_difference": float(rel.max()),
                "first_step_relative_difference": float(rel[0]),
                "final_loss_ratio": float(a[-1] / b[-1])}
-    with open(os.path.join(args.out, "loss_match.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    common.write_json(os.path.join(args.out, "loss_match.json"), summary)
     print(f"\nmax relative difference {rel.max():.1e} (first logged step {rel[0]:.1e}); "
           f"final loss {a[-1]:.5f} on {n} devices, {b[-1]:.5f} on 1")
 

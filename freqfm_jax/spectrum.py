@@ -341,11 +341,9 @@ def compute_stats(batches, smooth_mask, normalization: str, horizon: int, *,
 def plot_spectrum(stats: DatasetStats, path, title: str = "Action spectrum") -> None:
     """The paper's Figure 1 as a PNG: top, log10 P[k, d] / max P over smooth dims (dynamic range in
     decades in the title); bottom, the aggregate P_k / P_0 with P_k = Σ_{smooth d} P[k, d]."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError as e:  # pragma: no cover
-        raise ImportError("plot_spectrum needs matplotlib: pip install 'freqfm-jax[plot]'") from e
+    # Imported here: only the plots need matplotlib, and it is slow to import.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     p = stats.power_freq[:, stats.smooth_mask]
     if p.size == 0:
         raise ValueError("stats.smooth_mask selects no dims: nothing to plot")

@@ -7,6 +7,7 @@ mistake for a complete one.
 """
 from __future__ import annotations
 
+import contextlib
 import itertools
 import os
 import re
@@ -63,6 +64,14 @@ class LiberoMjxBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
             builder=self, features=schema.episode_features(), disable_shuffling=True,
             description="LIBERO-like robot demonstrations in the RLDS layout (freqfm_jax).")
 
+    # TFDS prints where it prepares the dataset, the temporary directory that write_dataset moves
+    # away afterwards; write_dataset's return value is where it lands.
+    def _log_download_bytes(self):
+        pass
+
+    def _log_download_done(self):
+        pass
+
     def _split_generators(self, dl_manager):
         del dl_manager
         return {self._split: self._generate_examples()}
@@ -70,6 +79,17 @@ class LiberoMjxBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     def _generate_examples(self) -> Iterator[tuple[int, dict]]:
         for index, episode in enumerate(self._episodes):
             yield index, episode
+
+
+@contextlib.contextmanager
+def _tfds_progress_bars_off():
+    """TFDS's bars name its temporary shard files; writing is short next to making episodes."""
+    shown = tfds.core.utils.tqdm_utils._active  # no public getter; restored as it was
+    tfds.display_progress_bar(False)
+    try:
+        yield
+    finally:
+        tfds.display_progress_bar(shown)
 
 
 def _builder_class(name: str) -> type:
@@ -214,9 +234,10 @@ def write_dataset(episodes: Iterable[dict], data_dir: str, name: str = schema.DA
         builder = _builder_class(name)(
             episodes=itertools.chain([first], iterator), split=split, data_dir=tmp_dir,
             file_format=schema.FILE_FORMAT)
-        builder.download_and_prepare(
-            download_dir=os.path.join(tmp_dir, "downloads"),
-            download_config=tfds.download.DownloadConfig(try_download_gcs=False))
+        with _tfds_progress_bars_off():
+            builder.download_and_prepare(
+                download_dir=os.path.join(tmp_dir, "downloads"),
+                download_config=tfds.download.DownloadConfig(try_download_gcs=False))
         written = dataset_path(tmp_dir, name)
         os.makedirs(os.path.dirname(final_path), exist_ok=True)
         if os.path.exists(final_path):

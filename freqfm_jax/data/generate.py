@@ -7,7 +7,8 @@ Per scene, batches of (task, demo seed) run through one compiled rollout
 no-op steps are dropped as OpenVLA did for LIBERO (|translation, rotation| ~ 0 and the same
 gripper command as the previous kept step), and failed seeds are replaced by fresh demo seeds
 until every task has `demos_per_task` demonstrations. The expert's success rate per task before
-filtering is printed and written to <data_dir>/<name>/expert_success.json.
+filtering is printed and written to <data_dir>/<name>/expert_success.json, the versions and
+device that produced it to provenance.json beside it.
 """
 from __future__ import annotations
 
@@ -18,6 +19,7 @@ import time
 
 import numpy as np
 
+from freqfm_jax import provenance
 from freqfm_jax.data import builder, schema
 
 ACCELERATOR_BATCH = 1024  # envs per expert rollout on a GPU: a scene's first round (10 tasks x 77
@@ -161,6 +163,9 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
     path = builder.write_dataset(episodes, data_dir, name, overwrite=overwrite)
     with open(os.path.join(os.fspath(data_dir), name, "expert_success.json"), "w") as f:
         json.dump({str(k): v for k, v in table.items()}, f, indent=1)
+    # Beside the table, not in it: its keys are task ids. Expert success moves with the simulator.
+    with open(os.path.join(os.fspath(data_dir), name, "provenance.json"), "w") as f:
+        json.dump(provenance.record(), f, indent=1)
     return path
 
 

@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 
+from freqfm_jax import provenance
 from freqfm_jax.evaluation import metrics
 
 
@@ -54,12 +55,15 @@ def json_plain(x):
     return _plain(x)
 
 def write(out_dir: str, result: dict, name: str = "results") -> dict:
-    """result: {"summary": ..., "settings": ..., ...} -> out_dir/{name}.json and {name}.md."""
+    """result: {"summary": ..., "settings": ..., ...} -> out_dir/{name}.json and {name}.md. The
+    JSON also holds "provenance" (versions, device, commit, date): the result's own if it has one
+    (taken when its run began), else provenance.record() now."""
     os.makedirs(out_dir, exist_ok=True)
     paths = {"json": os.path.join(out_dir, f"{name}.json"),
              "markdown": os.path.join(out_dir, f"{name}.md")}
     with open(paths["json"], "w") as f:
-        json.dump(_plain(result), f, indent=2)
+        json.dump(_plain({**result, "provenance": result.get("provenance") or provenance.record()}),
+                  f, indent=2)
     text = markdown(result["summary"], result.get("title", ""))
     if "sweep" in result:
         text += "\n" + sweep_markdown(result["sweep"])

@@ -1,1 +1,15 @@
 """MJX world: robot, controller, physics settings, objects, fixtures, scenes, tasks, env."""
+import contextlib
+import importlib
+import io
+import sys
+
+# MJX prints (not logs) these two lines on import when its optional Warp backend (warp-lang) is
+# absent; this project runs MJX's JAX implementation only, so they are noise on every run. Import
+# it once here, before any module of this package, and pass anything else it prints through.
+_WARP_ABSENT = ("Failed to import warp:", "Failed to import mujoco_warp:")
+with contextlib.redirect_stdout(io.StringIO()) as _printed:
+    importlib.import_module("mujoco.mjx")
+sys.stdout.writelines(line for line in _printed.getvalue().splitlines(keepends=True)
+                      if not line.startswith(_WARP_ABSENT))
+del _printed

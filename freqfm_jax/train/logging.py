@@ -47,11 +47,9 @@ def plot_metrics(records: list[dict], path, title: str = "training") -> None:
     """The run at a glance as a PNG: loss and grad norm against step; the per-frequency loss of
     the last record; the learned s[k, d] (eq. adaptive loss), averaged over the smooth dims d,
     per k against step."""
-    try:
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-    except ImportError as e:  # pragma: no cover
-        raise ImportError("plot_metrics needs matplotlib: pip install 'freqfm-jax[plot]'") from e
+    # Imported here: only the plots need matplotlib, and it is slow to import.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     train = [r for r in records if "loss" in r]
     if not train:
         raise ValueError("no training records (with 'loss') to plot")
