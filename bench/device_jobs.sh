@@ -6,9 +6,12 @@
 #       bench/device_jobs.sh
 #
 # Run from a checkout (or a snapshot of one with a REV file) on the device machine; WHEELS is the
-# wheelhouse `../shared/tools/device-wheels` built (default: .whl or ../.whl). Each job's log goes
-# to $OUT/logs/<job>.log with its tail printed; the paper jobs re-pack their tables and per-run
-# JSON into $OUT/paper.tar every 20 s, so a call that is cut off still returns its finished runs.
+# wheelhouse `../shared/tools/device-wheels` built (default: .whl or ../.whl), at the project's pins:
+#   ../shared/tools/device-wheels flax optax orbax-checkpoint mujoco mujoco-mjx \
+#       tensorflow-datasets ml-collections tqdm absl-py -c constraints.txt
+# Each job's log goes to $OUT/logs/<job>.log with its tail printed; the paper jobs re-pack their
+# tables and per-run JSON into $OUT/paper.tar every 20 s, so a call that is cut off still returns
+# its finished runs.
 # Runs and the dataset live under /tmp/fq: later calls on the same warm machine resume them.
 cd "$(dirname "$0")/.." || exit 1
 START=$(date +%s); LIMIT=${LIMIT:-570}; OUT=${OUT:-/tmp/out}
