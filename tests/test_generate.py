@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from freqfm_jax import embodiment
+from freqfm_jax import embodiment, provenance
 from freqfm_jax.data import generate, load_episodes
 from freqfm_jax.sim import experts, tasks
 
@@ -46,6 +46,8 @@ def test_filtering_with_fake_rollouts(tmp_path, monkeypatch):
         assert e.seed % 2 == 0
     table = json.load(open(tmp_path / "demo_test" / "expert_success.json"))
     assert all(0.0 < row["success_rate"] < 1.0 for row in table.values())
+    saved = json.load(open(tmp_path / "demo_test" / "provenance.json"))
+    assert saved["versions"] == provenance.versions()  # the simulator the table was made on
 
 
 @pytest.mark.slow
