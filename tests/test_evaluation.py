@@ -10,6 +10,7 @@ import pytest
 from flax import struct
 
 from configs import debug
+from freqfm_jax import provenance
 from freqfm_jax.evaluation import agents, metrics, pipeline, report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
@@ -244,6 +245,7 @@ def test_training_ends_with_the_test_evaluation_of_its_bundle(trained_with_eval)
     assert saved["settings"]["checkpoint"] == result["export"]
     assert saved["summary"]["overall"]["episodes"] == 2
     assert result["eval"]["success_rate"] == saved["summary"]["overall"]["success_rate"]
+    assert saved["provenance"]["versions"]["mujoco-mjx"] == provenance.versions()["mujoco-mjx"]
 
 
 @pytest.mark.slow
