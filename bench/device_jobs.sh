@@ -6,7 +6,7 @@
 #       bench/device_jobs.sh
 #
 # Run from a checkout (or a snapshot of one with a REV file) on the device machine; WHEELS is the
-# wheelhouse `../shared/tools/device-wheels` built (default: .whl or ../.whl), at the project's pins:
+# wheelhouse `../shared/tools/device-wheels` built (default: .whl or ../.whl), at the pins:
 #   ../shared/tools/device-wheels flax optax orbax-checkpoint mujoco mujoco-mjx \
 #       tensorflow-datasets ml-collections tqdm absl-py -c constraints.txt
 # Each job's log goes to $OUT/logs/<job>.log with its tail printed; the paper jobs re-pack their

@@ -2,7 +2,12 @@
 import contextlib
 import importlib
 import io
+import os
 import sys
+
+# MuJoCo picks its GL backend when it is first imported, from MUJOCO_GL: EGL renders headless
+# (sim/viewer.py); a missing EGL only fails a render, not the import.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 # MJX prints (not logs) these two lines on import when its optional Warp backend (warp-lang) is
 # absent; this project runs MJX's JAX implementation only, so they are noise on every run. Import

@@ -1,17 +1,15 @@
 """Render a recorded episode (qpos sequence) to GIF / MP4 with mujoco.Renderer on the CPU.
 
-MuJoCo picks its GL backend when it is first imported, from MUJOCO_GL; this module sets
+MuJoCo picks its GL backend when it is first imported, from MUJOCO_GL; `freqfm_jax.sim` sets
 MUJOCO_GL=egl if nothing chose one yet. If no GL context can be made, `render_episode` raises a
 RuntimeError saying so (set MUJOCO_GL=osmesa for software rendering).
 """
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from freqfm_jax.sim import world  # noqa: E402
+from freqfm_jax.sim import world
 
 
 def make_renderer(model: mujoco.MjModel, size=(256, 256)) -> mujoco.Renderer:
