@@ -34,17 +34,16 @@ import argparse
 import datetime
 import os
 import shlex
-import subprocess
 import sys
 import time
 
 from freqfm_jax import config as config_lib
+from freqfm_jax import provenance
 from freqfm_jax.evaluation.sweep import DEFAULT_BETAS, DEFAULT_LAMBDA0S
 from freqfm_jax.paper import plan as plan_lib
 from freqfm_jax.paper import runner
 from freqfm_jax.paper.render import write_outputs
 
-_REPOSITORY = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def parse_args(argv):
@@ -92,17 +91,10 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
-def git_state():
-    """The repository's commit, and whether tracked files differ from it."""
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=_REPOSITORY,
-                                capture_output=True, text=True, check=True).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                    cwd=_REPOSITORY, capture_output=True, text=True,
-                                    check=False).stdout.strip())
-    except (OSError, subprocess.CalledProcessError):
-        commit, dirty = "unknown (no git checkout)", False
-    return {"commit": commit, "dirty": dirty}
+def git_state(prov):
+    """The repository's commit, and whether tracked files differ from it (the tables' header)."""
+    return {"commit": prov["git_commit"] or "unknown (no git checkout)",
+            "dirty": bool(prov["git_dirty"])}
 
 
 def _setup_jax(cache):
@@ -127,9 +119,11 @@ def main(argv=None) -> dict:
         print(f"[paper_tables] {message}", flush=True)
 
     first = runs[0].cfg
+    prov = provenance.record()
     record = {
         "command": shlex.join(["python", "scripts/paper_tables.py"] + argv), "argv": argv,
-        "python": sys.executable, "cwd": os.getcwd(), "git": git_state(),
+        "python": sys.executable, "cwd": os.getcwd(), "git": git_state(prov),
+        "provenance": prov,
         "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "plan": {**plan, "config": args.config, "overrides": args.overrides,
                  "steps": int(first.train.steps), "suites": sorted(
