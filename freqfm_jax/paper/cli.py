@@ -45,7 +45,6 @@ from freqfm_jax.paper import runner
 from freqfm_jax.paper.render import write_outputs
 
 
-
 def parse_args(argv):
     p = argparse.ArgumentParser(
         prog="scripts/paper_tables.py", description=__doc__.split("\n\n")[0],
