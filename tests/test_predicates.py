@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from freqfm_jax.sim import objects, physics, predicates as P, scenes, tasks
+from freqfm_jax.sim import goals, layouts, objects, physics, predicates as P, scenes, tasks
 
 TOP = physics.TABLE_HEIGHT
 SINK = 0.0005  # a resting contact penetrates slightly; mj_forward reports dist < 0
@@ -110,7 +110,7 @@ def test_bowl_resting_flat_on_the_plate_is_on_through_mjx(mjx_goal_scene):
 
 
 def _region_term(m, scene, spec):
-    kind, a, b, site, size, parent, qadr, thr = tasks.compile_term(m, scene, spec)
+    kind, a, b, site, size, parent, qadr, thr = goals.compile_term(m, scene, spec)
     return kind, a, site, size, parent
 
 
@@ -174,7 +174,7 @@ def test_task_success_on_constructed_states():
     """success_from_state over every goal task: exactly the ones the state satisfies hold."""
     scene = "kitchen_goal"
     m = scenes.standalone_model(scene)
-    goals = tasks.goal_table(m)
+    table = goals.goal_table(m)
     ids = [t.id for t in tasks.tasks_of_scene(scene)]
     bowl_top = TOP + 2 * objects.PLATE_HALF_Z - 2 * SINK
     bowl_xy = (0.0, 0.1)
@@ -190,7 +190,7 @@ def test_task_success_on_constructed_states():
     ]
     for placements, joints, want in cases:
         _, _, s = _state(scene, placements, joints)
-        got = {tasks.get(i).name for i in ids if bool(tasks.success_from_state(goals, s, i))}
+        got = {tasks.get(i).name for i in ids if bool(goals.success_from_state(table, s, i))}
         assert got == want
 
 
@@ -203,18 +203,18 @@ def mjx_goal_scene():
 def test_success_jitted_on_mjx(mjx_goal_scene):
     m, mx, forward = mjx_goal_scene
     d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(tasks.initial_qpos(m, 18, jax.random.key(0)))
+    d.qpos[:] = np.asarray(layouts.initial_qpos(m, 18, jax.random.key(0)))
     bowl = _qadr(m, "akita_black_bowl_1_free")
     plate = _qadr(m, "plate_1_free")
     # set the bowl onto the plate
     d.qpos[bowl:bowl + 3] = d.qpos[plate:plate + 3] + [0, 0, 2 * objects.PLATE_HALF_Z - 0.0035]
     dx = forward(mx, mjx.put_data(m, d))
-    goals = tasks.goal_table(m)
+    table = goals.goal_table(m)
     ids = jnp.array([t.id for t in tasks.tasks_of_scene("kitchen_goal")])
-    got = jax.vmap(lambda i: tasks.success(goals, dx, i))(ids)
+    got = jax.vmap(lambda i: goals.success(table, dx, i))(ids)
     want = [tasks.get(int(i)).name == "put_the_bowl_on_the_plate" for i in ids]
     np.testing.assert_array_equal(np.asarray(got), want)
     # at the untouched initial layout nothing is solved
-    d.qpos[:] = np.asarray(tasks.initial_qpos(m, 18, jax.random.key(0)))
+    d.qpos[:] = np.asarray(layouts.initial_qpos(m, 18, jax.random.key(0)))
     dx = forward(mx, mjx.put_data(m, d))
-    assert not np.asarray(jax.vmap(lambda i: tasks.success(goals, dx, i))(ids)).any()
+    assert not np.asarray(jax.vmap(lambda i: goals.success(table, dx, i))(ids)).any()

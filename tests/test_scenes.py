@@ -7,7 +7,7 @@ from mujoco import mjx
 from mujoco.mjx._src import collision_driver
 
 from freqfm_jax import embodiment
-from freqfm_jax.sim import objects, physics, scenes, tasks
+from freqfm_jax.sim import layouts, objects, physics, scenes, tasks
 
 
 @pytest.mark.parametrize("scene", scenes.SCENES)
@@ -43,7 +43,7 @@ def test_full_world_builds(scene):
 def test_objects_settle_on_initial_layout(task):
     m = scenes.standalone_model(task.scene)
     d = mujoco.MjData(m)
-    d.qpos[:] = np.asarray(tasks.initial_qpos(m, task.id, jax.random.key(3)))
+    d.qpos[:] = np.asarray(layouts.initial_qpos(m, task.id, jax.random.key(3)))
     mujoco.mj_forward(m, d)
     ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)
            for _, n in scenes.FREE_OBJECTS[task.scene]]
@@ -54,7 +54,7 @@ def test_objects_settle_on_initial_layout(task):
     assert np.all(np.isfinite(d.qpos))
     # settled within a few mm of where they were placed (PLACE_CLEARANCE drop included)
     assert np.abs(end[:, :2] - start[:, :2]).max() < 0.005
-    assert np.abs(end[:, 2] - (start[:, 2] - tasks.PLACE_CLEARANCE)).max() < 0.004
+    assert np.abs(end[:, 2] - (start[:, 2] - layouts.PLACE_CLEARANCE)).max() < 0.004
     assert np.all(end[:, 2] > physics.TABLE_HEIGHT - 0.003)
     assert np.abs(d.qvel).max() < 0.05
 
@@ -145,7 +145,7 @@ def test_pair_budget_keeps_touching_pairs(scene):
     m = world.build_model(scene)
     d = mujoco.MjData(m)
     for task in tasks.tasks_of_scene(scene):
-        d.qpos[:] = np.asarray(tasks.initial_qpos(m, task.id, jax.random.key(0), scene))
+        d.qpos[:] = np.asarray(layouts.initial_qpos(m, task.id, jax.random.key(0), scene))
         mujoco.mj_forward(m, d)
         for _ in range(50):
             mujoco.mj_step(m, d)

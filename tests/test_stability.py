@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from freqfm_jax import embodiment
-from freqfm_jax.sim import controller, env as env_lib, physics, robot, scenes, tasks, world
+from freqfm_jax.sim import controller, env as env_lib, layouts, physics, robot, scenes, tasks, world
 
 ENVS_PER_TASK = 2
 NUM_STEPS = 60
@@ -52,7 +52,7 @@ def random_rollout(scene, envs_per_task=ENVS_PER_TASK, num_steps=NUM_STEPS, seed
     idx = world.robot_indices(scene)
     ids = np.repeat([t.id for t in tasks.tasks_of_scene(scene)], envs_per_task)
     key_reset, key_run = jax.random.split(jax.random.key(seed))
-    qpos0 = np.asarray(jax.vmap(lambda k, t: tasks.initial_qpos(m, t, k, scene))(
+    qpos0 = np.asarray(jax.vmap(lambda k, t: layouts.initial_qpos(m, t, k, scene))(
         jax.random.split(key_reset, len(ids)), jnp.asarray(ids)), np.float64)
     free_dof = np.concatenate([np.arange(m.jnt_dofadr[j], m.jnt_dofadr[j] + 6)
                                for j in range(m.njnt) if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE])

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from freqfm_jax.sim import objects, scenes, tasks
+from freqfm_jax.sim import goals, layouts, objects, physics, scenes, tasks
 
 SPATIAL = [
     "pick up the black bowl between the plate and the ramekin and place it on the plate",
@@ -77,8 +77,8 @@ def _free_positions(m, qpos, scene):
 @pytest.mark.parametrize("scene", scenes.SCENES)
 def test_noise_bounded_and_jittable(scene):
     m = scenes.standalone_model(scene)
-    lay = tasks.LAYOUTS[scene]
-    sample = jax.jit(jax.vmap(lambda i, k: tasks.initial_qpos(m, i, k, scene=scene)))
+    lay = layouts.LAYOUTS[scene]
+    sample = jax.jit(jax.vmap(lambda i, k: layouts.initial_qpos(m, i, k, scene=scene)))
     for row, t in enumerate(tasks.tasks_of_scene(scene)):
         keys = jax.random.split(jax.random.key(t.id), 64)
         q = np.asarray(sample(jnp.full((64,), t.id), keys))
@@ -105,7 +105,7 @@ def _footprints(scene, m, qpos, task):
         boxes[n] = (p[0] - hx, p[0] + hx, p[1] - hy, p[1] + hy, p[2], p[2] + h)
     for cat, n, off, _ in scenes.FIXTURES[scene]:
         x, y = scenes.world_xy(off)
-        z = tasks.physics.TABLE_HEIGHT
+        z = physics.TABLE_HEIGHT
         if cat == "wooden_cabinet":
             hx, hy = objects.CABINET_HALF
             boxes[n] = (x - hx, x + hx, y - hy, y + hy, z, z + objects.CABINET_HEIGHT)
@@ -123,7 +123,7 @@ def _footprints(scene, m, qpos, task):
 def test_initial_layouts_do_not_overlap(task):
     m = scenes.standalone_model(task.scene)
     for seed in tasks.eval_seeds(task.id, n=4):
-        q = np.asarray(tasks.initial_qpos(m, task.id, jax.random.key(int(seed))))
+        q = np.asarray(layouts.initial_qpos(m, task.id, jax.random.key(int(seed))))
         boxes = _footprints(task.scene, m, q, task)
         for (a, ba), (b, bb) in itertools.combinations(boxes.items(), 2):
             overlap = all(min(ba[2 * k + 1], bb[2 * k + 1]) - max(ba[2 * k], bb[2 * k]) > 1e-4
@@ -135,7 +135,7 @@ def test_stacked_and_fixture_placements():
     m = scenes.standalone_model("kitchen_table")
     cab = scenes.FIXTURES["kitchen_table"][0]
     for t in tasks.tasks_of_suite("spatial"):
-        q = np.asarray(tasks.initial_qpos(m, t.id, jax.random.key(0)))
+        q = np.asarray(layouts.initial_qpos(m, t.id, jax.random.key(0)))
         p = _free_positions(m, q, "kitchen_table")
         layout = dict(t.layout)
         for n, pl in layout.items():
@@ -145,17 +145,17 @@ def test_stacked_and_fixture_placements():
             if pl[0] == "on":
                 assert abs(p[n][0] - p[pl[1]][0]) <= 0.5 * tasks.NOISE + 1e-6
     top = m.jnt_qposadr[scenes._id(m, 3, "wooden_cabinet_1_top_level")]
-    q = np.asarray(tasks.initial_qpos(m, 4, jax.random.key(0)))
+    q = np.asarray(layouts.initial_qpos(m, 4, jax.random.key(0)))
     assert q[top] == pytest.approx(0.15)
-    assert np.asarray(tasks.initial_qpos(m, 0, jax.random.key(0)))[top] == 0.0
+    assert np.asarray(layouts.initial_qpos(m, 0, jax.random.key(0)))[top] == 0.0
     with pytest.raises(ValueError, match="not a task of scene"):
-        tasks.initial_qpos(m, 12, jax.random.key(0))
+        layouts.initial_qpos(m, 12, jax.random.key(0))
 
 
 def test_goal_table_shapes():
     for scene in scenes.SCENES:
         m = scenes.standalone_model(scene)
-        g = tasks.goal_table(m)
+        g = goals.goal_table(m)
         n = len(tasks.tasks_of_scene(scene))
         assert g.kind.shape == (n, tasks.MAX_GOAL_TERMS) and g.mask.shape == g.kind.shape
         assert np.asarray(g.mask).sum() == sum(len(t.goal) for t in tasks.tasks_of_scene(scene))

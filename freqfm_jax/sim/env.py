@@ -4,10 +4,10 @@
     reset = jax.jit(jax.vmap(env.reset))     # rng [B, 2], task_id [B]      -> State [B]
     step = jax.jit(jax.vmap(env.step))       # State [B], action [B, 7]     -> State [B]
 
-Task variation is data: `task_id` indexes per-task tables (max_steps here; initial layouts, success
-predicates and object slots in `freqfm_jax.sim.tasks`), never a Python branch. A diverging env
-(non-finite or huge qpos / qvel) is marked done, failed and frozen: its data stops advancing and
-holds its last good qpos with zero velocity, so it never poisons its batch.
+Task variation is data: `task_id` indexes per-task tables (max_steps here; initial layouts in
+sim/layouts.py, success predicates in sim/goals.py, object slots in sim/scenes.py), never a Python
+branch. A diverging env (non-finite or huge qpos / qvel) is marked done, failed and frozen: its
+data stops advancing and holds its last good qpos with zero velocity, so it never poisons its batch.
 """
 import copy
 from typing import Mapping, Optional, Sequence
@@ -20,7 +20,8 @@ from mujoco import mjx
 
 from freqfm_jax import embodiment
 from freqfm_jax.sim import controller as controller_lib
-from freqfm_jax.sim import physics, world
+from freqfm_jax.sim import goals, layouts, physics, scenes, world
+from freqfm_jax.sim import tasks as registry
 
 DEFAULT_MAX_STEPS = 300  # for the built-in "empty" scene (LIBERO-Goal's horizon)
 DIVERGENCE_LIMIT = 1e3  # |qpos| (m or rad) or |qvel| beyond this counts as diverged
@@ -84,15 +85,12 @@ class Env:
         self.controller = controller_lib.Controller.from_indices(self.indices)
         self._home_qpos = world.home_qpos(self.model).astype(np.float32)
         self._home_ctrl = world.home_ctrl(self.model).astype(np.float32)
-        self.registry = None
+        self.registry = None  # the task registry module, for registry scenes
         if scene in world.BUILTIN_SCENES:
             self.task_ids = (0,)
             self._max_steps = np.array([max_steps or DEFAULT_MAX_STEPS], dtype=np.int32)
         else:
-            from freqfm_jax.sim import scenes, tasks as registry
-
             self.registry = registry
-            self._scenes = scenes
             for i, t in enumerate(registry.TASKS):
                 if t.id != i:
                     raise ValueError(f"tasks.TASKS[{i}].id is {t.id}; env indexes tasks by id")
@@ -104,7 +102,7 @@ class Env:
             if wrong:
                 raise ValueError(f"tasks {wrong} are not tasks of scene {scene!r} ({in_scene})")
             self.task_ids = ids
-            self._goals = registry.goal_table(self.model, scene)  # host-compiled index arrays
+            self._goals = goals.goal_table(self.model, scene)  # host-compiled index arrays
             self._max_steps = np.array([max_steps or t.max_steps for t in registry.TASKS],
                                        dtype=np.int32)
 
@@ -112,7 +110,7 @@ class Env:
     def _object_state(self, data):
         if self.registry is None:
             return jnp.zeros((embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES), jnp.float32)
-        return self._scenes.object_state(self.model, data, self.scene)
+        return scenes.object_state(self.model, data, self.scene)
 
     def observe(self, data) -> dict:
         return {"state": self.controller.proprio(data),
@@ -122,7 +120,7 @@ class Env:
     def _success(self, data, task_id):
         if self.registry is None:
             return jnp.zeros((), bool)
-        return jnp.asarray(self.registry.success(self._goals, data, task_id), bool)
+        return jnp.asarray(goals.success(self._goals, data, task_id), bool)
 
     # --- API ----------------------------------------------------------------------------------
     def reset(self, rng: jax.Array, task_id) -> State:
@@ -131,7 +129,7 @@ class Env:
         if self.registry is None:
             qpos = jnp.asarray(self._home_qpos)
         else:
-            qpos = jnp.asarray(self.registry.initial_qpos(self.model, task_id, rng, self.scene),
+            qpos = jnp.asarray(layouts.initial_qpos(self.model, task_id, rng, self.scene),
                                jnp.float32)
         arm_q = qpos[self.indices.arm_qpos]
         ctrl = jnp.asarray(self._home_ctrl).at[self.indices.arm_actuators].set(arm_q)

@@ -6,7 +6,7 @@ World frame: z up, the floor at z = 0, the table top surface at z = TABLE_HEIGHT
 TABLE_CENTER (xy); +x points away from the robot (the robot base sits behind the table at
 x = TABLE_CENTER[0] + ROBOT_BASE_X_OFFSET, like LIBERO's "main_table" layout), +y to the robot's left.
 """
-# --- World contract (shared with scenes.py / tasks.py) ---------------------------------------
+# --- World contract (shared with scenes.py / layouts.py) ---------------------------------------
 TABLE_HEIGHT = 0.9  # m, world z of the table top surface (LIBERO's main table offset)
 TABLE_CENTER = (0.0, 0.0)  # m, world xy of the table-top centre
 TABLE_HALF_SIZE = (0.5, 0.6, 0.025)  # m, half extents (x, y, thickness) of the default table top

@@ -9,7 +9,7 @@ Scenes (LIBERO names kept for every object, fixture and region):
 
 World frame (physics.py): table top at TABLE_HEIGHT, LIBERO's table-region coordinates are offsets
 from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBERO samples them in
-2 cm boxes; we keep their region centres), free objects get their pose per episode (tasks.py).
+2 cm boxes; we keep their region centres), free objects get their pose per episode (layouts.py).
 
 `world_parts(scene)` -> dict(asset, worldbody, contact, default, custom) for world.build_model.
 
@@ -47,7 +47,7 @@ STOVE = "flat_stove_1"
 RACK = "wine_rack_1"
 DRAWERS = ("top", "middle", "bottom")
 
-# Free objects per scene: (category, name). Order = their order in the layout arrays (tasks.py).
+# Free objects per scene: (category, name). Order = their order in the layout arrays (layouts.py).
 FREE_OBJECTS = {
     "kitchen_table": (("bowl", "akita_black_bowl_1"), ("bowl", "akita_black_bowl_2"),
                       ("plate", "plate_1"), ("ramekin", "glazed_rim_porcelain_ramekin_1"),
@@ -130,7 +130,7 @@ def fragments(scene: str) -> dict:
         x, y = world_xy(off)
         out[name] = objects.BUILDERS[cat](name, (x, y, physics.TABLE_HEIGHT), yaw)
     # Default free-object poses (qpos0): a row along the front of the table; every episode
-    # overwrites them with the task's layout (tasks.initial_qpos).
+    # overwrites them with the task's layout (layouts.initial_qpos).
     for i, (cat, name) in enumerate(FREE_OBJECTS[scene]):
         x, y = world_xy((0.25, -0.3 + 0.15 * i))
         out[name] = objects.BUILDERS[cat](name, (x, y, physics.TABLE_HEIGHT + 0.002), 0.0)
@@ -253,6 +253,15 @@ def _id(model, kind, name):
     if i < 0:
         raise ValueError(f"{kind.name} {name!r} not found in the model (built for another scene?)")
     return i
+
+
+def scene_of_model(model: mujoco.MjModel) -> str:
+    """The scene whose free objects the model holds."""
+    for s in SCENES:
+        if all(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) >= 0
+               for _, n in FREE_OBJECTS[s]):
+            return s
+    raise ValueError("the model holds none of the known scenes' objects")
 
 
 _SLOT_CACHE = {}

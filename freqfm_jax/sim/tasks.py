@@ -3,11 +3,13 @@
 A task is a frozen `Task`: LIBERO's bddl name and exact instruction, its scene, max steps, goal
 (a tuple of predicate specs, AND-ed) and initial layout (a placement per free object + initial
 joint values). Adding a task (or a suite on an existing scene) means adding a `Task` to TASKS; no
-code path changes. Everything a jitted rollout needs is compiled from TASKS into arrays:
+code path changes. This module is the data and its look-ups (get, instruction, tasks_of_suite,
+tasks_of_scene, select_tasks, check_selection, seeds); what a jitted rollout needs is compiled
+from TASKS into arrays elsewhere:
 
-  goal_table(model, scene)          -> Goals (pytree of index arrays; host-side, cache it)
-  success(goals, data, task_id) -> bool (jitted; one function for every task of a scene)
-  initial_qpos(model, task_id, rng)  -> [nq] (jittable in task_id and rng)
+  goals.goal_table(model, scene)            -> Goals (index arrays; host-side, cache it)
+  goals.success(goals, data, task_id)       -> bool (jitted; one function for a scene's tasks)
+  layouts.initial_qpos(model, task_id, rng) -> [nq] (jittable in task_id and rng)
 
 Goal specs (LIBERO's names): ("on", obj, obj_or_region), ("in", obj, region), ("open", region),
 ("close", region), ("turn_on", stove), ("turn_off", stove).
@@ -19,21 +21,15 @@ free object (inherits its noise); ("fixture", region) on the cabinet top / the s
 Seeds: DEMO_SEEDS, VALIDATION_SEEDS, TEST_SEEDS are disjoint ranges; task k of the registry owns
 the block [start + k * SEEDS_PER_TASK, start + (k + 1) * SEEDS_PER_TASK) of each split, so no two
 (task, split) pairs share a seed. The 50 evaluation initial states of a task are
-`eval_seeds(task_id, "test")` fed through `initial_qpos(model, task_id, jax.random.key(seed))`.
+`eval_seeds(task_id, "test")`, each fed through `layouts.initial_qpos` as `jax.random.key(seed)`.
 """
 import dataclasses
-from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
-import mujoco
 import numpy as np
 
-from freqfm_jax.sim import objects, physics, predicates, scenes
-from freqfm_jax.sim.robot import ARM_JOINTS, FINGER_JOINTS, GRIPPER_OPEN, HOME_QPOS
+from freqfm_jax.sim import scenes
 
 SUITES = ("spatial", "goal")
-SUITE_SCENE = {"spatial": "kitchen_table", "goal": "kitchen_goal"}
 MAX_STEPS = {"spatial": 220, "goal": 300}  # LIBERO's (openpi's LIBERO example)
 MAX_GOAL_TERMS = 2
 SPLITS = ("validation", "test")  # the evaluation initial states; demonstrations use "demo"
@@ -43,7 +39,6 @@ TEST_SEEDS = range(20_000, 30_000)
 SEED_RANGES = {"demo": DEMO_SEEDS, "validation": VALIDATION_SEEDS, "test": TEST_SEEDS}
 SEEDS_PER_TASK = 250  # 40 tasks (all four LIBERO suites) x 250 = one split's 10_000 seeds
 NUM_EVAL_STATES = 50
-PLACE_CLEARANCE = 0.002  # m, objects start this far above their support
 NOISE = 0.01  # m, uniform +-NOISE in x and y (LIBERO's placement regions are 2 cm boxes)
 YAW_NOISE = 0.0  # rad (square bowls: keep the grasp-relevant orientation fixed)
 
@@ -170,6 +165,14 @@ def tasks_of_scene(scene: str) -> tuple:
     return tuple(t for t in TASKS if t.scene == scene)
 
 
+def scene_rows(scene: str) -> np.ndarray:
+    """[len(TASKS)] int32: each task's row among tasks_of_scene(scene) (0 for other scenes')."""
+    rows = np.zeros(len(TASKS), np.int32)
+    ids = [t.id for t in tasks_of_scene(scene)]
+    rows[ids] = np.arange(len(ids))
+    return rows
+
+
 def select_tasks(suites=None, tasks=None) -> list:
     """Task ids from suite names and/or task ids or bddl names (None: all built suites)."""
     if tasks:
@@ -224,280 +227,3 @@ def eval_seeds(task_id: int, split: str = "test", n: int = NUM_EVAL_STATES) -> n
     if split not in SPLITS:
         raise ValueError(f"evaluation seeds come from one of {SPLITS}, not {split!r}")
     return seeds(task_id, split, n)
-
-
-# --- Layout compilation -----------------------------------------------------------------------
-def _drawer_level(region):
-    for level in scenes.DRAWERS:
-        if region == f"{scenes.CABINET}_{level}_region":
-            return level
-    return None
-
-
-def _fixture_pose(scene, name):
-    for cat, fname, off, yaw in scenes.FIXTURES[scene]:
-        if fname == name:
-            x, y = scenes.world_xy(off)
-            return np.array([x, y, physics.TABLE_HEIGHT]), yaw
-    raise ValueError(f"scene {scene!r} has no fixture {name!r}")
-
-
-def _place(scene, task, placement, resolved):
-    """World (x, y, z) of a placement, and the support object's name (stacks) or None."""
-    top = physics.TABLE_HEIGHT
-    kind = placement[0]
-    if kind == "table":
-        x, y = scenes.world_xy(placement[1:3])
-        return np.array([x, y, top]), None
-    if kind == "on":
-        sup = placement[1]
-        cat = dict((n, c) for c, n in scenes.FREE_OBJECTS[scene])[sup]
-        p = resolved[sup][0].copy()
-        p[2] += objects.FOOTPRINT[cat][1]
-        return p, sup
-    if kind == "fixture":
-        region = placement[1]
-        if region == f"{scenes.CABINET}_top_side":
-            p, _ = _fixture_pose(scene, scenes.CABINET)
-            return p + [0, 0, objects.CABINET_HEIGHT], None
-        if region == f"{scenes.STOVE}_cook_region":
-            p, yaw = _fixture_pose(scene, scenes.STOVE)
-            c, s = np.cos(yaw), np.sin(yaw)
-            bx = objects.BURNER_OFFSET_X
-            return p + [c * bx, s * bx, 2 * objects.BURNER_HALF[2]], None
-        level = _drawer_level(region)
-        if level is not None:
-            p, yaw = _fixture_pose(scene, scenes.CABINET)
-            q = dict(task.joint_init).get(f"{scenes.CABINET}_{level}_level", 0.0)
-            z = objects.DRAWER_LEVELS[level] + 2 * objects.DRAWER_FLOOR_HALF_Z
-            return p + [-np.cos(yaw) * q, -np.sin(yaw) * q, z], None
-    raise ValueError(f"task {task.name!r}: unknown placement {placement!r}")
-
-
-def articulated_joints(scene: str) -> tuple:
-    """Names of the scene's drawer and knob joints, in the order of the joint_init arrays."""
-    return tuple(f"{scenes.CABINET}_{lv}_level" for lv in scenes.DRAWERS) + (
-        f"{scenes.STOVE}_knob",)
-
-
-def _compile_layouts(scene):
-    """numpy arrays over the scene's tasks: pos [T, n, 3], yaw [T, n], noise [T, n],
-    yaw_noise [T, n], support [T, n] (-1 or object index), joints [T, J]."""
-    names = [n for _, n in scenes.FREE_OBJECTS[scene]]
-    joints = articulated_joints(scene)
-    ts = tasks_of_scene(scene)
-    pos = np.zeros((len(ts), len(names), 3))
-    support = -np.ones((len(ts), len(names)), np.int32)
-    noise = np.zeros((len(ts), len(names)))
-    yaw_noise = np.zeros((len(ts), len(names)))
-    jvals = np.zeros((len(ts), len(joints)))
-    for i, t in enumerate(ts):
-        layout = dict(t.layout)
-        if set(layout) != set(names):
-            raise ValueError(f"task {t.name!r}: layout must place exactly {names}")
-        for jn, v in t.joint_init:
-            if jn not in joints:
-                raise ValueError(f"task {t.name!r}: unknown joint {jn!r}")
-            jvals[i, joints.index(jn)] = v
-        resolved = {}
-        pending = list(names)
-        while pending:  # stacked objects after their supports
-            for n in list(pending):
-                pl = layout[n]
-                if pl[0] == "on" and pl[1] not in resolved:
-                    continue
-                resolved[n] = _place(scene, t, pl, resolved)
-                pending.remove(n)
-        for j, n in enumerate(names):
-            p, sup = resolved[n]
-            pos[i, j] = p + [0, 0, PLACE_CLEARANCE]
-            support[i, j] = -1 if sup is None else names.index(sup)
-            # a stacked object adds only a small offset to its support's noise
-            noise[i, j] = t.noise * (0.5 if sup is not None else 1.0)
-            yaw_noise[i, j] = t.yaw_noise
-    return dict(pos=pos, yaw=np.zeros_like(noise), noise=noise, yaw_noise=yaw_noise,
-                support=support, joints=jvals)
-
-
-LAYOUTS = {s: _compile_layouts(s) for s in scenes.SCENES}
-
-
-def scene_of_model(model: mujoco.MjModel) -> str:
-    for s in scenes.SCENES:
-        if all(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) >= 0
-               for _, n in scenes.FREE_OBJECTS[s]):
-            return s
-    raise ValueError("the model holds none of the known scenes' objects")
-
-
-def _local_index(scene, task_id):
-    """Row of a (global) task id inside its scene's arrays; concrete ids are validated."""
-    ids = np.array([t.id for t in tasks_of_scene(scene)])
-    if isinstance(task_id, (int, np.integer)):
-        if int(task_id) not in ids:
-            raise ValueError(f"task {task_id} is not a task of scene {scene!r} "
-                             f"(ids {ids.tolist()})")
-    lut = np.zeros(len(TASKS), np.int32)
-    lut[ids] = np.arange(len(ids))
-    return jnp.asarray(lut)[jnp.clip(task_id, 0, len(TASKS) - 1)]
-
-
-_QPOS_CACHE = {}
-
-
-def _qpos_index(model, scene):
-    key = (id(model), scene)
-    hit = _QPOS_CACHE.get(key)
-    if hit is not None and hit[0] is model:
-        return hit[1]
-    jid = lambda n: scenes._id(model, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
-    free = np.array([model.jnt_qposadr[jid(f"{n}_free")] for _, n in scenes.FREE_OBJECTS[scene]])
-    art = np.array([model.jnt_qposadr[jid(n)] for n in articulated_joints(scene)])
-    base = np.array(model.qpos0, np.float64)
-    for n, v in zip(ARM_JOINTS + FINGER_JOINTS, list(HOME_QPOS) + list(GRIPPER_OPEN)):
-        i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)
-        if i >= 0:
-            base[model.jnt_qposadr[i]] = v
-    out = (free, art, base)
-    _QPOS_CACHE[key] = (model, out)
-    return out
-
-
-def initial_qpos(model: mujoco.MjModel, task_id, rng, scene: str | None = None):
-    """[nq] initial qpos of `task_id` (a task of the model's scene) for key `rng`.
-
-    Free objects: the task's nominal placement + uniform xy noise (+-noise; stacked objects move
-    with their support); drawers / knob: the task's joint_init; the robot: HOME_QPOS and an open
-    gripper (freqfm_jax.sim.robot), everything else model.qpos0. Jittable in task_id and rng.
-    """
-    scene = scene or scene_of_model(model)
-    free, art, base = _qpos_index(model, scene)
-    lay = {k: jnp.asarray(v) for k, v in LAYOUTS[scene].items()}
-    i = _local_index(scene, task_id)
-    n = free.shape[0]
-    k_xy, k_yaw = jax.random.split(rng)
-    u = jax.random.uniform(k_xy, (n, 2), minval=-1.0, maxval=1.0) * lay["noise"][i][:, None]
-    sup = lay["support"][i]
-    u = u + jnp.where(sup[:, None] >= 0, u[jnp.maximum(sup, 0)], 0.0)
-    pos = lay["pos"][i].at[:, :2].add(u)
-    yaw = lay["yaw"][i] + lay["yaw_noise"][i] * jax.random.uniform(k_yaw, (n,), minval=-1.0,
-                                                                    maxval=1.0)
-    quat = jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw),
-                      jnp.sin(yaw / 2)], axis=-1)
-    qpos = jnp.asarray(base)
-    addr = free[:, None] + np.arange(7)[None]
-    qpos = qpos.at[addr].set(jnp.concatenate([pos, quat], axis=-1).astype(qpos.dtype))
-    return qpos.at[art].set(lay["joints"][i].astype(qpos.dtype))
-
-
-def eval_initial_qpos(model: mujoco.MjModel, task_id: int, split: str = "test",
-                      n: int = NUM_EVAL_STATES):
-    """[n, nq] the fixed evaluation initial states of a task."""
-    keys = jax.vmap(jax.random.key)(jnp.asarray(eval_seeds(task_id, split, n)))
-    return jax.vmap(lambda k: initial_qpos(model, task_id, k))(keys)
-
-
-# --- Goal compilation -------------------------------------------------------------------------
-class Goals(NamedTuple):
-    """Compiled goals of one scene (rows = the scene's tasks, columns = goal terms).
-
-    kind/a/b/site/parent/qadr [T, MAX_GOAL_TERMS] int32, threshold [T, K] float32,
-    site_size [T, K, 3], mask [T, K] bool, geom_body [ngeom] int32, task_row [len(TASKS)] int32.
-    """
-    kind: jnp.ndarray
-    a: jnp.ndarray
-    b: jnp.ndarray
-    site: jnp.ndarray
-    site_size: jnp.ndarray
-    parent: jnp.ndarray
-    qadr: jnp.ndarray
-    threshold: jnp.ndarray
-    mask: jnp.ndarray
-    geom_body: jnp.ndarray
-    task_row: jnp.ndarray
-
-
-_THRESHOLD = {"open": predicates.DRAWER_OPEN_Q, "close": predicates.DRAWER_CLOSE_Q,
-              "turn_on": predicates.KNOB_ON_Q, "turn_off": predicates.KNOB_OFF_Q}
-
-
-def compile_term(model, scene, spec):
-    """One goal spec -> (kind, a, b, site, site_size [3], parent, qadr, threshold)."""
-    bid = lambda n: scenes._id(model, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
-    sid = lambda n: scenes._id(model, mujoco.mjtObj.mjOBJ_SITE, n)  # noqa: E731
-    regs = scenes.regions(scene)
-    free = {n for _, n in scenes.FREE_OBJECTS[scene]}
-    zero3 = np.zeros(3)
-    word = spec[0]
-    if word == "on" and spec[2] in free:
-        return (predicates.KIND_INDEX["on_object"], bid(spec[1]), bid(spec[2]), 0, zero3, -1, -1,
-                0.0)
-    if word in ("on", "in"):
-        if spec[2] not in regs:
-            raise ValueError(f"goal {spec}: {spec[2]!r} is neither an object nor a region of "
-                             f"scene {scene!r}")
-        r = regs[spec[2]]
-        s = sid(r.site)
-        parent = bid(r.parent) if (r.parent and word == "on") else -1
-        kind = "on_region" if word == "on" else "in_region"
-        return (predicates.KIND_INDEX[kind], bid(spec[1]), 0, s, np.array(model.site_size[s]),
-                parent, -1, 0.0)
-    if word in ("open", "close"):
-        r = regs.get(spec[1])
-        if r is None or r.joint is None:
-            raise ValueError(f"goal {spec}: {spec[1]!r} is not a drawer region of {scene!r}")
-        j = scenes._id(model, mujoco.mjtObj.mjOBJ_JOINT, r.joint)
-        return (predicates.KIND_INDEX[word], 0, 0, 0, zero3, -1, int(model.jnt_qposadr[j]),
-                _THRESHOLD[word])
-    if word in ("turn_on", "turn_off"):
-        if spec[1] != scenes.STOVE:
-            raise ValueError(f"goal {spec}: only {scenes.STOVE!r} can be turned on/off")
-        j = scenes._id(model, mujoco.mjtObj.mjOBJ_JOINT, f"{scenes.STOVE}_knob")
-        return (predicates.KIND_INDEX[word], 0, 0, 0, zero3, -1, int(model.jnt_qposadr[j]),
-                _THRESHOLD[word])
-    raise ValueError(f"unknown goal predicate {spec!r}; known: on, in, open, close, turn_on, "
-                     "turn_off")
-
-
-def goal_table(model: mujoco.MjModel, scene: str | None = None) -> Goals:
-    """Compile the goals of every task of the model's scene into index arrays (host side)."""
-    scene = scene or scene_of_model(model)
-    ts = tasks_of_scene(scene)
-    K = MAX_GOAL_TERMS
-    cols = [np.zeros((len(ts), K), np.int32) for _ in range(6)]
-    size = np.zeros((len(ts), K, 3), np.float32)
-    thr = np.zeros((len(ts), K), np.float32)
-    mask = np.zeros((len(ts), K), bool)
-    for i, t in enumerate(ts):
-        if not 1 <= len(t.goal) <= K:
-            raise ValueError(f"task {t.name!r}: needs 1..{K} goal terms, has {len(t.goal)}")
-        for k, spec in enumerate(t.goal):
-            kind, a, b, s, ss, parent, qadr, th = compile_term(model, scene, spec)
-            for c, v in zip(cols, (kind, a, b, s, parent, qadr)):
-                c[i, k] = v
-            size[i, k], thr[i, k], mask[i, k] = ss, th, True
-    row = np.zeros(len(TASKS), np.int32)
-    row[[t.id for t in ts]] = np.arange(len(ts))
-    kind, a, b, s, parent, qadr = (jnp.asarray(c) for c in cols)
-    return Goals(kind, a, b, s, jnp.asarray(size), parent, qadr, jnp.asarray(thr),
-                 jnp.asarray(mask), jnp.asarray(np.array(model.geom_bodyid, np.int32)),
-                 jnp.asarray(row))
-
-
-def success_from_state(goals: Goals, state: predicates.SimState, task_id):
-    """bool: every goal term of `task_id` holds in `state` (no branching on task_id)."""
-    i = goals.task_row[task_id]
-
-    def term(k):
-        return predicates.evaluate(state, goals.geom_body, goals.kind[i, k], goals.a[i, k],
-                                   goals.b[i, k], goals.site[i, k], goals.site_size[i, k],
-                                   goals.parent[i, k], goals.qadr[i, k], goals.threshold[i, k])
-
-    vals = jnp.stack([term(k) for k in range(MAX_GOAL_TERMS)])
-    return jnp.all(jnp.where(goals.mask[i], vals, True))
-
-
-@jax.jit
-def success(goals: Goals, data, task_id):
-    """bool: task `task_id` is solved in the mjx.Data `data` (vmap over data / task_id)."""
-    return success_from_state(goals, predicates.from_mjx(data), task_id)

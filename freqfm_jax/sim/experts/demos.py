@@ -36,7 +36,7 @@ def record(step: rollout.Step) -> tuple:
 def rollout_demos(runner: rollout.Runner, task_ids, seeds, max_steps: int,
                   expert: Expert = None) -> Demos:
     """Run the scripted experts of runner's scene: task_ids [B], seeds [B] (from tasks.seeds(...,
-    "demo", ...)). Episode b starts at tasks.initial_qpos(model, task_ids[b], key(seeds[b])) -
+    "demo", ...)). Episode b starts at layouts.initial_qpos(model, task_ids[b], key(seeds[b])) -
     the same initial state an evaluation with that seed sees - and the expert's noise comes from
     that key too. `expert`: an Expert of runner.env to reuse across calls (built if None)."""
     task_ids = runner.check_tasks(task_ids)
