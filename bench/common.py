@@ -166,16 +166,18 @@ def parse_option(text, flag="--option"):
     return name, value
 
 
-def add_physics_options(parser):
-    """--opt NAME=VALUE (repeatable): a MuJoCo solver option (a field of mujoco.MjOption) that
-    replaces physics.py's for the run (sim.env.Env(physics_options=...))."""
+def parse_env_args(parser):
+    """Adds the env benchmarks' shared flags to `parser` and parses the command line: --scenes
+    (default: every registry scene) and --opt NAME=VALUE (repeatable), a MuJoCo solver option (a
+    field of mujoco.MjOption) that replaces physics.py's for the run
+    (sim.env.Env(physics_options=...)). Returns (args, {name: value} of the --opt settings)."""
+    from freqfm_jax.sim import scenes  # here: the model benchmarks need no MuJoCo
+
+    parser.add_argument("--scenes", nargs="+", default=list(scenes.SCENES))
     parser.add_argument("--opt", action="append", default=[], metavar="NAME=VALUE",
                         help="a MuJoCo solver option replacing physics.py's, e.g. ls_iterations=2")
-
-
-def physics_options(args) -> dict:
-    """The parsed --opt settings of `args` (add_physics_options) -> {name: value}."""
-    return dict(parse_option(o, "--opt") for o in args.opt)
+    args = parser.parse_args()
+    return args, dict(parse_option(o, "--opt") for o in args.opt)
 
 
 def options_label(options) -> str:

@@ -49,10 +49,7 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--envs", type=int, nargs="+", default=[1024, 4096])
     p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--scenes", nargs="+", default=["kitchen_table", "kitchen_goal"])
-    common.add_physics_options(p)
-    args = p.parse_args()
-    options = common.physics_options(args)
+    args, options = common.parse_env_args(p)
     rows = []
     for scene in args.scenes:
         env = env_lib.Env(scene, physics_options=options)

@@ -26,10 +26,7 @@ from freqfm_jax.sim import rollout
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, default=16)
-    p.add_argument("--scenes", nargs="+", default=["kitchen_table", "kitchen_goal"])
-    common.add_physics_options(p)
-    args = p.parse_args()
-    options = common.physics_options(args)
+    args, options = common.parse_env_args(p)
     rows = []
     for scene in args.scenes:
         runner = rollout.Runner(env_lib.Env(scene, physics_options=options))

@@ -73,26 +73,21 @@ def test_the_loaded_config_is_locked():
 
 
 @pytest.mark.parametrize("override,message", [
+    # fields that do not exist, and overrides that are not FIELD=VALUE
     ("train.stepz=3", r"^train\.stepz: unknown config field; train has ckpt_every, devices"),
     ("nope=1", r"^nope: unknown config field; the top level has data, eval"),
     ("seed.x=1", r"^seed\.x: unknown config field"),
     ("model=1", r"^model: a group of fields, not a value; set one of its fields \(backbone"),
     ("train.steps", r"^expected FIELD=VALUE, got 'train\.steps'"),
     ("=3", r"^expected FIELD=VALUE"),
-])
-def test_unknown_fields_fail_naming_the_field(override, message):
-    with pytest.raises(config_lib.OverrideError, match=message):
-        load(override)
-
-
-@pytest.mark.parametrize("override,message", [
+    # values that do not parse as the field's type
     ("train.steps=1.5", r"^train\.steps=1\.5: invalid literal for int"),
     ("train.steps=ten", r"^train\.steps=ten: invalid literal"),
     ("resume=maybe", r"^resume=maybe: expected true or false, got 'maybe'"),
     ("train.export=", r"^train\.export=: expected true or false"),
     ("optim.lr=fast", r"^optim\.lr=fast: could not convert"),
 ])
-def test_unparsable_values_fail_naming_the_field(override, message):
+def test_bad_overrides_fail_naming_the_field(override, message):
     with pytest.raises(config_lib.OverrideError, match=message):
         load(override)
 
