@@ -36,6 +36,9 @@ fuses them with a swish MLP per action token; `pi05` feeds a time MLP into adaRM
 Condition dropout (the unconditional branch of CFG / STB-CFG, docs/design.md §3): a learned null
 prefix `[Lp, width]`, all valid, replaces the whole prefix embedding where `drop_mask` is True.
 pi0's state token lives in the suffix and is never dropped.
+
+One module of ~470 lines: ModelConfig's checks and lengths are the network's own invariants (the
+prefix / suffix layout, RoPE's even head_dim, GQA's head ratio), so they stay beside the layers.
 """
 import dataclasses
 

@@ -27,6 +27,9 @@ dominate cost):
 The table's collision box is TABLE_COLLISION_HALF_Z deep (its top surface is the visual one): an
 object the hand presses into the table is pushed back up, never through it (a thin slab flips the
 box-box normal once the object's centre passes its mid-plane, and the object then falls through).
+
+One module of ~420 lines: each size is read by its builder below and by the code that places and
+grasps what it builds (FOOTPRINT, layouts.py, the experts); split, each object would span two files.
 """
 import dataclasses
 
