@@ -9,7 +9,7 @@ Scenes (LIBERO names kept for every object, fixture and region):
 
 World frame (physics.py): table top at TABLE_HEIGHT, LIBERO's table-region coordinates are offsets
 from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBERO samples them in
-2 cm boxes; we keep their region centres), free objects get their pose per episode (tasks.py).
+2 cm boxes; we keep their region centres), free objects get their pose per episode (layouts.py).
 
 `world_parts(scene)` -> dict(asset, worldbody, contact, default, custom) for world.build_model.
 
@@ -47,7 +47,7 @@ STOVE = "flat_stove_1"
 RACK = "wine_rack_1"
 DRAWERS = ("top", "middle", "bottom")
 
-# Free objects per scene: (category, name). Order = their order in the layout arrays (tasks.py).
+# Free objects per scene: (category, name). Order = their order in the layout arrays (layouts.py).
 FREE_OBJECTS = {
     "kitchen_table": (("bowl", "akita_black_bowl_1"), ("bowl", "akita_black_bowl_2"),
                       ("plate", "plate_1"), ("ramekin", "glazed_rim_porcelain_ramekin_1"),
@@ -130,7 +130,7 @@ def fragments(scene: str) -> dict:
         x, y = world_xy(off)
         out[name] = objects.BUILDERS[cat](name, (x, y, physics.TABLE_HEIGHT), yaw)
     # Default free-object poses (qpos0): a row along the front of the table; every episode
-    # overwrites them with the task's layout (tasks.initial_qpos).
+    # overwrites them with the task's layout (layouts.initial_qpos).
     for i, (cat, name) in enumerate(FREE_OBJECTS[scene]):
         x, y = world_xy((0.25, -0.3 + 0.15 * i))
         out[name] = objects.BUILDERS[cat](name, (x, y, physics.TABLE_HEIGHT + 0.002), 0.0)
@@ -255,18 +255,21 @@ def _id(model, kind, name):
     return i
 
 
-_SLOT_CACHE = {}
+def scene_of_model(model: mujoco.MjModel) -> str:
+    """The scene whose free objects the model holds."""
+    for s in SCENES:
+        if all(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) >= 0
+               for _, n in FREE_OBJECTS[s]):
+            return s
+    raise ValueError("the model holds none of the known scenes' objects")
 
 
 def slot_index(model: mujoco.MjModel, scene: str):
     """Host-side ids: (body ids [S], qpos addresses [S] (-1: none), static rows [R, F]).
 
-    The static rows hold the category one-hot and the present flag, padded to MAX_OBJECTS.
+    The static rows hold the category one-hot and the present flag, padded to MAX_OBJECTS. Not
+    cached: a few name look-ups, once per trace of object_state.
     """
-    key = (id(model), scene)
-    hit = _SLOT_CACHE.get(key)
-    if hit is not None and hit[0] is model:
-        return hit[1]
     slots = object_slots(scene)
     body = np.array([_id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b, _, _ in slots], np.int32)
     qadr = np.array([model.jnt_qposadr[_id(model, mujoco.mjtObj.mjOBJ_JOINT, j)] if j else -1
@@ -275,9 +278,7 @@ def slot_index(model: mujoco.MjModel, scene: str):
     for i, (_, _, cat) in enumerate(slots):
         static[i, 8 + objects.CATEGORY_INDEX[cat]] = 1.0
         static[i, embodiment.OBJECT_PRESENT_COLUMN] = 1.0
-    out = (body, qadr, static)
-    _SLOT_CACHE[key] = (model, out)
-    return out
+    return body, qadr, static
 
 
 def object_state(model: mujoco.MjModel, data, scene: str):
