@@ -94,7 +94,7 @@ def default_config() -> ml_collections.ConfigDict:
     c.model.remat = "none"
 
     c.flow = ml_collections.ConfigDict()
-    # The switches of DESIGN.md section 3; `variant` fills them in (VARIANT_SWITCHES).
+    # The switches of docs/design.md §3; `variant` fills them in (VARIANT_SWITCHES).
     c.flow.coords = "dct"  # "dct" (frequency coordinates on smooth dims) or "time"
     c.flow.source = "matched"  # "matched" (sqrt(P) eps, eq. colored_source) or "white"
     c.flow.objective = "adaptive"  # "adaptive" (eq. adaptive_loss) or "mse"

@@ -1,4 +1,4 @@
-"""Flow-Matching formulations as switches (DESIGN.md section 3): coordinates, source, path, time
+"""Flow-Matching formulations as switches (docs/design.md §3): coordinates, source, path, time
 sampling, objective and condition dropout. Temporal FM, FreqFM and every control share this code.
 
 Convention (paper): t = 0 is the source, t = 1 the data; z_t = (1 - t) z0 + t z1, u = z1 - z0.

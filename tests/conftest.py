@@ -20,6 +20,6 @@ import pytest  # noqa: E402
 def _release_compiled_programs():
     """After each test module, drop JAX's in-memory compiled executables (the rollout programs
     die with the module's fixtures that own them): one long pytest process otherwise accumulates
-    hundreds of XLA:CPU executables, and CI saw XLA abort late in the session while compiling."""
+    hundreds of XLA:CPU executables, and CI saw XLA abort late in such a run while compiling."""
     yield
     jax.clear_caches()
