@@ -58,10 +58,14 @@ def main(argv):
         logging.set_verbosity(logging.WARNING)
     from freqfm_jax import experiment  # after flag parsing: JAX starts only for a valid run
     from freqfm_jax import compile_cache
+    from freqfm_jax.train.workdir import RunError
 
     compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
-    result = experiment.run(_CONFIG.value)
+    try:
+        result = experiment.run(_CONFIG.value)
+    except RunError as e:  # its message names the problem and the remedy: no traceback
+        sys.exit(f"error: {e}")
     print(f"trained {result['step']} steps; workdir {result['workdir']}")
     if "export" in result:
         print(f"inference bundle: {result['export']}")

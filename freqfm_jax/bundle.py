@@ -9,7 +9,9 @@ the only one that knows the file names, so the format changes in one place.
 """
 import json
 import os
+import re
 import shutil
+import socket
 import tempfile
 
 import jax
@@ -29,14 +31,46 @@ def abstract_like(tree):
     return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
 
 
+# The temp dirs of a write are named after their writer, .bundle-[old-]PID-HOST-XXXXXXXX, so
+# that the next write can tell those of a killed writer (stale) from those of a live one.
+_TEMP = re.compile(r"^\.bundle-(?:old-)?(\d+)-(.+)-[a-z0-9_]{8}$")
+
+
+def _temp_prefix(kind: str = "") -> str:
+    return f".bundle-{kind}{os.getpid()}-{socket.gethostname()}-"
+
+
+def remove_stale_temps(parent) -> list[str]:
+    """Removes the temp dirs under `parent` left by writes whose process is dead (killed mid
+    write); those of live processes, and of other hosts, stay. -> the removed paths."""
+    parent, host, removed = os.fspath(parent), socket.gethostname(), []
+    for name in os.listdir(parent) if os.path.isdir(parent) else ():
+        match = _TEMP.match(name)
+        if match and match.group(2) == host and not _alive(int(match.group(1))):
+            shutil.rmtree(os.path.join(parent, name), ignore_errors=True)
+            removed.append(os.path.join(parent, name))
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
 def write(directory, ema_model_state, cfg_dict: dict, stats: spectrum.DatasetStats) -> str:
     """Writes the bundle into a sibling temp dir, then renames it into place, so that no reader
-    ever sees a partial bundle and a failed write leaves the old one as it was. -> the absolute
-    bundle dir."""
+    ever sees a partial bundle and a failed write leaves the old one as it was; first removes
+    the temp dirs of killed writers. -> the absolute bundle dir."""
     directory = os.path.abspath(os.fspath(directory))
     parent = os.path.dirname(directory)
     os.makedirs(parent, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".bundle-", dir=parent)
+    remove_stale_temps(parent)
+    tmp = tempfile.mkdtemp(prefix=_temp_prefix(), dir=parent)
     old = None
     try:
         with ocp.StandardCheckpointer() as ckptr:  # leaving the block waits for the async save
@@ -45,7 +79,7 @@ def write(directory, ema_model_state, cfg_dict: dict, stats: spectrum.DatasetSta
             json.dump(cfg_dict, f, indent=2)
         stats.save(os.path.join(tmp, STATS_FILE))
         if os.path.exists(directory):  # moved aside, not deleted first: no bundle for one rename
-            old = tempfile.mkdtemp(prefix=".bundle-old-", dir=parent)
+            old = tempfile.mkdtemp(prefix=_temp_prefix("old-"), dir=parent)
             os.replace(directory, os.path.join(old, "bundle"))
         os.replace(tmp, directory)
     except BaseException:

@@ -25,12 +25,13 @@ def run(cfg, log=loop.progress_write) -> dict:
         final_tasks = tasks_lib.select_tasks(tuple(cfg.eval.suites), tuple(cfg.eval.tasks))
         tasks_lib.check_selection(final_tasks, final_episodes, "test")
     make_evaluator = pipeline.train_evaluator(cfg, log=log) if cfg.eval.every else None
-    result = loop.train(cfg, make_evaluator)
-    if final_episodes:
-        final = pipeline.run(result["export"], tasks=final_tasks, episodes=final_episodes,
-                             split="test", guidance=cfg.eval.guidance or None,
-                             max_steps=int(cfg.eval.max_steps) or None,
-                             out=os.path.join(result["workdir"], "eval"), log=log)
-        result["eval"] = final["summary"]["overall"]
-        result["eval_report"] = final["paths"]
+    with loop.claim_workdir(cfg):  # one run's, from the first step to the final report
+        result = loop.train(cfg, make_evaluator)
+        if final_episodes:
+            final = pipeline.run(result["export"], tasks=final_tasks, episodes=final_episodes,
+                                 split="test", guidance=cfg.eval.guidance or None,
+                                 max_steps=int(cfg.eval.max_steps) or None,
+                                 out=os.path.join(result["workdir"], "eval"), log=log)
+            result["eval"] = final["summary"]["overall"]
+            result["eval_report"] = final["paths"]
     return result

@@ -93,7 +93,7 @@ def test_resume_refuses_a_different_model(trained):
     cfg = cfg.copy_and_resolve_references()
     cfg.resume = True
     cfg.model.width = 96
-    with pytest.raises(ValueError, match=r"does not match the model config.*model.width"):
+    with pytest.raises(ValueError, match=r"change the run: model.width: recorded 64 vs given 96"):
         loop.train(cfg)
 
 

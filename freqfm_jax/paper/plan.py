@@ -13,7 +13,7 @@ REFERENCE, METHOD = MAIN_VARIANTS
 JERK_GUIDANCES = ("cfg", "stb")  # jerk.md: the METHOD policy under both, at the same lambda0
 # Set by the command's own flags; --set may not touch them.
 RESERVED = {"variant": "--variants", "model.backbone": "--backbones", "seed": "--seeds",
-            "train.steps": "--steps", "train.workdir": "--out", "resume": "(always resumed)",
+            "train.steps": "--steps", "train.workdir": "--out", "resume": "(resumed when killed)",
             "eval.final_episodes": "--episodes (this script runs the evaluations)"}
 
 
@@ -158,7 +158,6 @@ def _load_config(args, variant, backbone, seed, run_dir):
         if field in RESERVED:
             raise UsageError(f"--set {field}: set by {RESERVED[field]}, not by --set")
     own = [f"seed={seed}", f"train.workdir={run_dir}",
-           "resume=True",  # start fresh, or continue a killed run from its checkpoint
            "eval.final_episodes=0"]  # not the loop's own test run: ours, per guidance
     if args.steps is not None:
         own.append(f"train.steps={args.steps}")

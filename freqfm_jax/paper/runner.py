@@ -32,7 +32,11 @@ def train_run(run, log):
         log(f"{run.name}: already trained ({run.path('train.json')})")
         return read_json(run.path("train.json"))
     from freqfm_jax import experiment
+    from freqfm_jax.train import checkpoint as ckpt_lib
 
+    # Continue a killed training from its checkpoint, else start afresh (resume=True on a
+    # workdir without one is refused).
+    run.cfg.resume = ckpt_lib.has_checkpoint(run.cfg.train.workdir)
     os.makedirs(run.dir, exist_ok=True)
     with open(run.path("spec.json"), "w") as f:
         json.dump(run.spec, f, indent=2)

@@ -1,15 +1,42 @@
-"""Metrics to stdout (through tqdm) and to workdir/metrics.jsonl, one JSON object per line."""
+"""Metrics to stdout (through tqdm) and to workdir/metrics.jsonl, one JSON object per line.
+
+The file is strict JSON: a non-finite value is written as the string "nan", "inf" or "-inf"
+(`read_metrics` turns those back into floats). A record is complete when its newline is written:
+a line torn by a kill is the last one, and `read_metrics` skips it; a resumed run rewrites the
+file without it (atomically, so a kill then loses nothing).
+"""
 import json
+import math
 import os
+import warnings
 
 import numpy as np
 
 from freqfm_jax import embodiment
 
+FILE = "metrics.jsonl"
+_NON_FINITE = {"nan": math.nan, "inf": math.inf, "-inf": -math.inf}
+
 
 def _plain(value):
     value = np.asarray(value)
-    return value.item() if value.ndim == 0 else value.tolist()
+    return _finite_json(value.item() if value.ndim == 0 else value.tolist())
+
+
+def _finite_json(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if isinstance(value, list):
+        return [_finite_json(v) for v in value]
+    return value
+
+
+def _from_json(value):
+    if isinstance(value, str):
+        return _NON_FINITE.get(value, value)
+    if isinstance(value, list):
+        return [_from_json(v) for v in value]
+    return value
 
 
 class MetricsLogger:
@@ -17,17 +44,23 @@ class MetricsLogger:
         """resume_from: the restored step; records logged after it (by the killed run) are
         dropped, so the file reads as one uninterrupted run."""
         os.makedirs(workdir, exist_ok=True)
-        self.path = os.path.join(workdir, "metrics.jsonl")
-        kept = []
+        self.path = os.path.join(workdir, FILE)
         if resume_from is not None and os.path.exists(self.path):
             kept = [r for r in read_metrics(workdir) if r["step"] <= resume_from]
-        self._file = open(self.path, "w")
-        for record in kept:
-            self._file.write(json.dumps(record) + "\n")
+            tmp = self.path + ".tmp"
+            with open(tmp, "w") as f:
+                for record in kept:
+                    f.write(_dumps(record) + "\n")
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+            self._file = open(self.path, "a")
+        else:
+            self._file = open(self.path, "w")
 
     def log(self, step: int, metrics: dict, progress=None) -> None:
         record = {"step": int(step), **{k: _plain(v) for k, v in metrics.items()}}
-        self._file.write(json.dumps(record) + "\n")
+        self._file.write(_dumps(record) + "\n")
         self._file.flush()
         if progress is not None:
             scalars = {k: f"{v:.4g}" for k, v in record.items()
@@ -38,9 +71,31 @@ class MetricsLogger:
         self._file.close()
 
 
+def _dumps(record: dict) -> str:
+    return json.dumps({k: _finite_json(v) for k, v in record.items()}, allow_nan=False)
+
+
 def read_metrics(workdir: str) -> list[dict]:
-    with open(os.path.join(workdir, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    """The records of workdir/metrics.jsonl, non-finite values as floats. A torn last line (a
+    kill mid-write) is skipped with a warning; a bad line before it is an error."""
+    path = os.path.join(workdir, FILE)
+    with open(path) as f:
+        lines = f.read().split("\n")
+    records = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except ValueError:
+            if number == len(lines):  # no newline after it: the write never finished
+                warnings.warn(f"{path}: skipping the torn last line {number} (a run killed "
+                              "mid-write)", RuntimeWarning, stacklevel=2)
+                continue
+            raise ValueError(f"{path}, line {number}: not a JSON record ({line[:80]!r}); "
+                             "remove the line (or the file) to continue") from None
+        records.append({k: _from_json(v) for k, v in record.items()})
+    return records
 
 
 def plot_metrics(records: list[dict], path, title: str = "training") -> None:

@@ -2,10 +2,19 @@
 
 Evaluation during training is handed in (`train(cfg, make_evaluator)`), so this package never
 depends on the evaluation code; freqfm_jax.experiment wires the two together.
+
+A run holds its workdir's lock (train/workdir.py) from start to export. The loss and gradient
+norm are checked to be finite at every log step and before every checkpoint, and the whole train
+state before every checkpoint (the export follows the last one): a non-finite value stops the run
+with NonFiniteError naming the step, before anything of that step is saved, so the checkpoints on
+disk stay those of the last good step.
 """
+import contextlib
 import json
+import math
 import os
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +34,13 @@ from freqfm_jax.train import logging as log_lib
 from freqfm_jax.train import optimizer as optimizer_lib
 from freqfm_jax.train import sharding as sharding_lib
 from freqfm_jax.train import step as step_lib
+from freqfm_jax.train import workdir as workdir_lib
+
+CHECKED_METRICS = ("loss", "grad_norm")  # scalars the run stops on when not finite
+
+
+class NonFiniteError(workdir_lib.RunError, FloatingPointError):
+    """The run produced a non-finite loss, gradient norm or train state."""
 
 
 def build_model(cfg, tokenizer: Tokenizer, seed: int) -> ActionExpert:
@@ -67,6 +83,108 @@ def progress_write(message: str) -> None:
     tqdm.write(message)
 
 
+def claim_workdir(cfg):
+    """The lock on cfg.train.workdir for the run's life (a context manager), after checking
+    that resume=True has a run to resume: it fails rather than silently start afresh."""
+    workdir = os.path.abspath(cfg.train.workdir)
+    if cfg.resume and not ckpt_lib.has_checkpoint(workdir):
+        why = ("does not exist" if not os.path.isdir(workdir) else
+               "holds no checkpoint (empty, or killed before its first checkpoint)")
+        raise workdir_lib.ResumeRefused(
+            f"config field 'resume': train.workdir {workdir} {why}, so there is no run to "
+            "resume; check train.workdir, or set resume=False to start a new run")
+    return workdir_lib.WorkdirLock(workdir)
+
+
+@jax.jit
+def _finite_parts(state):
+    """{part: all its floating-point leaves are finite} for the parts of the train state."""
+    def finite(tree):
+        leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)
+                  if jnp.issubdtype(x.dtype, jnp.inexact)]
+        return jnp.all(jnp.stack(leaves)) if leaves else jnp.bool_(True)
+    return {part: finite(getattr(state, part)) for part in ("params", "opt_state", "ema")}
+
+
+def _diverged(step, what, checkpointer):
+    checkpointer.wait()  # the last good checkpoint may still be being written
+    good = checkpointer.latest_step()
+    kept = (f"the last good checkpoint is step {good} in {checkpointer.directory}" if good
+            is not None else "no checkpoint was written")
+    return NonFiniteError(
+        f"training diverged at step {step}: {what}. Nothing of this step was saved; {kept}. "
+        "Lower optim.lr, raise optim.warmup_steps or check the dataset, and train again in a "
+        "new train.workdir (a resume would repeat the same steps)")
+
+
+def check_finite_metrics(step, metrics, checkpointer) -> None:
+    bad = [f"{k} is {float(metrics[k])}" for k in CHECKED_METRICS
+           if not math.isfinite(float(metrics[k]))]
+    if bad:
+        raise _diverged(step, ", ".join(bad), checkpointer)
+
+
+def check_finite_state(step, state, checkpointer) -> None:
+    parts = jax.device_get(_finite_parts(state))
+    bad = [part for part, ok in parts.items() if not ok]
+    if bad:
+        raise _diverged(step, f"the train state holds non-finite values (in {', '.join(bad)})",
+                        checkpointer)
+
+
+def _write_json(path, value) -> None:
+    """Atomic: a reader (or a kill) never sees half a file."""
+    tmp = f"{path}.tmp.{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(value, f, indent=2)
+    os.replace(tmp, path)
+
+
+def _check_recorded_config(path, recorded: dict) -> None:
+    """assets/config.json, the run's first config, must agree with the checkpoint's on every
+    field that changes the run; a missing or unreadable one is rewritten from the checkpoint."""
+    try:
+        with open(path) as f:
+            on_disk = json.load(f)
+    except (OSError, ValueError) as e:
+        warnings.warn(f"{path} is missing or damaged ({type(e).__name__}); rewriting it from "
+                      "the restored checkpoint's config", RuntimeWarning, stacklevel=3)
+        _write_json(path, recorded)
+        return
+    diffs = {f: d for f, d in workdir_lib.config_differences(on_disk, recorded).items()
+             if not workdir_lib.is_resumable(f)}
+    if diffs:
+        listed = "; ".join(f"{f}: file {a!r} vs checkpoint {b!r}" for f, (a, b) in diffs.items())
+        raise workdir_lib.ResumeRefused(
+            f"{path} disagrees with the restored checkpoint's config: {listed}. Restore the "
+            "file, or delete it to have it rewritten from the checkpoint")
+
+
+def _restore(cfg, run, checkpointer, cfg_dict, workdir):
+    """Resumes from the newest intact checkpoint -> (state, allowed config changes)."""
+    changes = {}
+
+    def check(step, recorded):
+        changes.update(workdir_lib.check_resume(recorded, cfg_dict, checkpointer.directory, step))
+
+    abstract = bundle.abstract_like(run["state"])
+    step, state, data_state, recorded, recorded_stats = checkpointer.restore_newest_intact(
+        abstract, check)
+    given_stats = json.loads(run["data"].stats.to_json())
+    if recorded_stats != given_stats:
+        fields = sorted(k for k in set(recorded_stats) | set(given_stats)
+                        if recorded_stats.get(k) != given_stats.get(k))
+        raise workdir_lib.ResumeRefused(
+            f"cannot resume {checkpointer.directory}: the dataset {cfg.data.name!r} under "
+            f"{os.path.abspath(cfg.data.dir)} is not the recorded run's (its statistics differ "
+            f"in {', '.join(fields)}); point data.dir at the run's dataset, or start a new run "
+            "in another train.workdir")
+    _check_recorded_config(os.path.join(workdir, "assets", "config.json"), recorded)
+    run["data"].sampler.load_state_dict(data_state)
+    print(f"resumed from step {step} of {checkpointer.directory}")
+    return jax.device_put(state, step_lib.state_shardings(run["mesh"], run["state"])), changes
+
+
 def train(cfg, make_evaluator=None) -> dict:
     """Runs (or resumes) cfg.train.steps updates and, if cfg.train.export, writes the inference
     bundle to workdir/export. -> {"workdir", "step", "metrics"(, "export")}.
@@ -77,14 +195,25 @@ def train(cfg, make_evaluator=None) -> dict:
     which runs every cfg.eval.every steps and after the last one; its metrics are logged with
     the training metrics. freqfm_jax.experiment hands in the one built from cfg.eval.
     cfg.eval.final_episodes is not read here: the final test evaluation is
-    freqfm_jax.experiment.run's."""
+    freqfm_jax.experiment.run's.
+
+    resume=True continues the recorded run exactly (train/workdir.py lists the fields it may
+    change); raises workdir.RunError subclasses for a busy workdir, a refused resume, no intact
+    checkpoint or a diverged run."""
     if cfg.eval.every and make_evaluator is None:
         raise ValueError("config field 'eval.every': training evaluates through the evaluator "
                          "it is handed; run freqfm_jax.experiment.run (train.py), or set "
                          "eval.every=0")
+    config_lib.validate(cfg)
+    with claim_workdir(cfg):
+        return _train(cfg, make_evaluator)
+
+
+def _train(cfg, make_evaluator) -> dict:
     run = prepare_run(cfg)
     workdir = os.path.abspath(cfg.train.workdir)
     cfg_dict = ckpt_lib.config_to_json(cfg)
+    bundle.remove_stale_temps(workdir)  # the export temp dirs of a killed run
     checkpointer = ckpt_lib.Checkpointer(workdir, cfg.train.keep_checkpoints)
     state, sampler, stats = run["state"], run["data"].sampler, run["data"].stats
     latest = checkpointer.latest_step()
@@ -93,22 +222,18 @@ def train(cfg, make_evaluator=None) -> dict:
             f"config field 'resume': {workdir} already holds checkpoints (latest step "
             f"{latest}); pass --config.resume=True to continue, or choose another "
             "train.workdir")
-    if cfg.resume and latest is not None:
-        ckpt_lib.check_model_config(checkpointer.read_config(latest), cfg_dict,
-                                    checkpointer.directory)
-        restored, data_state = checkpointer.restore(latest, bundle.abstract_like(state))
-        state = jax.device_put(restored, step_lib.state_shardings(run["mesh"], state))
-        sampler.load_state_dict(data_state)
-        print(f"resumed from step {latest} of {checkpointer.directory}")
-    start = int(state.step)
-
     assets = os.path.join(workdir, "assets")
     os.makedirs(assets, exist_ok=True)
-    stats.save(os.path.join(assets, "stats.json"))
-    with open(os.path.join(assets, "config.json"), "w") as f:
-        json.dump(cfg_dict, f, indent=2)
-    spectrum.plot_spectrum(stats, os.path.join(assets, "spectrum.png"),
-                           title=cfg.data.name)
+    if cfg.resume:
+        state, changes = _restore(cfg, run, checkpointer, cfg_dict, workdir)
+        workdir_lib.record_resume(workdir, int(state.step), changes)
+    else:
+        _write_json(os.path.join(assets, "config.json"), cfg_dict)
+    start = int(state.step)
+    if not cfg.resume or not os.path.exists(os.path.join(assets, "stats.json")):
+        stats.save(os.path.join(assets, "stats.json"))
+        spectrum.plot_spectrum(stats, os.path.join(assets, "spectrum.png"),
+                               title=cfg.data.name)
 
     evaluator = None
     if cfg.eval.every:  # built before the first step
@@ -120,30 +245,37 @@ def train(cfg, make_evaluator=None) -> dict:
                     dynamic_ncols=True)
     t0 = time.perf_counter()
     step = start
-    while step < cfg.train.steps:
-        k = steps_in_call(step, cfg)
-        batches = jax.device_put(sampler.next_batches(k), batch_sharding)
-        state, metrics = run["step_fn"](state, batches, run["power"])
-        done = step = step + k
-        progress.update(k)
-        evaluated = {}
-        if evaluator and (done % cfg.eval.every == 0 or done == cfg.train.steps):
-            evaluated = evaluator(state.ema["model"])
-        if done % cfg.train.log_every == 0 or done == cfg.train.steps:
-            last = jax.device_get(metrics)
-            last["steps_per_s"] = (done - start) / (time.perf_counter() - t0)
-            logger.log(done, {**last, **evaluated}, progress)
-        elif evaluated:
-            logger.log(done, evaluated, progress)
-        if done % cfg.train.ckpt_every == 0 or done == cfg.train.steps:
-            checkpointer.save(done, state, sampler.state_dict(), cfg_dict, stats.to_json())
-    progress.close()
-    checkpointer.close()
-    logger.close()
+    with contextlib.ExitStack() as cleanup:  # on any exit: finish the saves, close the files
+        cleanup.callback(checkpointer.close)
+        cleanup.callback(logger.close)
+        cleanup.callback(progress.close)
+        while step < cfg.train.steps:
+            k = steps_in_call(step, cfg)
+            batches = jax.device_put(sampler.next_batches(k), batch_sharding)
+            state, metrics = run["step_fn"](state, batches, run["power"])
+            done = step = step + k
+            progress.update(k)
+            evaluated = {}
+            if evaluator and (done % cfg.eval.every == 0 or done == cfg.train.steps):
+                evaluated = evaluator(state.ema["model"])
+            logs = done % cfg.train.log_every == 0 or done == cfg.train.steps
+            if logs:
+                last = jax.device_get(metrics)
+                last["steps_per_s"] = (done - start) / (time.perf_counter() - t0)
+                logger.log(done, {**last, **evaluated}, progress)  # logged first: the record
+                check_finite_metrics(done, last, checkpointer)  # shows what diverged
+            elif evaluated:
+                logger.log(done, evaluated, progress)
+            if done % cfg.train.ckpt_every == 0 or done == cfg.train.steps:
+                if not logs:
+                    check_finite_metrics(done, jax.device_get(
+                        {m: metrics[m] for m in CHECKED_METRICS}), checkpointer)
+                check_finite_state(done, state, checkpointer)
+                checkpointer.save(done, state, sampler.state_dict(), cfg_dict, stats.to_json())
     log_lib.plot_metrics(log_lib.read_metrics(workdir), os.path.join(workdir, "metrics.png"),
                          title=f"{cfg.variant}, {cfg.model.backbone}")
     result = {"workdir": workdir, "step": int(state.step), "metrics": last}
-    if cfg.train.export:
+    if cfg.train.export:  # the state of the last checkpoint, checked before it was saved
         result["export"] = bundle.write(os.path.join(workdir, bundle.WORKDIR_EXPORT),
                                         state.ema["model"], cfg_dict, stats)
     return result
