@@ -41,7 +41,9 @@ def default_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.seed = 0  # one seed drives init, data order, dropout and evaluation keys (folded per use)
     c.variant = "freqfm"  # a name from VARIANTS; sets flow.* and sampling.guidance (see flow.py)
-    c.resume = False  # continue the identical run from the latest checkpoint in train.workdir
+    # Continue the identical run from the newest intact checkpoint in train.workdir (the fields a
+    # resume may change: RESUMABLE in freqfm_jax/train/workdir.py).
+    c.resume = False
 
     c.data = ml_collections.ConfigDict()
     c.data.dir = "data_cache"  # TFDS data_dir holding the RLDS dataset and its cached statistics

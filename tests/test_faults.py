@@ -110,7 +110,7 @@ def test_kill_at_a_random_point_then_resume_is_the_same_run(reference, tmp_path,
         time.sleep(0.005)
     time.sleep(rng.uniform(0.0, 0.05) if kind != "export" else 0.0)
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL  # killed, not finished
     resume = ckpt_lib.has_checkpoint(cfg.train.workdir)  # a kill before the first one: afresh
     resumed = subprocess.run(command(cfg, f"--config.resume={resume}"), cwd=ROOT, env=ENV,
                              capture_output=True, text=True, timeout=600)

@@ -100,7 +100,7 @@ class Checkpointer:
                               f"newest intact checkpoint, step {step}", RuntimeWarning,
                               stacklevel=2)
             return (step, *restored)
-        listed = "; ".join(f"step {s}: {why}" for s, why in damaged)
+        listed = "; ".join(f"step {s}: {why}" for s, why in damaged) or "no committed step"
         raise NoIntactCheckpoint(
             f"no intact checkpoint in {self.directory} ({listed}). Nothing can be resumed: "
             "start a new run in another train.workdir (or remove the damaged step "
@@ -124,7 +124,8 @@ class Checkpointer:
         while error.__cause__ is not None:
             error = error.__cause__
         text = str(error).strip()
-        return f"in {step_dir}: {type(error).__name__}: {text.splitlines()[0][:400] if text else ''}"
+        first = text.splitlines()[0][:400] if text else ""
+        return f"in {step_dir}: {type(error).__name__}: {first}"
 
     def _set_aside(self, damaged) -> None:
         if not damaged:
