@@ -76,6 +76,8 @@ def assert_same_run(cfg, reference):
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not [n for n in os.listdir(cfg.train.workdir) if n.startswith(".bundle-")]
+    checkpoints = os.listdir(os.path.join(cfg.train.workdir, "checkpoints"))
+    assert all(n.isdigit() for n in checkpoints), checkpoints  # no temp dir of a killed save
 
 
 # --- kills -----------------------------------------------------------------------------------
@@ -327,6 +329,14 @@ def test_train_py_on_a_locked_workdir_names_the_holder(reference, tmp_path):
     assert sorted(os.listdir(cfg.train.workdir)) == [".lock"]  # nothing else was written
 
 
+def test_a_directory_in_place_of_the_lock_file_is_named(tmp_path):
+    (tmp_path / ".lock").mkdir()
+    with pytest.raises(workdir_lib.RunError, match=r"cannot take the workdir lock .*\.lock \(Is "
+                       r"a directory\); remove whatever is in its place"):
+        with workdir_lib.WorkdirLock(str(tmp_path)):
+            pass
+
+
 def test_a_garbage_lock_file_of_no_live_holder_does_not_block(reference, tmp_path):
     cfg = copy_run(reference, tmp_path)
     with open(os.path.join(cfg.train.workdir, ".lock"), "w") as f:
@@ -349,13 +359,13 @@ def diverging(tmp_path, reference, lr):
 def test_a_diverging_run_stops_naming_the_step_and_keeps_the_last_good_checkpoint(
         reference, tmp_path):
     """lr=1e30 (finite, but every update explodes): the loss turns nan at step 3, a log step;
-    the checkpoints of steps 1 and 2 stay, nothing is exported."""
+    the checkpoint of step 2 stays, nothing is exported."""
     cfg = diverging(tmp_path, reference, 1e30)
     with pytest.raises(loop.NonFiniteError, match=r"diverged at step 3: loss is nan, grad_norm "
                        r"is nan.*the last good checkpoint is step 2 in .*Lower optim.lr"):
         loop.train(cfg)
     workdir = cfg.train.workdir
-    assert ckpt_lib.Checkpointer(workdir, 2).latest_step() == 2
+    assert os.listdir(os.path.join(workdir, "checkpoints")) == ["2"]
     assert not os.path.exists(os.path.join(workdir, "export"))
     (record,) = log_lib.read_metrics(workdir)  # the step that diverged, logged as strict JSON
     assert record["step"] == 3 and np.isnan(record["loss"])
@@ -378,7 +388,7 @@ def test_a_non_finite_state_is_never_checkpointed(reference, tmp_path):
         with pytest.raises(loop.NonFiniteError, match=r"diverged at step 1: the train state "
                            r"holds non-finite values \(in .*params.*no checkpoint was written"):
             loop.train(cfg)
-    assert ckpt_lib.Checkpointer(cfg.train.workdir, 2).latest_step() is None
+    assert os.listdir(os.path.join(cfg.train.workdir, "checkpoints")) == []
 
 
 # --- a kill during export --------------------------------------------------------------------

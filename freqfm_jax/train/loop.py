@@ -14,7 +14,6 @@ import json
 import math
 import os
 import time
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -132,34 +131,6 @@ def check_finite_state(step, state, checkpointer) -> None:
                         checkpointer)
 
 
-def _write_json(path, value) -> None:
-    """Atomic: a reader (or a kill) never sees half a file."""
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(value, f, indent=2)
-    os.replace(tmp, path)
-
-
-def _check_recorded_config(path, recorded: dict) -> None:
-    """assets/config.json, the run's first config, must agree with the checkpoint's on every
-    field that changes the run; a missing or unreadable one is rewritten from the checkpoint."""
-    try:
-        with open(path) as f:
-            on_disk = json.load(f)
-    except (OSError, ValueError) as e:
-        warnings.warn(f"{path} is missing or damaged ({type(e).__name__}); rewriting it from "
-                      "the restored checkpoint's config", RuntimeWarning, stacklevel=3)
-        _write_json(path, recorded)
-        return
-    diffs = {f: d for f, d in workdir_lib.config_differences(on_disk, recorded).items()
-             if not workdir_lib.is_resumable(f)}
-    if diffs:
-        listed = "; ".join(f"{f}: file {a!r} vs checkpoint {b!r}" for f, (a, b) in diffs.items())
-        raise workdir_lib.ResumeRefused(
-            f"{path} disagrees with the restored checkpoint's config: {listed}. Restore the "
-            "file, or delete it to have it rewritten from the checkpoint")
-
-
 def _restore(cfg, run, checkpointer, cfg_dict, workdir):
     """Resumes from the newest intact checkpoint -> (state, allowed config changes)."""
     changes = {}
@@ -179,7 +150,7 @@ def _restore(cfg, run, checkpointer, cfg_dict, workdir):
             f"{os.path.abspath(cfg.data.dir)} is not the recorded run's (its statistics differ "
             f"in {', '.join(fields)}); point data.dir at the run's dataset, or start a new run "
             "in another train.workdir")
-    _check_recorded_config(os.path.join(workdir, "assets", "config.json"), recorded)
+    workdir_lib.check_recorded_config(os.path.join(workdir, "assets", "config.json"), recorded)
     run["data"].sampler.load_state_dict(data_state)
     print(f"resumed from step {step} of {checkpointer.directory}")
     return jax.device_put(state, step_lib.state_shardings(run["mesh"], run["state"])), changes
@@ -227,8 +198,10 @@ def _train(cfg, make_evaluator) -> dict:
     if cfg.resume:
         state, changes = _restore(cfg, run, checkpointer, cfg_dict, workdir)
         workdir_lib.record_resume(workdir, int(state.step), changes)
-    else:
-        _write_json(os.path.join(assets, "config.json"), cfg_dict)
+    else:  # a new run: its own record, none of an earlier one's
+        workdir_lib.write_json(os.path.join(assets, "config.json"), cfg_dict)
+        if os.path.exists(os.path.join(assets, workdir_lib.RESUMES_FILE)):
+            os.remove(os.path.join(assets, workdir_lib.RESUMES_FILE))
     start = int(state.step)
     if not cfg.resume or not os.path.exists(os.path.join(assets, "stats.json")):
         stats.save(os.path.join(assets, "stats.json"))

@@ -9,8 +9,10 @@ shared by several hosts may not be protected.
 
 Strict resume. A resumed run must be the run that was interrupted: `check_resume` compares the
 config recorded with the checkpoint against the given one and refuses any difference outside
-RESUMABLE, listing each as "field: recorded vs given". The recorded workdir/assets/config.json is
-never rewritten; each resume that changes an allowed field appends what changed to
+RESUMABLE, listing each as "field: recorded vs given"; the dataset's statistics must equal the
+recorded ones too. The recorded workdir/assets/config.json (the first config) is never rewritten,
+only restored from the checkpoint when missing or unreadable, and must agree with the
+checkpoint's; each resume that changes an allowed field appends what changed to
 workdir/assets/resumes.jsonl.
 """
 import datetime
@@ -19,6 +21,7 @@ import json
 import os
 import socket
 import sys
+import warnings
 
 
 class RunError(RuntimeError):
@@ -35,6 +38,7 @@ class ResumeRefused(RunError, ValueError):
 
 
 LOCK_FILE = ".lock"
+RESUMES_FILE = "resumes.jsonl"  # under workdir/assets
 
 # Fields a resume may change, because none of them changes a number of the training run:
 RESUMABLE = (
@@ -99,12 +103,40 @@ def record_resume(workdir: str, step: int, changed: dict) -> None:
         return
     record = {"step": int(step), "time": _now(),
               "changed": {f: {"recorded": a, "given": b} for f, (a, b) in changed.items()}}
-    with open(os.path.join(workdir, "assets", "resumes.jsonl"), "a") as f:
+    with open(os.path.join(workdir, "assets", RESUMES_FILE), "a") as f:
         f.write(json.dumps(record) + "\n")
 
 
 def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def write_json(path, value) -> None:
+    """Atomic: a reader (or a kill) never sees half a file."""
+    tmp = f"{path}.tmp.{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump(value, f, indent=2)
+    os.replace(tmp, path)
+
+
+def check_recorded_config(path, recorded: dict) -> None:
+    """assets/config.json, the run's first config, must agree with the checkpoint's on every
+    field that changes the run; a missing or unreadable one is rewritten from the checkpoint."""
+    try:
+        with open(path) as f:
+            on_disk = json.load(f)
+    except (OSError, ValueError) as e:
+        warnings.warn(f"{path} is missing or damaged ({type(e).__name__}); rewriting it from "
+                      "the restored checkpoint's config", RuntimeWarning, stacklevel=4)
+        write_json(path, recorded)
+        return
+    diffs = {f: d for f, d in config_differences(on_disk, recorded).items()
+             if not is_resumable(f)}
+    if diffs:
+        listed = "; ".join(f"{f}: file {a!r} vs checkpoint {b!r}" for f, (a, b) in diffs.items())
+        raise ResumeRefused(
+            f"{path} disagrees with the restored checkpoint's config: {listed}. Restore the "
+            "file, or delete it to have it rewritten from the checkpoint")
 
 
 # Locks this process holds: {realpath: [file, depth]}. Reentrant, so experiment.run can hold the
@@ -126,7 +158,11 @@ class WorkdirLock:
         if key in _HELD:
             _HELD[key][1] += 1
             return self
-        f = open(self.path, "a+")
+        try:
+            f = open(self.path, "a+")
+        except OSError as e:  # e.g. a directory in its place, or a read-only workdir
+            raise RunError(f"cannot take the workdir lock {self.path} ({e.strerror}); remove "
+                           "whatever is in its place, or choose another train.workdir") from None
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
