@@ -87,10 +87,10 @@ def kill_point(workdir, kind, n):
     if kind == "metrics":  # mid-step: n records logged
         path = os.path.join(workdir, "metrics.jsonl")
         return os.path.exists(path) and open(path).read().count("\n") >= n
-    if kind == "save":  # mid-save: Orbax's temp dir of checkpoint step n exists
+    if kind == "save":  # mid-save: Orbax's temp dir of checkpoint step n (or, missed, step n)
         directory = os.path.join(workdir, "checkpoints")
         return os.path.isdir(directory) and any(
-            name.startswith(f"{n}.") for name in os.listdir(directory))
+            name == str(n) or name.startswith(f"{n}.") for name in os.listdir(directory))
     # mid-export: the bundle's temp dir exists
     return os.path.isdir(workdir) and any(n.startswith(".bundle-") for n in os.listdir(workdir))
 
@@ -109,7 +109,7 @@ def test_kill_at_a_random_point_then_resume_is_the_same_run(reference, tmp_path,
     while not kill_point(cfg.train.workdir, kind, n):
         assert proc.poll() is None, f"ended before the kill point: {proc.stderr.read()[-2000:]}"
         assert time.time() < deadline, "the kill point never came"
-        time.sleep(0.005)
+        time.sleep(0.001)
     time.sleep(rng.uniform(0.0, 0.05) if kind != "export" else 0.0)
     proc.send_signal(signal.SIGKILL)
     assert proc.wait() == -signal.SIGKILL  # killed, not finished
