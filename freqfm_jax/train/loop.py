@@ -189,7 +189,7 @@ def _train(cfg, make_evaluator) -> dict:
     state, sampler, stats = run["state"], run["data"].sampler, run["data"].stats
     latest = checkpointer.latest_step()
     if latest is not None and not cfg.resume:
-        raise ValueError(
+        raise workdir_lib.ResumeRefused(
             f"config field 'resume': {workdir} already holds checkpoints (latest step "
             f"{latest}); pass --config.resume=True to continue, or choose another "
             "train.workdir")
