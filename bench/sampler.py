@@ -23,7 +23,7 @@ from bench.train_step import random_batch
 from freqfm_jax import config as config_lib
 from freqfm_jax import embodiment, flow, sampling, spectrum
 from freqfm_jax.model.tokenizer import Tokenizer
-from freqfm_jax.policy import sample_actions
+from freqfm_jax.policy import SamplerStats, sample_actions
 from freqfm_jax.train import loop
 
 
@@ -60,7 +60,8 @@ def main():
             if batch == 1 and guidance == "cfg":
                 continue
             fn = jax.jit(lambda s, o, r, lam, b, g=guidance: sample_actions(
-                s, o, r, lam, b, graphdef=graphdef, stats=stats, spec=spec, guidance=g,
+                s, SamplerStats.of(stats, spec), o, r, lam, b, graphdef=graphdef,
+                spec=spec, normalization=stats.normalization, guidance=g,
                 num_steps=args.steps))
             med, _ = common.time_fn(fn, model_state, obs, jax.random.key(0), jnp.float32(1.0),
                                     jnp.float32(1.0), warmup=3, repeats=30)

@@ -4,14 +4,17 @@
     actions = policy.sample({"instruction": "turn on the stove", "state": s, "object_state": o},
                             jax.random.key(0))          # [B, H, 7], un-normalised, time coords
 
-`sample_actions` is the same computation as a pure function of (model_state, observation, rng),
-for embedding in larger jitted programs (batched evaluation rollouts).
+`sample_actions` is the same computation as a pure function of (model_state, statistics,
+observation, rng, lambda0, beta), for embedding in larger jitted programs (batched evaluation
+rollouts).
 """
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 from flax import nnx
 
 from freqfm_jax import bundle
@@ -24,24 +27,47 @@ from freqfm_jax.model import ActionExpert, ModelConfig, make_velocity_fn
 from freqfm_jax.model.tokenizer import Tokenizer
 
 
-def sample_actions(model_state, observation: Observation, rng, lambda0, beta, *, graphdef, stats,
-                   spec, guidance, num_steps):
+class SamplerStats(NamedTuple):
+    """The statistics the sampler reads, as arrays: a traced argument, so that bundles differing
+    only in their statistics share one compiled sampler (and one rollout program)."""
+
+    state: spectrum.NormStats
+    action: spectrum.NormStats
+    power: jax.Array  # float32 [H, D]: DatasetStats.coordinate_power of the model's coordinates
+    radius_sq: jax.Array  # float32 [H]: STB's reference radius R_k² of (power, FlowSpec.eps)
+
+    @classmethod
+    def of(cls, stats: spectrum.DatasetStats, spec: flow.FlowSpec) -> "SamplerStats":
+        power = np.asarray(stats.coordinate_power(spec.coords), np.float32)
+        return cls(stats.state, stats.action, power,
+                   sampling.reference_radius_sq(power, spec.eps, embodiment.SMOOTH_DIMS))
+
+
+def sample_actions(model_state, stats: SamplerStats, observation: Observation, rng, lambda0,
+                   beta, *, graphdef, spec, normalization, guidance, num_steps):
     """observation: an Observation with the raw (un-normalised) state.
 
-    Returns un-normalised actions [B, H, 7]. lambda0 and beta are traced: sweeping them does not
-    recompile; guidance ("none" | "cfg" | "stb") and num_steps are static.
+    Returns un-normalised actions [B, H, 7]. The statistics, lambda0 and beta are traced: sweeping
+    them (or another bundle's statistics) does not recompile; normalization, guidance ("none" |
+    "cfg" | "stb") and num_steps are static.
     """
     model = nnx.merge(graphdef, model_state)
-    obs = observation._replace(state=stats.state.normalize(observation.state, stats.normalization))
+    obs = observation._replace(state=stats.state.normalize(observation.state, normalization))
     batch = obs.state.shape[0]
     velocity_fn = make_velocity_fn(model, obs, guided=guidance != "none")
-    power = jnp.asarray(stats.coordinate_power(spec.coords), jnp.float32)
+    power = stats.power
     chunk = sampling.sample_chunk(
         velocity_fn, rng, batch,
         horizon=power.shape[0], action_dim=power.shape[1], power=power, spec=spec,
         smooth_mask=embodiment.SMOOTH_DIMS, guidance=guidance, lambda0=lambda0, beta=beta,
-        num_steps=num_steps)
-    return stats.action.unnormalize(chunk, stats.normalization)
+        num_steps=num_steps, radius_sq=stats.radius_sq)
+    return stats.action.unnormalize(chunk, normalization)
+
+
+# One jitted sampler for every policy: its cache is keyed by the static settings (the model's
+# graph, flow spec, normalisation, guidance kind, steps), not by the policy object.
+_sample_jit = jax.jit(sample_actions, static_argnames=(
+    "graphdef", "spec", "normalization", "guidance", "num_steps"))
 
 
 class Policy:
@@ -53,14 +79,18 @@ class Policy:
         self.graphdef, self.model_state = graphdef, model_state
         self.spec = flow.FlowSpec.from_config(cfg.flow)
         self.guidance = sampling.Guidance.from_config(cfg.sampling)  # the bundle's defaults
-        self._jitted = {}
+        self.sampler_stats = SamplerStats.of(stats, self.spec)
+
+    def static_settings(self, guidance: sampling.Guidance) -> dict:
+        """sample_actions' static keyword arguments for this bundle and `guidance` (hashable
+        values: equal settings compile once)."""
+        return dict(graphdef=self.graphdef, spec=self.spec, normalization=self.stats.normalization,
+                    guidance=guidance.kind, num_steps=guidance.num_steps)
 
     def sample_fn(self, guidance: sampling.Guidance):
-        """The pure sampler with this bundle's and `guidance`'s static settings bound
-        (see sample_actions); lambda0 and beta stay arguments."""
-        return functools.partial(
-            sample_actions, graphdef=self.graphdef, stats=self.stats, spec=self.spec,
-            guidance=guidance.kind, num_steps=guidance.num_steps)
+        """The pure sampler with this bundle's and `guidance`'s static settings bound:
+        fn(model_state, sampler_stats, observation, rng, lambda0, beta) (see sample_actions)."""
+        return functools.partial(sample_actions, **self.static_settings(guidance))
 
     def prepare(self, observation) -> Observation:
         """Host side: the public input dict {"instruction" (or "tokens" and "token_mask"),
@@ -94,11 +124,9 @@ class Policy:
         """Actions [B, H, 7] for the public observation dict (see prepare); None keeps the
         bundle's sampling setting."""
         g = self.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
-        key = (g.kind, g.num_steps)
-        if key not in self._jitted:
-            self._jitted[key] = jax.jit(self.sample_fn(g))
-        return self._jitted[key](self.model_state, self.prepare(observation), rng,
-                                 jnp.float32(g.lambda0), jnp.float32(g.beta))
+        return _sample_jit(self.model_state, self.sampler_stats, self.prepare(observation), rng,
+                           jnp.float32(g.lambda0), jnp.float32(g.beta),
+                           **self.static_settings(g))
 
 
 def load(directory: str) -> Policy:

@@ -97,22 +97,31 @@ def _check_velocity(v, name):
 
 
 def reference_radius_sq(power, eps, smooth_mask):
-    """R_k² = 2 Σ_{smooth d} P[k, d] / (P[k, d] + eps)  (eq. reference_radius), float32 [H]."""
+    """R_k² = 2 Σ_{smooth d} P[k, d] / (P[k, d] + eps)  (eq. reference_radius), float32 [H].
+
+    A numpy `power` gives numpy: the terms in float32, summed in float64 on the host, which is
+    what XLA's constant folding computes for a power baked into a program; so a sampler handed
+    this radius as an argument (`radius_sq`) samples the numbers of one that baked its power."""
     if np.ndim(power) != 2:
         raise ValueError(f"power must be [H, D], got shape {np.shape(power)}")
     horizon, action_dim = np.shape(power)
     mask = dct.check_smooth_mask(smooth_mask, action_dim)
     flow.check_power(power, horizon, action_dim)
     _check_eps(eps)
+    if isinstance(power, np.ndarray):
+        p = power.astype(np.float32)
+        terms = np.where(mask, p / (p + np.float32(eps)), np.float32(0.0))
+        return (2.0 * terms.astype(np.float64).sum(axis=-1)).astype(np.float32)
     p = jnp.asarray(power, jnp.float32)
     return 2.0 * jnp.sum(jnp.where(mask, p / (p + eps), 0.0), axis=-1)
 
 
-def stb_scale(w0, power, beta, eps, smooth_mask):
+def stb_scale(w0, power, beta, eps, smooth_mask, radius_sq=None):
     """gamma [B, H] of eq. stb_scale for the CFG residual w0 [B, H, D] (model coordinates).
 
     Per sample and frequency k over smooth dims: b_k = ||w0_k||_{M_k^-1} with
     M_k = diag(P[k, :] + eps), gamma_k = min(1, beta R_k / b_k); 1 where b_k = 0 or beta = inf.
+    radius_sq: R_k² [H] of (power, eps) if precomputed (`reference_radius_sq`), else computed.
     """
     _, horizon, action_dim = _check_velocity(w0, "w0")
     mask = dct.check_smooth_mask(smooth_mask, action_dim)
@@ -122,19 +131,22 @@ def stb_scale(w0, power, beta, eps, smooth_mask):
     p = jnp.asarray(power, jnp.float32)
     w0 = jnp.asarray(w0, jnp.float32)
     b = jnp.sqrt(jnp.sum(jnp.where(mask, w0 ** 2 / (p + eps), 0.0), axis=-1))  # [B, H]
-    radius = jnp.asarray(beta, jnp.float32) * jnp.sqrt(reference_radius_sq(p, eps, mask))  # [H]
+    if radius_sq is None:
+        radius_sq = reference_radius_sq(p, eps, mask)
+    radius = jnp.asarray(beta, jnp.float32) * jnp.sqrt(jnp.asarray(radius_sq, jnp.float32))  # [H]
     # Comparisons with radius = inf (or inf * 0 = nan when R_k = 0) are False: gamma = 1, as CFG.
     outside = b > radius
     return jnp.where(outside, radius / jnp.where(outside, b, 1.0), 1.0)
 
 
-def guided_velocity(v_cond, v_uncond, guidance, lambda0, beta, power, eps, smooth_mask):
+def guided_velocity(v_cond, v_uncond, guidance, lambda0, beta, power, eps, smooth_mask,
+                    radius_sq=None):
     """The guided velocity [B, H, D] float32 from v_cond, v_uncond [B, H, D] (model coords).
 
     "none": v_cond. "cfg": v_cond + lambda0 (v_cond - v_uncond). "stb": on smooth dims
     v_cond + gamma_k w0_k (eq. guidance_scale, gamma from `stb_scale`), on non-smooth dims standard
     CFG. `guidance` is static; lambda0 and beta may be traced scalars (v_uncond, beta, power and
-    eps are unused for "none", beta for "cfg").
+    eps are unused for "none", beta for "cfg"; radius_sq as in `stb_scale`).
     """
     if guidance not in GUIDANCES:
         raise ValueError(f"guidance must be one of {GUIDANCES}, got {guidance!r}")
@@ -150,7 +162,7 @@ def guided_velocity(v_cond, v_uncond, guidance, lambda0, beta, power, eps, smoot
     if guidance == "cfg":
         return v_cond + w0
     mask = dct.check_smooth_mask(smooth_mask, shape[2])
-    gamma = stb_scale(w0, power, beta, eps, mask)[..., None]  # [B, H, 1]
+    gamma = stb_scale(w0, power, beta, eps, mask, radius_sq)[..., None]  # [B, H, 1]
     return v_cond + jnp.where(mask, gamma, 1.0) * w0
 
 
@@ -172,13 +184,14 @@ def euler_integrate(velocity_fn, z0, num_steps: int):
 
 
 def sample_chunk(velocity_fn, rng, batch_size: int, *, horizon: int, action_dim: int, power, spec,
-                 smooth_mask, guidance: str, lambda0, beta, num_steps: int):
+                 smooth_mask, guidance: str, lambda0, beta, num_steps: int, radius_sq=None):
     """Samples normalised action chunks [B, H, D] in time coordinates (traceable; jit it with
     guidance / num_steps / spec static and lambda0 / beta as arguments to sweep them).
 
     z0 = flow.sample_source(rng, [B, H, D], power, spec, smooth_mask) in model coordinates (power is
     the P of those coordinates, `DatasetStats.coordinate_power(spec.coords)`), Euler-integrated in
-    `num_steps` and mapped back with flow.from_model_coords. Un-normalising is the policy's: the
+    `num_steps` and mapped back with flow.from_model_coords. radius_sq: STB's R_k² of (power,
+    spec.eps) when precomputed (a traced power does not fold it into a constant). Un-normalising is the policy's: the
     flow lives in the normalised space the statistics define.
 
     velocity_fn contract: `velocity_fn(z [N, H, D], t [N]) -> v [N, H, D]` (model coordinates, any
@@ -212,7 +225,7 @@ def sample_chunk(velocity_fn, rng, batch_size: int, *, horizon: int, action_dim:
                              f"{(2 * batch_size, horizon, action_dim)} on the doubled batch, "
                              f"got {tuple(both.shape)}")
         return guided_velocity(both[:batch_size], both[batch_size:], guidance, lambda0, beta,
-                               power, spec.eps, mask)
+                               power, spec.eps, mask, radius_sq)
 
     z0 = flow.sample_source(rng, shape, power, spec, mask)
     z1 = euler_integrate(velocity, z0, num_steps)

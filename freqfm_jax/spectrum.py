@@ -15,6 +15,7 @@ import json
 import math
 import os
 
+import jax
 import numpy as np
 
 from freqfm_jax import dct
@@ -23,6 +24,7 @@ NORMALIZATIONS = ("zscore", "quantile")
 _NORM_EPS = 1e-6  # as openpi: std + 1e-6, q99 - q01 + 1e-6
 _FORMAT = "freqfm_jax.DatasetStats"
 _VERSION = 1
+_NORM_FIELDS = ("mean", "std", "q01", "q99")
 
 
 def _check_mode(mode, name="normalization"):
@@ -41,7 +43,7 @@ class NormStats:
 
     def __post_init__(self):
         shape = None
-        for field in ("mean", "std", "q01", "q99"):
+        for field in _NORM_FIELDS:
             value = np.asarray(getattr(self, field), np.float32)
             if value.ndim != 1:
                 raise ValueError(f"NormStats.{field} must be 1-D [D], got shape {value.shape}")
@@ -54,7 +56,7 @@ class NormStats:
     def __eq__(self, other):
         return isinstance(other, NormStats) and all(
             np.array_equal(getattr(self, f), getattr(other, f))
-            for f in ("mean", "std", "q01", "q99"))
+            for f in _NORM_FIELDS)
 
     __hash__ = None
 
@@ -95,11 +97,27 @@ class NormStats:
         return (x + 1.0) * 0.5 * self._denominator(mode) + self.q01
 
     def to_dict(self):
-        return {f: getattr(self, f).tolist() for f in ("mean", "std", "q01", "q99")}
+        return {f: getattr(self, f).tolist() for f in _NORM_FIELDS}
 
     @classmethod
     def from_dict(cls, d):
-        return cls(**{f: np.asarray(d[f], np.float32) for f in ("mean", "std", "q01", "q99")})
+        return cls(**{f: np.asarray(d[f], np.float32) for f in _NORM_FIELDS})
+
+
+
+def _unflatten_norm_stats(_, leaves):
+    # Inside jit the leaves are tracers: bypass __post_init__'s numpy conversion.
+    stats = object.__new__(NormStats)
+    for field, value in zip(_NORM_FIELDS, leaves):
+        object.__setattr__(stats, field, value)
+    return stats
+
+
+# A pytree, so that jitted programs take the statistics as traced arguments: programs of bundles
+# that differ only in their statistics are one compiled program.
+jax.tree_util.register_pytree_node(
+    NormStats, lambda s: (tuple(getattr(s, f) for f in _NORM_FIELDS), None),
+    _unflatten_norm_stats)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

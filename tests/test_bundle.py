@@ -100,3 +100,46 @@ def test_reading_names_the_missing_file(parts, tmp_path):
         bundle.read_stats(written)
     with pytest.raises(FileNotFoundError, match="missing stats.json"):
         policy_lib.load(written)
+
+
+def test_bundles_differing_only_in_statistics_share_one_program(parts, tmp_path):
+    """The statistics are traced arguments, not constants baked into the sampler: a second
+    bundle of the same model with other statistics reuses the compiled sampler and the rollout
+    program (same agent key, same lowered program text), and samples with its own statistics."""
+    from freqfm_jax import sampling
+    from freqfm_jax.evaluation import agents
+
+    cfg_dict, state, stats = parts
+    other = spectrum.DatasetStats(
+        action=spectrum.NormStats(stats.action.mean + 1, stats.action.std * 2,
+                                  stats.action.q01 - 1, stats.action.q99 + 1),
+        state=stats.state, power_freq=stats.power_freq * 3, power_time=stats.power_time * 3,
+        smooth_mask=stats.smooth_mask, normalization=stats.normalization,
+        num_chunks=stats.num_chunks + 5)
+    first = policy_lib.load(bundle.write(tmp_path / "a", state, cfg_dict, stats))
+    second = policy_lib.load(bundle.write(tmp_path / "b", state, cfg_dict, other))
+    rng = np.random.default_rng(1)
+    obs = {"instruction": "open the drawer", "state": rng.normal(size=8).astype(np.float32),
+           "object_state": rng.normal(size=(embodiment.MAX_OBJECTS,
+                                            embodiment.OBJECT_FEATURES)).astype(np.float32)}
+    g = sampling.Guidance(kind="stb", lambda0=1.5, beta=0.5, num_steps=3)
+    before = policy_lib._sample_jit._cache_size()
+    a = np.asarray(first.sample(obs, jax.random.key(0), **_overrides(g)))
+    b = np.asarray(second.sample(obs, jax.random.key(0), **_overrides(g)))
+    assert policy_lib._sample_jit._cache_size() == before + 1
+    assert not np.allclose(a, b)  # each bundle samples with its own statistics
+    agent_a, agent_b = agents.policy_agent(first, g), agents.policy_agent(second, g)
+    assert agent_a.key == agent_b.key
+
+    def lowered(agent):
+        sample = first.sample_fn(g)
+        prepared = first.prepare(obs)
+        return jax.jit(sample).lower(agent.params["model_state"], agent.params["stats"],
+                                     prepared, jax.random.key(0), agent.params["lambda0"],
+                                     agent.params["beta"]).as_text()
+
+    assert lowered(agent_a) == lowered(agent_b)
+
+
+def _overrides(g):
+    return dict(guidance=g.kind, lambda0=g.lambda0, beta=g.beta, num_steps=g.num_steps)

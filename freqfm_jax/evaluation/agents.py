@@ -16,6 +16,7 @@ from typing import Any, Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from freqfm_jax import embodiment
 from freqfm_jax import sampling
@@ -119,23 +120,28 @@ def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_ever
 def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every: int = 5,
                  model_state=None) -> Agent:
     """A trained freqfm_jax.policy.Policy as an Agent (guidance None: the policy's own).
-    params = {model_state, lambda0, beta} are traced (a sweep or a new EMA reuses the program);
-    the guidance kind and num_steps are static. Each episode's chunk is sampled with its own key
-    (batch 1 under vmap): results do not depend on which episodes share a batch, and the vmapped
-    model runs as one batched call."""
+    params = {model_state, stats, lambda0, beta} are traced (a sweep, a new EMA or another
+    bundle's statistics reuse the program); the guidance kind and num_steps are static. Each
+    episode's chunk is sampled with its own key (batch 1 under vmap): results do not depend on
+    which episodes share a batch, and the vmapped model runs as one batched call."""
     guidance = policy.guidance if guidance is None else guidance
     sampler = policy.sample_fn(guidance)
 
     def sample(params, obs, rngs):
         def one(o, r):
             o = jax.tree_util.tree_map(lambda x: x[None], o)
-            return sampler(params["model_state"], o, r, params["lambda0"], params["beta"])[0]
+            return sampler(params["model_state"], params["stats"], o, r, params["lambda0"],
+                           params["beta"])[0]
         return jax.vmap(one)(obs, rngs)
 
     tokens, mask = task_tokens(policy.tokenizer, policy.config.data.max_tokens)
     params = {"model_state": policy.model_state if model_state is None else model_state,
+              "stats": policy.sampler_stats,
               "lambda0": jnp.float32(guidance.lambda0), "beta": jnp.float32(guidance.beta)}
     horizon = int(policy.config.data.horizon)
+    # The key holds every static input by value (the tokens are constants of the program), so
+    # bundles of one architecture share the compiled rollout.
+    static = tuple(sorted(policy.static_settings(guidance).items()))
     return chunk_agent(sample, params, tokens, mask, horizon, replan_every,
-                       key=("policy", id(policy.graphdef), guidance.kind, guidance.num_steps,
-                            replan_every, horizon))
+                       key=("policy", static, np.asarray(tokens).tobytes(),
+                            np.asarray(mask).tobytes(), replan_every, horizon))
