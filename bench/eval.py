@@ -39,6 +39,7 @@ def untrained_bundle(workdir: str) -> str:
     cfg.data.batch_size = 8
     cfg.train.workdir = os.path.join(workdir, "run")
     cfg.train.steps, cfg.train.log_every, cfg.train.ckpt_every = 2, 1, 2
+    cfg.optim.warmup_steps = 0  # the warmup ends within training
     cfg.eval.final_episodes = 0
     return loop.train(cfg)["export"]
 

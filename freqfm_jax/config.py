@@ -6,9 +6,12 @@ config file with command-line overrides, for every entry point.
 """
 import ast
 import importlib.util
+import math
+import numbers
 import os
 
 import ml_collections
+import numpy as np
 
 from freqfm_jax import embodiment
 from freqfm_jax import flow
@@ -110,14 +113,16 @@ def default_config() -> ml_collections.ConfigDict:
     c.sampling.num_steps = 10  # Euler steps from t=0 to t=1
 
     c.optim = ml_collections.ConfigDict()
-    c.optim.lr = 2.5e-4  # peak learning rate
-    c.optim.warmup_steps = 500
-    c.optim.end_lr_ratio = 0.1  # cosine decays to lr * end_lr_ratio at train.steps
-    c.optim.weight_decay = 1e-4  # AdamW decay; never applied to the learned log-scales s[k,d]
-    c.optim.b1 = 0.9
+    c.optim.lr = 2.5e-4  # peak learning rate, > 0
+    c.optim.warmup_steps = 500  # linear warmup from 0 to lr; <= train.steps (ends within training)
+    c.optim.end_lr_ratio = 0.1  # in [0, 1]: cosine decays to lr * end_lr_ratio at train.steps
+    c.optim.weight_decay = 1e-4  # AdamW decay, >= 0; never applied to the learned log-scales s[k,d]
+    c.optim.b1 = 0.9  # Adam moment decays, in [0, 1)
     c.optim.b2 = 0.95
-    c.optim.clip_norm = 1.0  # global gradient-norm clipping
-    c.optim.ema_decay = 0.999  # EMA of parameters, exported for inference
+    # Global gradient-norm clipping threshold, > 0 (0 zeroes every update, a negative one flips
+    # it into gradient ascent); a large value leaves the gradients unclipped.
+    c.optim.clip_norm = 1.0
+    c.optim.ema_decay = 0.999  # EMA of parameters, exported for inference, in [0, 1)
 
     c.train = ml_collections.ConfigDict()
     c.train.steps = 10_000
@@ -133,8 +138,8 @@ def default_config() -> ml_collections.ConfigDict:
     # The first this many local devices (0: all of them), e.g. 1 for the one-device reference
     # run of a multi-device one at the same global batch (bench/loss_match.py).
     c.train.devices = 0
-    c.train.mesh_data = -1  # devices on the data axis (-1: train.devices / mesh_fsdp)
-    c.train.mesh_fsdp = 1  # devices on the fsdp axis (parameters sharded over it)
+    c.train.mesh_data = -1  # devices on the data axis, >= 1 (-1: train.devices / mesh_fsdp)
+    c.train.mesh_fsdp = 1  # devices on the fsdp axis (parameters sharded over it), >= 1
 
     c.eval = ml_collections.ConfigDict()
     # Evaluation during training (freqfm_jax/evaluation): MJX rollouts of the current EMA weights
@@ -200,9 +205,52 @@ def _one_of(cfg, field, options):
         _fail(field, f"{value!r} is not one of {options}")
 
 
+# Float fields that may be infinite (every other float must be finite; NaN never is valid).
+_INFINITE_ALLOWED = ("sampling.beta",)  # beta = inf is standard CFG
+
+
+def _check_types(cfg, ref, prefix=""):
+    """Every field of the type of its default: an int an int (not a float or a bool), a float a
+    real number and finite, a bool a bool, a string a string, a tuple a tuple (or a JSON list)."""
+    for key in ref.keys():
+        name, default = f"{prefix}{key}", ref[key]
+        if key not in cfg:
+            continue  # an absent field keeps its default (older configs)
+        value = cfg[key]
+        if isinstance(default, ml_collections.ConfigDict):
+            _check_types(value, default, name + ".")
+        elif isinstance(default, bool):
+            if not isinstance(value, (bool, np.bool_)):
+                _fail(name, f"must be true or false, got {value!r}")
+        elif isinstance(default, int):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
+                _fail(name, f"must be an integer, got {value!r}")
+        elif isinstance(default, float):
+            if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+                _fail(name, f"must be a number, got {value!r}")
+            if math.isnan(value) or (math.isinf(value) and name not in _INFINITE_ALLOWED):
+                _fail(name, f"must be finite, got {value}")
+        elif isinstance(default, str):
+            if not isinstance(value, str):
+                _fail(name, f"must be a string, got {value!r}")
+        elif isinstance(default, tuple) and not isinstance(value, (tuple, list)):
+            _fail(name, f"must be a tuple, got {value!r}")
+
+
+def _in_range(cfg, field, low, high, *, low_open=False, high_open=False, why=""):
+    group, name = field.split(".")
+    value = cfg[group][name]
+    if ((low is not None and (value <= low if low_open else value < low))
+            or (high is not None and (value >= high if high_open else value > high))):
+        interval = (f"{'(' if low_open else '['}{'-inf' if low is None else low}, "
+                    f"{'inf' if high is None else high}{')' if high_open or high is None else ']'}")
+        _fail(field, f"must lie in {interval}{why}, got {value}")
+
+
 def validate(cfg) -> None:
     """Raises ValueError naming the first unknown or invalid field. Cheap: no JAX work."""
     _check_keys(cfg, default_config())
+    _check_types(cfg, default_config())
     _one_of(cfg, "variant", VARIANTS)
     _one_of(cfg, "data.normalization", spectrum.NORMALIZATIONS)
     _one_of(cfg, "data.generator", ("mjx", "synthetic"))
@@ -214,6 +262,8 @@ def validate(cfg) -> None:
     _one_of(cfg, "flow.objective", flow.OBJECTIVES)
     _one_of(cfg, "flow.time_sampling", flow.TIME_SAMPLINGS)
     _validate_sampling(cfg)
+    if cfg.seed < 0:
+        _fail("seed", f"must be >= 0 (it seeds numpy's data order too), got {cfg.seed}")
     if cfg.data.horizon < 2:
         _fail("data.horizon", f"H must be >= 2 for a DCT along the horizon, got {cfg.data.horizon}")
     for field in ("data.batch_size", "data.max_tokens", "model.depth", "model.num_heads",
@@ -236,20 +286,37 @@ def validate(cfg) -> None:
         _fail("flow.p_drop", f"must lie in [0, 1), got {cfg.flow.p_drop}")
     if not cfg.flow.eps > 0:
         _fail("flow.eps", f"must be > 0, got {cfg.flow.eps}")
-    if not 0.0 <= cfg.optim.ema_decay < 1.0:
-        _fail("optim.ema_decay", f"must lie in [0, 1), got {cfg.optim.ema_decay}")
-    if cfg.optim.lr <= 0:
-        _fail("optim.lr", f"must be > 0, got {cfg.optim.lr}")
-    if cfg.optim.warmup_steps < 0:
-        _fail("optim.warmup_steps", f"must be >= 0, got {cfg.optim.warmup_steps}")
+    _validate_optim(cfg)
     for suite in cfg.data.suites:
         if suite not in tasks_lib.SUITES:
             _fail("data.suites", f"unknown suite {suite!r} (built: {', '.join(tasks_lib.SUITES)})")
     _validate_eval(cfg)
     if int(cfg.train.devices) < 0:
         _fail("train.devices", f"must be >= 0 (0: all devices), got {cfg.train.devices}")
+    if int(cfg.train.mesh_fsdp) < 1:
+        _fail("train.mesh_fsdp", f"must be a positive integer (devices on the fsdp axis), got "
+              f"{cfg.train.mesh_fsdp}")
+    if int(cfg.train.mesh_data) != -1 and int(cfg.train.mesh_data) < 1:
+        _fail("train.mesh_data", f"must be a positive integer or -1 (train.devices / "
+              f"mesh_fsdp), got {cfg.train.mesh_data}")
     if embodiment.ACTION_DIM != len(embodiment.SMOOTH_DIMS):
         _fail("embodiment.SMOOTH_DIMS", "smooth mask length differs from ACTION_DIM")
+
+
+def _validate_optim(cfg) -> None:
+    _in_range(cfg, "optim.lr", 0.0, None, low_open=True)
+    _in_range(cfg, "optim.clip_norm", 0.0, None, low_open=True,
+              why=" (0 zeroes every update, a negative threshold ascends the gradient)")
+    _in_range(cfg, "optim.b1", 0.0, 1.0, high_open=True)
+    _in_range(cfg, "optim.b2", 0.0, 1.0, high_open=True)
+    _in_range(cfg, "optim.weight_decay", 0.0, None)
+    _in_range(cfg, "optim.end_lr_ratio", 0.0, 1.0)
+    _in_range(cfg, "optim.ema_decay", 0.0, 1.0, high_open=True)
+    if cfg.optim.warmup_steps < 0:
+        _fail("optim.warmup_steps", f"must be >= 0, got {cfg.optim.warmup_steps}")
+    if cfg.optim.warmup_steps > cfg.train.steps:
+        _fail("optim.warmup_steps", f"{cfg.optim.warmup_steps} is longer than training "
+              f"(train.steps = {cfg.train.steps}): the learning rate would never reach optim.lr")
 
 
 def _validate_sampling(cfg) -> None:
@@ -272,7 +339,7 @@ def _validate_eval(cfg) -> None:
     if not e.suites and not e.tasks:
         _fail("eval.suites", "select at least one suite (or eval.tasks)")
     for t in e.tasks:
-        if not isinstance(t, int) or t < 0:  # the registry's range is checked by the evaluator
+        if not isinstance(t, int) or isinstance(t, bool) or t < 0:  # the registry's range is checked by the evaluator
             _fail("eval.tasks", f"task ids must be integers >= 0, got {t!r}")
     if not 1 <= int(e.episodes_per_task) <= 250:
         _fail("eval.episodes_per_task", f"must be in [1, 250], got {e.episodes_per_task}")

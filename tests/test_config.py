@@ -4,6 +4,7 @@ import math
 import subprocess
 import sys
 
+import ml_collections
 import pytest
 
 from configs import debug, libero
@@ -188,3 +189,71 @@ def test_invalid_model_fields_name_the_field(field, value, needle):
     cfg[group][name] = value
     with pytest.raises(ValueError, match=needle.replace(".", r"\.")):
         config_lib.validate(cfg)
+
+
+@pytest.mark.parametrize("field,value,needle", [
+    ("optim.lr", math.nan, r"'optim\.lr': must be finite, got nan"),
+    ("optim.lr", math.inf, r"'optim\.lr': must be finite, got inf"),
+    ("optim.lr", 0.0, r"'optim\.lr': must lie in \(0\.0, inf\)"),
+    ("optim.clip_norm", -1.0, r"'optim\.clip_norm': must lie in \(0\.0, inf\).*ascends"),
+    ("optim.clip_norm", 0.0, r"'optim\.clip_norm'"),
+    ("optim.b1", 1.0, r"'optim\.b1': must lie in \[0\.0, 1\.0\)"),
+    ("optim.b2", 1.5, r"'optim\.b2': must lie in \[0\.0, 1\.0\), got 1\.5"),
+    ("optim.b2", -0.1, r"'optim\.b2'"),
+    ("optim.weight_decay", -1e-4, r"'optim\.weight_decay': must lie in \[0\.0, inf\)"),
+    ("optim.end_lr_ratio", -0.1, r"'optim\.end_lr_ratio': must lie in \[0\.0, 1\.0\]"),
+    ("optim.end_lr_ratio", 1.5, r"'optim\.end_lr_ratio'"),
+    ("optim.ema_decay", math.nan, r"'optim\.ema_decay': must be finite"),
+    ("optim.warmup_steps", 10_001, r"'optim\.warmup_steps': 10001 is longer than training "
+                                   r"\(train\.steps = 10000\)"),
+    ("optim.warmup_steps", 20.5, r"'optim\.warmup_steps': must be an integer, got 20\.5"),
+    ("flow.eps", math.inf, r"'flow\.eps': must be finite"),
+    ("flow.rho", math.nan, r"'flow\.rho': must be finite"),
+    ("flow.p_drop", math.nan, r"'flow\.p_drop'"),
+    ("sampling.lambda0", math.nan, r"'sampling\.lambda0': must be finite"),
+    ("sampling.num_steps", 2.0, r"'sampling\.num_steps': must be an integer"),
+    ("train.steps", 1e4, r"'train\.steps': must be an integer, got 10000\.0"),
+    ("train.steps", True, r"'train\.steps': must be an integer, got True"),
+    ("train.export", 1, r"'train\.export': must be true or false, got 1"),
+    ("train.mesh_fsdp", 0, r"'train\.mesh_fsdp': must be a positive integer"),
+    ("train.mesh_fsdp", -2, r"'train\.mesh_fsdp'"),
+    ("train.mesh_data", 0, r"'train\.mesh_data': must be a positive integer or -1"),
+    ("train.mesh_data", -3, r"'train\.mesh_data'"),
+    ("data.batch_size", 32.0, r"'data\.batch_size': must be an integer"),
+    ("data.dir", 3, r"'data\.dir': must be a string"),
+    ("data.suites", "spatial", r"'data\.suites': must be a tuple"),
+    ("eval.every", 0.5, r"'eval\.every': must be an integer"),
+    ("eval.final_episodes", -1, r"'eval\.final_episodes'"),
+    ("eval.tasks", (True,), r"'eval\.tasks'"),
+    ("seed", -1, r"'seed': must be >= 0"),
+])
+def test_numeric_fields_are_finite_typed_and_in_range(field, value, needle):
+    # Built from a dict, as a bundle's config.json is read: a ConfigDict's own type safety does
+    # not stand between a wrong type and validate then.
+    fields = libero.get_config("freqfm").to_dict()
+    *group, name = field.split(".")
+    (fields[group[0]] if group else fields)[name] = value
+    cfg = ml_collections.ConfigDict(fields)
+    with pytest.raises(ValueError, match=needle):
+        config_lib.validate(cfg)
+
+
+def test_range_edges_that_are_valid():
+    cfg = libero.get_config("freqfm")
+    cfg.optim.warmup_steps = cfg.train.steps  # the warmup may end with the last step
+    cfg.optim.end_lr_ratio, cfg.optim.weight_decay, cfg.optim.b1 = 1.0, 0.0, 0.0
+    cfg.optim.lr = 1  # an int where a float is expected is a number
+    cfg.train.mesh_data, cfg.train.mesh_fsdp = 1, 1
+    config_lib.validate(cfg)
+
+
+def test_bad_values_on_the_command_line_give_one_line():
+    """An unknown field or a NaN learning rate on train.py's command line is one FATAL line,
+    not a traceback."""
+    for flag, needle in (("--config.train.stepz=3", "--config.train.stepz: unknown config field"),
+                         ("--config.optim.lr=nan", "'optim.lr': must be finite, got nan")):
+        proc = subprocess.run([sys.executable, "train.py", "--config", "configs/debug.py", flag],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode != 0
+        assert needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) <= 2, proc.stderr

@@ -33,8 +33,8 @@ def test_bools(text, value):
 
 
 def test_ints_floats_and_strings():
-    cfg = load("train.steps=7", "seed=-3", "optim.lr=2e-3", "flow.rho=1", "train.workdir=a=b,c")
-    assert cfg.train.steps == 7 and isinstance(cfg.train.steps, int) and cfg.seed == -3
+    cfg = load("train.steps=70", "seed=3", "optim.lr=2e-3", "flow.rho=1", "train.workdir=a=b,c")
+    assert cfg.train.steps == 70 and isinstance(cfg.train.steps, int) and cfg.seed == 3
     assert cfg.optim.lr == 2e-3 and cfg.flow.rho == 1.0 and isinstance(cfg.flow.rho, float)
     assert cfg.train.workdir == "a=b,c"  # a string field takes the text after the first '='
     assert load("sampling.beta=inf").sampling.beta == math.inf
@@ -62,7 +62,7 @@ def test_string_tuples(text, value):
 
 
 def test_overrides_apply_in_order():
-    assert load("train.steps=5", "train.steps=9").train.steps == 9
+    assert load("train.steps=50", "train.steps=90").train.steps == 90
 
 
 def test_the_loaded_config_is_locked():
