@@ -27,6 +27,17 @@ _VERSION = 1
 _NORM_FIELDS = ("mean", "std", "q01", "q99")
 
 
+class NonFiniteStatsError(ValueError):
+    """Statistics with a NaN or an infinity: every chunk normalised with them would be too."""
+
+
+def _check_finite(value, name):
+    bad = ~np.isfinite(value)
+    if np.any(bad):
+        raise NonFiniteStatsError(f"{name} holds a non-finite value ({value[bad].flat[0]}) at "
+                                  f"{np.argwhere(bad)[0].tolist()}")
+
+
 def _check_mode(mode, name="normalization"):
     if mode not in NORMALIZATIONS:
         raise ValueError(f"{name} must be one of {NORMALIZATIONS}, got {mode!r}")
@@ -49,6 +60,7 @@ class NormStats:
                 raise ValueError(f"NormStats.{field} must be 1-D [D], got shape {value.shape}")
             if shape is not None and value.shape != shape:
                 raise ValueError(f"NormStats.{field} has shape {value.shape}, expected {shape}")
+            _check_finite(value, f"NormStats.{field}")
             shape = value.shape
             value.setflags(write=False)
             object.__setattr__(self, field, value)
@@ -148,6 +160,7 @@ class DatasetStats:
             if value.shape[1] != self.action.mean.shape[0]:
                 raise ValueError(f"DatasetStats.{field} has D={value.shape[1]} but action stats "
                                  f"have D={self.action.mean.shape[0]}")
+            _check_finite(value, f"DatasetStats.{field}")
             value.setflags(write=False)
             object.__setattr__(self, field, value)
         if self.power_time.shape != self.power_freq.shape:
@@ -202,9 +215,16 @@ class DatasetStats:
     @classmethod
     def from_json(cls, s: str) -> "DatasetStats":
         d = json.loads(s)
-        if d.get("format") != _FORMAT:
-            raise ValueError(f"not a {_FORMAT} JSON document (format={d.get('format')!r})")
-        return cls(action=NormStats.from_dict(d["action"]), state=NormStats.from_dict(d["state"]),
+        if not isinstance(d, dict) or d.get("format") != _FORMAT:
+            raise ValueError(f"not a {_FORMAT} JSON document (format="
+                             f"{d.get('format') if isinstance(d, dict) else None!r})")
+        groups = {}
+        for group in ("action", "state"):
+            try:
+                groups[group] = NormStats.from_dict(d[group])
+            except NonFiniteStatsError as e:  # name the group: action or state
+                raise NonFiniteStatsError(f"DatasetStats.{group}: {e}") from None
+        return cls(action=groups["action"], state=groups["state"],
                    power_freq=np.asarray(d["power_freq"], np.float64),
                    power_time=np.asarray(d["power_time"], np.float64),
                    smooth_mask=np.asarray(d["smooth_mask"], bool),
@@ -224,8 +244,18 @@ class DatasetStats:
 
     @classmethod
     def load(cls, path) -> "DatasetStats":
-        with open(os.fspath(path)) as f:
-            return cls.from_json(f.read())
+        """The statistics saved at `path`; errors (unreadable, not statistics, non-finite
+        values) name the file (NonFiniteStatsError for the last)."""
+        path = os.fspath(path)
+        with open(path) as f:
+            text = f.read()
+        try:
+            return cls.from_json(text)
+        except NonFiniteStatsError as e:
+            raise NonFiniteStatsError(f"statistics file {path}: {e}") from None
+        except (ValueError, KeyError, TypeError) as e:  # JSONDecodeError is a ValueError
+            raise ValueError(f"statistics file {path}: not readable statistics "
+                             f"({type(e).__name__}: {e})") from None
 
 
 class _Moments:

@@ -307,3 +307,109 @@ def test_from_dicts_matches_from_disk(episodes, train_data):
     np.testing.assert_array_equal(direct.episodes.actions, train_data.episodes.actions)
     np.testing.assert_array_equal(direct.tokens, train_data.tokens)
     assert isinstance(Episode.from_dict(episodes[0]), Episode)
+
+
+def _nan_at(steps, t=3, d=2):
+    action = np.array(steps["action"], np.float32)
+    action[t, d] = np.nan
+    steps.update(action=action)
+
+
+def test_a_nan_action_names_the_episode_when_building_train_data(tmp_path, episodes):
+    cache = str(tmp_path / "stats.json")
+    bad = _bad(episodes, 4, _nan_at)
+    meta = bad[4]["episode_metadata"]
+    with pytest.raises(ValueError, match=(
+            rf"^episode 4 \({meta['suite']} task {meta['task_id']}, seed {meta['seed']}\): "
+            r"field 'steps/action' holds a non-finite value \(nan\) at step 3, index \[2\]")):
+        TrainData.from_episodes(bad, horizon=H, normalization="quantile", tokenize=tokenize,
+                                cache_path=cache)
+    assert not os.path.exists(cache)  # no poisoned statistics cached
+
+
+def test_a_nan_in_a_dataset_names_the_episode_at_read(tmp_path, episodes):
+    """A dataset written by another tool (no write_dataset validation) with one NaN."""
+    import tensorflow_datasets as tfds
+    from freqfm_jax.data import builder as builder_lib, schema
+
+    data_dir = str(tmp_path)
+    bad = _bad(episodes, 2, lambda s: s["observation"].update(
+        state=np.where(np.arange(len(s["observation"]["state"]))[:, None] == 5, np.inf,
+                       s["observation"]["state"]).astype(np.float32)))
+    clean = [builder_lib.validate_episode(e, i) for i, e in enumerate(episodes)]
+    clean[2]["steps"]["observation"]["state"] = bad[2]["steps"]["observation"]["state"]
+    builder_lib._builder_class("libero_mjx")(
+        episodes=clean, split="train", data_dir=data_dir,
+        file_format=schema.FILE_FORMAT).download_and_prepare(
+            download_dir=str(tmp_path / "dl"),
+            download_config=tfds.download.DownloadConfig(try_download_gcs=False))
+    path = os.path.join(data_dir, "libero_mjx", "1.0.0")
+    message = (rf"^dataset {path}: episode 2 \(.* task .*, seed .*\): field "
+               r"'steps/observation/state' holds a non-finite value \(inf\) at step 5")
+    with pytest.raises(ValueError, match=message):
+        load_episodes(data_dir)
+    with pytest.raises(ValueError, match=message):
+        TrainData.load(data_dir, tokenize=tokenize, horizon=H, normalization="quantile")
+    assert not os.path.exists(stats_path(data_dir, "libero_mjx", H, "quantile"))
+
+
+def test_non_finite_cached_statistics_name_the_file_and_field(tmp_path, episodes):
+    import json
+
+    data_dir = str(tmp_path)
+    write_dataset(episodes, data_dir)
+    TrainData.load(data_dir, tokenize=tokenize, horizon=H, normalization="quantile")
+    path = stats_path(data_dir, "libero_mjx", H, "quantile")
+    saved = json.load(open(path))
+    saved["action"]["q99"][3] = float("nan")
+    with open(path, "w") as f:
+        json.dump(saved, f)
+    with pytest.raises(ValueError, match=(
+            rf"^statistics file {path}: DatasetStats\.action: NormStats\.q99 holds a non-finite "
+            r"value \(nan\) at \[3\]; delete it to recompute")):
+        TrainData.load(data_dir, tokenize=tokenize, horizon=H, normalization="quantile")
+    saved["action"]["q99"][3] = 1.0
+    saved["power_freq"][0][1] = float("inf")
+    with open(path, "w") as f:
+        json.dump(saved, f)
+    with pytest.raises(ValueError, match=r"DatasetStats\.power_freq holds a non-finite value "
+                                         r"\(inf\) at \[0, 1\]"):
+        TrainData.load(data_dir, tokenize=tokenize, horizon=H, normalization="quantile")
+
+
+def test_a_damaged_record_names_the_file_and_the_remedy(tmp_path, episodes):
+    import glob
+
+    data_dir = str(tmp_path)
+    path = write_dataset(episodes, data_dir)
+    record = glob.glob(os.path.join(path, "*.array_record-*"))[0]
+    content = bytearray(open(record, "rb").read())
+    content[64:128] = bytes(b ^ 0xFF for b in content[64:128])  # the first chunk's header
+    with open(record, "wb") as f:
+        f.write(content)
+    with pytest.raises(ValueError, match=(
+            rf"^dataset {path}: cannot read {os.path.basename(record)} \(episode 0\) "
+            rf"\(RuntimeError: .*Corrupted.*\)\. The files are damaged: delete "
+            rf"{os.path.dirname(path)} and build the dataset again .*data\.generate_if_missing")):
+        load_episodes(data_dir)
+    with open(os.path.join(path, "features.json"), "w") as f:
+        f.write("")  # emptied metadata
+    with pytest.raises(ValueError, match=rf"^dataset {path}: cannot read its metadata "
+                                         r"\(dataset_info\.json, features\.json\)"):
+        load_episodes(data_dir)
+
+
+def test_an_empty_version_directory_is_no_dataset(tmp_path, episodes):
+    data_dir = str(tmp_path)
+    os.makedirs(os.path.join(data_dir, "libero_mjx", "1.0.0"))
+    assert not dataset_exists(data_dir)
+    write_dataset(episodes[:2], data_dir)  # no overwrite needed: nothing is replaced
+    assert len(load_episodes(data_dir)) == 2
+    other = str(tmp_path / "other")
+    os.makedirs(os.path.join(other, "libero_mjx", "1.0.0"))
+    open(os.path.join(other, "libero_mjx", "1.0.0", "notes.txt"), "w").close()
+    with pytest.raises(FileExistsError, match=r"holds no complete dataset .* delete it"):
+        write_dataset(episodes[:2], other)
+    with pytest.raises(FileExistsError, match=r"already exists .*delete it, or call "
+                                              r"write_dataset with overwrite=True"):
+        write_dataset(episodes[:2], data_dir)

@@ -194,14 +194,22 @@ def write_dataset(episodes: Iterable[dict], data_dir: str, name: str = schema.DA
 
     The dataset holds exactly this one split. `episodes` may be a generator: it is consumed once,
     each episode validated as it comes. An existing dataset raises FileExistsError unless
-    `overwrite`, which replaces it (and deletes the statistics cached beside it, now stale).
+    `overwrite`, which replaces it; an empty directory in its place is no dataset and is
+    replaced. Statistics cached beside the dataset (now stale) are deleted.
     """
     check_name(name)
     if not isinstance(split, str) or not _NAME_PATTERN.match(split):
         raise ValueError(f"split {split!r} must be snake_case ([a-z][a-z0-9_]*)")
     final_path = dataset_path(data_dir, name)
+    if os.path.isdir(final_path) and not os.listdir(final_path):
+        os.rmdir(final_path)  # an empty version directory holds no dataset to keep
     if os.path.exists(final_path) and not overwrite:
-        raise FileExistsError(f"dataset already exists at {final_path} (pass overwrite=True)")
+        if not os.path.isfile(os.path.join(final_path, "dataset_info.json")):
+            raise FileExistsError(
+                f"{final_path} holds no complete dataset (no dataset_info.json) but is not "
+                f"empty: delete it to build the dataset there")
+        raise FileExistsError(f"dataset already exists at {final_path} (delete it, or call "
+                              f"write_dataset with overwrite=True to replace it)")
     iterator = _validated(episodes)
     first = next(iterator, None)  # validates episode 0 before any directory is made
     if first is None:
@@ -221,9 +229,10 @@ def write_dataset(episodes: Iterable[dict], data_dir: str, name: str = schema.DA
         os.makedirs(os.path.dirname(final_path), exist_ok=True)
         if os.path.exists(final_path):
             os.rename(final_path, os.path.join(tmp_dir, "replaced"))
-            for entry in os.listdir(os.path.dirname(final_path)):
-                if entry.startswith("stats_") and entry.endswith(".json"):
-                    os.remove(os.path.join(os.path.dirname(final_path), entry))
+        # Statistics cached beside a replaced or deleted dataset describe other data.
+        for entry in os.listdir(os.path.dirname(final_path)):
+            if entry.startswith("stats_") and entry.endswith(".json"):
+                os.remove(os.path.join(os.path.dirname(final_path), entry))
         os.rename(written, final_path)
     except BaseException:
         shutil.rmtree(tmp_dir, ignore_errors=True)

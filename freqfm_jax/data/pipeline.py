@@ -113,6 +113,8 @@ class TrainData:
         episodes = [e if isinstance(e, Episode) else Episode.from_dict(e) for e in episodes]
         if not episodes:
             raise ValueError("TrainData needs at least one episode")
+        for index, episode in enumerate(episodes):  # one NaN would poison the statistics
+            episode.check_finite(index)
         concatenated = chunks.ConcatenatedEpisodes.from_actions([e.actions for e in episodes])
         # Episodes are float32 already; astype(copy=False) avoids a second ~200 MB copy.
         state = np.concatenate([e.state for e in episodes]).astype(np.float32, copy=False)
@@ -188,6 +190,10 @@ def _cached_stats(path, horizon, normalization, num_chunks):
         return None
     try:
         stats = spectrum.DatasetStats.load(path)
+    except spectrum.NonFiniteStatsError as e:
+        # Not stale but poisoned: every batch would be NaN. The data were checked finite, so the
+        # file was written from other data or damaged; recomputing silently would hide that.
+        raise ValueError(f"{e}; delete it to recompute the statistics from the dataset") from None
     except (ValueError, KeyError, OSError):
         return None  # unreadable or of an older format: recompute and overwrite
     if (stats.horizon != horizon or stats.normalization != normalization

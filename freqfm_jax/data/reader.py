@@ -34,6 +34,21 @@ class Episode:
     def length(self) -> int:
         return int(self.actions.shape[0])
 
+    def check_finite(self, index: int, where: str = "") -> None:
+        """ValueError naming episode `index` (and its suite, task and seed), the field and the
+        position of its first NaN / infinity; `where` prefixes the message (the dataset)."""
+        for field, array in (("steps/action", self.actions),
+                             ("steps/observation/state", self.state),
+                             ("steps/observation/joint_state", self.joint_state),
+                             ("steps/observation/object_state", self.object_state)):
+            bad = ~np.isfinite(array)
+            if np.any(bad):
+                position = np.argwhere(bad)[0].tolist()
+                raise ValueError(
+                    f"{where}episode {index} ({self.suite} task {self.task_id}, seed {self.seed}):"
+                    f" field '{field}' holds a non-finite value ({array[tuple(position)]}) at "
+                    f"step {position[0]}, index {position[1:]}")
+
     @classmethod
     def from_dict(cls, episode: dict) -> "Episode":
         """An episode dict in the writer's format (see builder.validate_episode) -> Episode."""
@@ -119,23 +134,69 @@ def _decode_episode(example: dict, index: int, fast: bool = True) -> Episode:
         task_name=_text(metadata["task_name"]))
 
 
+def _damaged(path, what, error) -> ValueError:
+    detail = str(error).strip().rstrip(".")
+    detail = f"{type(error).__name__}: {detail}" if detail else type(error).__name__
+    # The dataset's directory, with the statistics cached from it: both go.
+    return ValueError(
+        f"dataset {path}: cannot read {what} ({detail}). The files are damaged: delete "
+        f"{os.path.dirname(path)} and build the dataset again (train.py rebuilds a missing one "
+        f"when data.generate_if_missing=True)")
+
+
+def _shard_files(path, split_info) -> list[tuple[str, int]]:
+    """(file name, number of episodes) of each shard of a split, in order."""
+    try:
+        names = [os.path.basename(os.fspath(f)) for f in split_info.filepaths]
+        lengths = list(split_info.shard_lengths)
+    except Exception:  # noqa: BLE001 - tfds internals: name the directory instead
+        return [(path, 0)]
+    return list(zip(names, lengths)) if len(names) == len(lengths) else [(path, 0)]
+
+
+def _shard_of(shards, index) -> str:
+    start = 0
+    for name, length in shards:
+        if index < start + length:
+            return name
+        start += length
+    return shards[-1][0]
+
+
 def load_episodes(data_dir: str, name: str = schema.DATASET_NAME, split: str = "train",
                   suites=None) -> list[Episode]:
     """All episodes of `split`, in written order; `suites` (names) keeps only those suites.
 
     Raises FileNotFoundError naming the path when no dataset is there, ValueError when the split
-    is unknown or holds no episodes (after the suite filter).
+    is unknown or holds no episodes (after the suite filter), when a file is damaged (naming it
+    and how to rebuild) and when an episode holds a NaN or an infinity (naming the episode and
+    the field).
     """
     path = dataset_path(data_dir, name)
     if not dataset_exists(data_dir, name):
         raise FileNotFoundError(f"no {name} dataset at {path} (write it with "
                                 f"freqfm_jax.data.write_dataset)")
-    builder = tfds.builder_from_directory(path)
+    try:
+        builder = tfds.builder_from_directory(path)
+    except Exception as error:  # noqa: BLE001 - tfds raises many kinds for damaged metadata
+        metadata = sorted(f for f in os.listdir(path) if f.endswith(".json"))
+        raise _damaged(path, f"its metadata ({', '.join(metadata)})", error) from None
     if split not in builder.info.splits:
         raise ValueError(f"dataset {path} has no split {split!r} "
                          f"(has: {sorted(builder.info.splits.keys())})")
-    source = builder.as_data_source(split=split)
-    episodes = [_decode_episode(source[i], i) for i in range(len(source))]
+    shards = _shard_files(path, builder.info.splits[split])
+    try:
+        source = builder.as_data_source(split=split)
+    except Exception as error:  # noqa: BLE001 - array_record's RuntimeError and others
+        raise _damaged(path, ", ".join(f for f, _ in shards), error) from None
+    episodes = []
+    for i in range(len(source)):
+        try:
+            episode = _decode_episode(source[i], i)
+        except Exception as error:  # noqa: BLE001 - e.g. "Corrupted Riegeli/records file"
+            raise _damaged(path, f"{_shard_of(shards, i)} (episode {i})", error) from None
+        episode.check_finite(i, where=f"dataset {path}: ")
+        episodes.append(episode)
     if suites is not None:
         wanted = {suites} if isinstance(suites, str) else set(suites)
         episodes = [e for e in episodes if e.suite in wanted]
