@@ -75,8 +75,19 @@ def _require(directory, name: str) -> str:
 
 
 def read_config(directory) -> ml_collections.ConfigDict:
-    with open(_require(directory, CONFIG_FILE)) as f:
-        return ml_collections.ConfigDict(json.load(f))
+    """The bundle's config; ValueError naming the file when it is not a JSON object."""
+    path = _require(directory, CONFIG_FILE)
+    with open(path) as f:
+        text = f.read()
+    try:
+        fields = json.loads(text)
+    except ValueError as e:
+        raise ValueError(f"bundle config {path}: not JSON ({e}); the file is damaged: export "
+                         f"the bundle again with train.py") from None
+    if not isinstance(fields, dict):
+        raise ValueError(f"bundle config {path}: expected a JSON object of config fields, got "
+                         f"{type(fields).__name__}")
+    return ml_collections.ConfigDict(fields)
 
 
 def read_stats(directory) -> spectrum.DatasetStats:
@@ -85,5 +96,12 @@ def read_stats(directory) -> spectrum.DatasetStats:
 
 def read_params(directory, abstract_state):
     """The EMA model state, restored into the structure (and shardings) of `abstract_state`."""
+    path = _require(directory, PARAMS_DIR)
     with ocp.StandardCheckpointer() as ckptr:
-        return ckptr.restore(_require(directory, PARAMS_DIR), abstract_like(abstract_state))
+        try:
+            return ckptr.restore(path, abstract_like(abstract_state))
+        except (ValueError, KeyError, TypeError, OSError) as e:  # orbax / tensorstore errors
+            raise ValueError(f"bundle parameters {path} do not restore into the model of "
+                             f"{CONFIG_FILE} ({type(e).__name__}: {str(e)[:500]}); the bundle is "
+                             f"damaged or its config was edited: export it again with "
+                             f"train.py") from None

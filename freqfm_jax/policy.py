@@ -9,6 +9,7 @@ observation, rng, lambda0, beta), for embedding in larger jitted programs (batch
 rollouts).
 """
 import functools
+import os
 from typing import NamedTuple
 
 import jax
@@ -98,18 +99,23 @@ class Policy:
         axis to unbatched inputs."""
         obs = dict(observation)
         if "instruction" in obs:
-            text = obs.pop("instruction")
-            ids, mask = self.tokenizer.encode_batch(
-                [text] if isinstance(text, str) else list(text), self.config.data.max_tokens)
+            texts = _instructions(obs.pop("instruction"))
+            ids, mask = self.tokenizer.encode_batch(texts, self.config.data.max_tokens)
             obs["tokens"], obs["token_mask"] = ids, mask
         missing = set(Observation._fields) - set(obs)
         if missing:
             raise ValueError(f"observation lacks {sorted(missing)} (give 'instruction' or tokens)")
         obs = {k: jnp.asarray(obs[k]) for k in Observation._fields}
+        if obs["tokens"].ndim == 1:  # one instruction's tokens [L]
+            obs["tokens"], obs["token_mask"] = obs["tokens"][None], obs["token_mask"][None]
         if obs["state"].ndim == 1:
             obs["state"] = obs["state"][None]
             obs["object_state"] = obs["object_state"][None]
         batch = obs["state"].shape[0]
+        if obs["tokens"].shape[0] not in (1, batch):
+            what = "instructions" if "instruction" in observation else "token rows"
+            raise ValueError(f"observation has {obs['tokens'].shape[0]} {what} for a batch of "
+                             f"{batch} states (give one, or one per state)")
         if obs["tokens"].shape[0] != batch:
             obs["tokens"] = jnp.broadcast_to(obs["tokens"], (batch,) + obs["tokens"].shape[1:])
             obs["token_mask"] = jnp.broadcast_to(obs["token_mask"],
@@ -129,13 +135,65 @@ class Policy:
                            **self.static_settings(g))
 
 
+def _instructions(value) -> list[str]:
+    """An instruction (str, or UTF-8 bytes as RLDS stores them) or a sequence of them -> strs."""
+    items = [value] if isinstance(value, (str, bytes)) else value
+    try:
+        items = list(items)
+    except TypeError:
+        raise ValueError(f"observation 'instruction' must be a str or a list of strs, got "
+                         f"{type(value).__name__}") from None
+    texts = []
+    for i, item in enumerate(items):
+        if isinstance(item, bytes):
+            try:
+                item = item.decode("utf-8")
+            except UnicodeDecodeError as e:
+                raise ValueError(f"observation 'instruction' [{i}]: bytes that are not UTF-8 "
+                                 f"({e})") from None
+        if not isinstance(item, str):
+            raise ValueError(f"observation 'instruction' [{i}] must be a str (or UTF-8 bytes), "
+                             f"got {type(item).__name__} {item!r}")
+        texts.append(item)
+    if not texts:
+        raise ValueError("observation 'instruction' is an empty list")
+    return texts
+
+
 def load(directory: str) -> Policy:
-    """The policy of the bundle at `directory` (freqfm_jax.bundle)."""
+    """The policy of the bundle at `directory` (freqfm_jax.bundle). A bundle whose config.json
+    was edited or damaged raises ValueError naming the file and the field."""
+    directory = os.path.abspath(os.fspath(directory))
     cfg = bundle.read_config(directory)
     stats = bundle.read_stats(directory)
     tokenizer = Tokenizer.load()
-    model_cfg = ModelConfig.from_config(cfg, tokenizer.vocab_size)
+    config_file = os.path.join(directory, bundle.CONFIG_FILE)
+    try:
+        model_cfg = ModelConfig.from_config(cfg, tokenizer.vocab_size)
+        _check_settings(cfg, stats)
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise ValueError(f"bundle config {config_file}: {_message(e)} (the file was edited or "
+                         f"damaged: export the bundle again with train.py)") from None
     abstract = nnx.eval_shape(lambda: ActionExpert(model_cfg, rngs=nnx.Rngs(0)))
     graphdef, abstract_state = nnx.split(abstract)
     model_state = bundle.read_params(directory, abstract_state)
     return Policy(cfg, stats, graphdef, model_state, tokenizer)
+
+
+def _message(error) -> str:
+    # KeyError's str is the repr of the key; ml_collections' AttributeError names the field.
+    return f"missing field {error}" if isinstance(error, KeyError) else str(error)
+
+
+def _check_settings(cfg, stats: spectrum.DatasetStats) -> None:
+    """What Policy reads from a bundle's config, checked field by field."""
+    flow.FlowSpec.from_config(cfg.flow)
+    for field, name in (("guidance", "kind"), ("lambda0", "lambda0"), ("beta", "beta"),
+                        ("num_steps", "num_steps")):
+        try:
+            sampling.Guidance(**{name: cfg.sampling[field]})
+        except ValueError as e:
+            raise ValueError(f"field 'sampling.{field}': {e}") from None
+    if cfg.data.horizon != stats.horizon:
+        raise ValueError(f"field 'data.horizon': {cfg.data.horizon}, but the statistics "
+                         f"({bundle.STATS_FILE}) are of chunks of H = {stats.horizon}")

@@ -143,3 +143,100 @@ def test_bundles_differing_only_in_statistics_share_one_program(parts, tmp_path)
 
 def _overrides(g):
     return dict(guidance=g.kind, lambda0=g.lambda0, beta=g.beta, num_steps=g.num_steps)
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda c: c["sampling"].update(lambda0=float("nan")),
+     r"field 'sampling\.lambda0': lambda0 must be a finite number >= 0, got nan"),
+    (lambda c: c["sampling"].update(num_steps=0), r"field 'sampling\.num_steps'"),
+    (lambda c: c["flow"].update(coords="wavelet"), r"FlowSpec\.coords"),
+    (lambda c: c["model"].update(depth=0), r"ModelConfig\.depth: must be a positive integer"),
+    (lambda c: c["data"].update(horizon=12), r"field 'data\.horizon': 12, but the statistics"),
+    (lambda c: c.pop("flow"), r"flow"),
+])
+def test_a_tampered_bundle_config_names_the_file_and_field(parts, tmp_path, edit, message):
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    path = os.path.join(written, bundle.CONFIG_FILE)
+    fields = json.load(open(path))
+    edit(fields)
+    with open(path, "w") as f:
+        json.dump(fields, f)
+    with pytest.raises(ValueError, match=rf"^bundle config {re.escape(path)}: .*{message}"):
+        policy_lib.load(written)
+
+
+def test_a_damaged_bundle_names_the_file(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    config, stats_file = (os.path.join(written, f) for f in (bundle.CONFIG_FILE,
+                                                             bundle.STATS_FILE))
+    with open(config, "w") as f:
+        f.write('{"model": ')  # torn
+    with pytest.raises(ValueError, match=rf"^bundle config {re.escape(config)}: not JSON"):
+        bundle.read_config(written)
+    with open(config, "w") as f:
+        f.write("[1, 2]")
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        bundle.read_config(written)
+    saved = json.load(open(stats_file))
+    saved["state"]["mean"][0] = float("nan")
+    with open(stats_file, "w") as f:
+        json.dump(saved, f)
+    with pytest.raises(ValueError, match=rf"^statistics file {re.escape(stats_file)}: "
+                                         r"DatasetStats\.state: NormStats\.mean holds a "
+                                         r"non-finite value \(nan\) at \[0\]"):
+        bundle.read_stats(written)
+    with open(stats_file, "w") as f:
+        f.write("")
+    with pytest.raises(ValueError, match=rf"^statistics file {re.escape(stats_file)}: not "
+                                         r"readable statistics \(JSONDecodeError"):
+        bundle.read_stats(written)
+
+
+def test_policy_inputs_fail_with_clear_messages(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    policy = policy_lib.load(bundle.write(tmp_path / "export", state, cfg_dict, stats))
+    rng = np.random.default_rng(0)
+    obs = {"instruction": ["open the drawer"] * 3,
+           "state": rng.normal(size=(2, 8)).astype(np.float32),
+           "object_state": np.zeros((2, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES),
+                                    np.float32)}
+    with pytest.raises(ValueError, match=r"observation has 3 instructions for a batch of 2 "
+                                         r"states \(give one, or one per state\)"):
+        policy.prepare(obs)
+    # RLDS stores instructions as UTF-8 bytes: they are the same instruction as the str.
+    as_bytes = policy.prepare(dict(obs, instruction=b"open the drawer"))
+    as_str = policy.prepare(dict(obs, instruction="open the drawer"))
+    np.testing.assert_array_equal(as_bytes.tokens, as_str.tokens)
+    np.testing.assert_array_equal(
+        policy.prepare(dict(obs, instruction=[b"open the drawer", "open the drawer"])).tokens,
+        as_str.tokens)
+    with pytest.raises(ValueError, match=r"'instruction' \[1\] must be a str \(or UTF-8 bytes\), "
+                                         r"got int 7"):
+        policy.prepare(dict(obs, instruction=["open the drawer", 7]))
+    with pytest.raises(ValueError, match=r"'instruction' \[0\]: bytes that are not UTF-8"):
+        policy.prepare(dict(obs, instruction=b"\xff\xfe"))
+    with pytest.raises(ValueError, match="must be a str or a list of strs, got int"):
+        policy.prepare(dict(obs, instruction=3))
+    one = dict(obs, instruction="open the drawer")
+    for kwargs, message in ((dict(num_steps=0), "num_steps must be a positive integer, got 0"),
+                            (dict(beta=-1.0), "beta must be >= 0"),
+                            (dict(lambda0=float("nan")), "lambda0 must be a finite number"),
+                            (dict(guidance="pid"), "guidance must be one of")):
+        with pytest.raises(ValueError, match=message):
+            policy.sample(one, jax.random.key(0), **kwargs)
+
+
+def test_a_config_edited_to_another_model_names_the_parameters(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    path = os.path.join(written, bundle.CONFIG_FILE)
+    fields = json.load(open(path))
+    fields["model"]["width"] *= 2
+    with open(path, "w") as f:
+        json.dump(fields, f)
+    params = os.path.join(written, bundle.PARAMS_DIR)
+    with pytest.raises(ValueError, match=rf"^bundle parameters {re.escape(params)} do not restore "
+                                         r"into the model of config\.json"):
+        policy_lib.load(written)
