@@ -7,6 +7,7 @@ DIR may be an export bundle or a train workdir holding export/. Prints the markd
 writes results.json / results.md (+ videos/*.gif) to --out. Protocol: freqfm_jax/evaluation/rollout.py.
 """
 import os
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (sim/viewer.py)
 
@@ -43,12 +44,17 @@ def main(argv):
 
     compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
-    result = pipeline.run(
-        _CHECKPOINT.value, suites=_SUITES.value or None, tasks=_TASKS.value or None,
-        episodes=_EPISODES.value, guidance=_GUIDANCE.value, lambda0=_LAMBDA0.value,
-        beta=_BETA.value, num_steps=_NUM_STEPS.value, split=_SPLIT.value, do_sweep=_SWEEP.value,
-        videos=_VIDEOS.value, out=_OUT.value, max_steps=_MAX_STEPS.value,
-        log=lambda m: print(m, flush=True))
+    request = dict(
+        suites=_SUITES.value or None, tasks=_TASKS.value or None, episodes=_EPISODES.value,
+        guidance=_GUIDANCE.value, lambda0=_LAMBDA0.value, beta=_BETA.value,
+        num_steps=_NUM_STEPS.value, split=_SPLIT.value, do_sweep=_SWEEP.value,
+        videos=_VIDEOS.value, max_steps=_MAX_STEPS.value)
+    try:  # a bad flag is one line, as absl reports its own
+        pipeline.check_request(_CHECKPOINT.value, **request)
+    except ValueError as e:
+        sys.exit(f"FATAL Flags parsing error: {e}")
+    result = pipeline.run(_CHECKPOINT.value, out=_OUT.value, log=lambda m: print(m, flush=True),
+                          **request)
     print(report.markdown(result["summary"], result["title"]))
     if "paths" in result:
         print(f"wrote {result['paths']}")

@@ -303,3 +303,23 @@ def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
         assert "validation sweep" in f.read()
     with pytest.raises(ValueError, match="sweep"):
         pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, guidance="cfg", do_sweep=True)
+
+
+def test_eval_py_bad_flags_are_one_line(tmp_path):
+    """Bad settings, selections and paths are one FATAL line before JAX starts, not a
+    traceback."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for flags, needle in ((["--num_steps=0"], "num_steps must be a positive integer, got 0"),
+                          (["--lambda0=nan"], "lambda0 must be a finite number >= 0, got nan"),
+                          (["--beta=-1"], "beta must be >= 0"),
+                          (["--tasks=999"], "999"),
+                          ([], "neither an export bundle nor a train workdir")):
+        proc = subprocess.run([sys.executable, "eval.py", "--checkpoint", str(tmp_path), *flags],
+                              capture_output=True, text=True, timeout=300, cwd=root)
+        assert proc.returncode == 1, proc.stderr
+        assert "Traceback" not in proc.stderr, proc.stderr
+        fatal = [line for line in proc.stderr.splitlines() if line.startswith("FATAL")]
+        assert len(fatal) == 1 and needle in fatal[0], proc.stderr

@@ -30,6 +30,19 @@ def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan
         raise ValueError(f"replan_every must be >= 1, got {replan_every}")
 
 
+def check_request(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0=None,
+                  beta=None, num_steps=None, split="test", do_sweep=False, videos=0,
+                  max_steps=None, replan_every=rollout_lib.REPLAN_EVERY):
+    """run's checks, without JAX: -> (the bundle dir, the task ids); ValueError otherwise."""
+    task_ids = tasks_lib.select_tasks(suites, tasks)
+    tasks_lib.check_selection(task_ids, episodes, split)
+    check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every)
+    if do_sweep and guidance not in (None, "stb"):
+        raise ValueError(f"--sweep selects STB-CFG's lambda0 then beta; guidance must be 'stb', "
+                         f"got {guidance!r}")
+    return bundle_lib.locate(checkpoint), task_ids
+
+
 def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lambda0=None,
                     beta=None, num_steps=None, max_steps=None, videos=0, model_state=None,
                     replan_every=rollout_lib.REPLAN_EVERY, envs=None, log=None):
@@ -49,13 +62,9 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
         betas=sweep_lib.DEFAULT_BETAS, log=print) -> dict:
     """Everything is checked before JAX compiles anything. Returns the result dict (summary,
     settings, optional sweep, paths) and writes it to `out` as JSON + markdown (+ GIFs)."""
-    task_ids = tasks_lib.select_tasks(suites, tasks)
-    tasks_lib.check_selection(task_ids, episodes, split)
-    check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every)
-    if do_sweep and guidance not in (None, "stb"):
-        raise ValueError(f"--sweep selects STB-CFG's lambda0 then beta; guidance must be 'stb', "
-                         f"got {guidance!r}")
-    bundle = bundle_lib.locate(checkpoint)
+    bundle, task_ids = check_request(checkpoint, suites, tasks, episodes, guidance, lambda0,
+                                     beta, num_steps, split, do_sweep, videos, max_steps,
+                                     replan_every)
     t0 = time.perf_counter()
     policy = policy_lib.load(bundle)
     log(f"[eval] loaded {bundle} (variant {policy.config.variant})")
