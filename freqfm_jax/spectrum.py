@@ -353,6 +353,10 @@ def compute_stats(batches, smooth_mask, normalization: str, horizon: int, *,
                              f"({actions.shape[2]}, {state.shape[1]} vs {action_dim}, {state_dim})")
         if actions.shape[0] == 0:
             continue
+        for name, array in (("actions", actions), ("state", state)):
+            if not np.all(np.isfinite(array)):
+                raise NonFiniteStatsError(f"batch {i}: {name} hold a non-finite value at "
+                                          f"{np.argwhere(~np.isfinite(array))[0].tolist()}")
         if shift is None:
             # A provisional per-dim offset keeps the raw sums well conditioned when |mean| >> std.
             shift = actions[:, 0].mean(axis=0)

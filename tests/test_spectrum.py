@@ -132,3 +132,34 @@ def test_invalid_inputs():
                                  "smooth_mask": MASK[:3]})
     with pytest.raises(ValueError, match="mode"):
         _manual_stats(np.ones((H, D))).action.normalize(np.zeros(D), "minmax")
+
+
+def test_non_finite_statistics_are_refused():
+    rng = np.random.default_rng(0)
+    good = dict(mean=np.zeros(3), std=np.ones(3), q01=-np.ones(3), q99=np.ones(3))
+    with pytest.raises(spectrum.NonFiniteStatsError, match=r"NormStats\.std holds a non-finite "
+                                                           r"value \(inf\) at \[1\]"):
+        spectrum.NormStats(**dict(good, std=np.array([1.0, np.inf, 1.0])))
+    actions = rng.normal(size=(5, 4, 7))
+    actions[2, 1, 3] = np.nan
+    batches = [{"actions": rng.normal(size=(5, 4, 7)), "state": rng.normal(size=(5, 8))},
+               {"actions": actions, "state": rng.normal(size=(5, 8))}]
+    with pytest.raises(spectrum.NonFiniteStatsError,
+                       match=r"batch 1: actions hold a non-finite value at \[2, 1, 3\]"):
+        spectrum.compute_stats(iter(batches), np.ones(7, bool), "quantile", 4)
+
+
+def test_norm_stats_are_a_pytree_traced_under_jit():
+    """Traced statistics normalise exactly as the numpy ones baked into a program would."""
+    import jax
+
+    rng = np.random.default_rng(1)
+    stats = spectrum.NormStats(mean=rng.normal(size=4), std=rng.uniform(0.5, 2, 4),
+                               q01=-rng.uniform(1, 2, 4), q99=rng.uniform(1, 2, 4))
+    x = rng.normal(size=(6, 4)).astype(np.float32)
+    for mode in spectrum.NORMALIZATIONS:
+        traced = jax.jit(lambda s, v: s.unnormalize(s.normalize(v, mode), mode))(stats, x)
+        baked = jax.jit(lambda v: stats.unnormalize(stats.normalize(v, mode), mode))(x)
+        np.testing.assert_array_equal(np.asarray(traced), np.asarray(baked))
+    leaves = jax.tree.leaves(stats)
+    assert len(leaves) == 4 and jax.tree.unflatten(jax.tree.structure(stats), leaves) == stats
