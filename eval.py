@@ -40,7 +40,7 @@ def main(argv):
     if not _CHECKPOINT.value:
         raise app.UsageError("--checkpoint is required")
     from freqfm_jax.evaluation import pipeline, report
-    from freqfm_jax import compile_cache
+    from freqfm_jax import bundle, compile_cache
 
     compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
@@ -53,8 +53,11 @@ def main(argv):
         pipeline.check_request(_CHECKPOINT.value, **request)
     except ValueError as e:
         sys.exit(f"FATAL Flags parsing error: {e}")
-    result = pipeline.run(_CHECKPOINT.value, out=_OUT.value, log=lambda m: print(m, flush=True),
-                          **request)
+    try:
+        result = pipeline.run(_CHECKPOINT.value, out=_OUT.value,
+                              log=lambda m: print(m, flush=True), **request)
+    except bundle.BundleError as e:  # a damaged or edited bundle: the message names the file
+        sys.exit(f"FATAL {e}")
     print(report.markdown(result["summary"], result["title"]))
     if "paths" in result:
         print(f"wrote {result['paths']}")

@@ -57,11 +57,14 @@ def main(argv):
     if not flags.FLAGS["verbosity"].present:  # orbax / tfds log every file at INFO
         logging.set_verbosity(logging.WARNING)
     from freqfm_jax import experiment  # after flag parsing: JAX starts only for a valid run
-    from freqfm_jax import compile_cache
+    from freqfm_jax import bundle, compile_cache, data
 
     compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
-    result = experiment.run(_CONFIG.value)
+    try:
+        result = experiment.run(_CONFIG.value)
+    except (data.DatasetError, bundle.BundleError) as e:  # a file to fix: the message says how
+        sys.exit(f"FATAL {e}")
     print(f"trained {result['step']} steps; workdir {result['workdir']}")
     if "export" in result:
         print(f"inference bundle: {result['export']}")

@@ -24,6 +24,11 @@ STATS_FILE = "stats.json"
 WORKDIR_EXPORT = "export"  # where training writes the bundle inside its workdir
 
 
+class BundleError(ValueError):
+    """A bundle that cannot be read as it is (a damaged or edited file): the message names the
+    file and, where one is at fault, the field."""
+
+
 def abstract_like(tree):
     """Shapes, dtypes and shardings of `tree` (arrays or ShapeDtypeStructs): a restore target."""
     return jax.tree.map(ocp.utils.to_shape_dtype_struct, tree)
@@ -75,23 +80,26 @@ def _require(directory, name: str) -> str:
 
 
 def read_config(directory) -> ml_collections.ConfigDict:
-    """The bundle's config; ValueError naming the file when it is not a JSON object."""
+    """The bundle's config; BundleError naming the file when it is not a JSON object."""
     path = _require(directory, CONFIG_FILE)
     with open(path) as f:
         text = f.read()
     try:
         fields = json.loads(text)
     except ValueError as e:
-        raise ValueError(f"bundle config {path}: not JSON ({e}); the file is damaged: export "
+        raise BundleError(f"bundle config {path}: not JSON ({e}); the file is damaged: export "
                          f"the bundle again with train.py") from None
     if not isinstance(fields, dict):
-        raise ValueError(f"bundle config {path}: expected a JSON object of config fields, got "
+        raise BundleError(f"bundle config {path}: expected a JSON object of config fields, got "
                          f"{type(fields).__name__}")
     return ml_collections.ConfigDict(fields)
 
 
 def read_stats(directory) -> spectrum.DatasetStats:
-    return spectrum.DatasetStats.load(_require(directory, STATS_FILE))
+    try:
+        return spectrum.DatasetStats.load(_require(directory, STATS_FILE))
+    except ValueError as e:  # the message names the file
+        raise BundleError(str(e)) from None
 
 
 def read_params(directory, abstract_state):
@@ -101,7 +109,7 @@ def read_params(directory, abstract_state):
         try:
             return ckptr.restore(path, abstract_like(abstract_state))
         except (ValueError, KeyError, TypeError, OSError) as e:  # orbax / tensorstore errors
-            raise ValueError(f"bundle parameters {path} do not restore into the model of "
+            raise BundleError(f"bundle parameters {path} do not restore into the model of "
                              f"{CONFIG_FILE} ({type(e).__name__}: {str(e)[:500]}); the bundle is "
                              f"damaged or its config was edited: export it again with "
                              f"train.py") from None

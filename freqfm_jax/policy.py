@@ -161,8 +161,8 @@ def _instructions(value) -> list[str]:
 
 
 def load(directory: str) -> Policy:
-    """The policy of the bundle at `directory` (freqfm_jax.bundle). A bundle whose config.json
-    was edited or damaged raises ValueError naming the file and the field."""
+    """The policy of the bundle at `directory` (freqfm_jax.bundle). A bundle whose files were
+    edited or damaged raises bundle.BundleError naming the file (and the field)."""
     directory = os.path.abspath(os.fspath(directory))
     cfg = bundle.read_config(directory)
     stats = bundle.read_stats(directory)
@@ -172,8 +172,9 @@ def load(directory: str) -> Policy:
         model_cfg = ModelConfig.from_config(cfg, tokenizer.vocab_size)
         _check_settings(cfg, stats)
     except (ValueError, TypeError, KeyError, AttributeError) as e:
-        raise ValueError(f"bundle config {config_file}: {_message(e)} (the file was edited or "
-                         f"damaged: export the bundle again with train.py)") from None
+        raise bundle.BundleError(f"bundle config {config_file}: {_message(e)} (the file was "
+                                 f"edited or damaged: export the bundle again with train.py)"
+                                 ) from None
     abstract = nnx.eval_shape(lambda: ActionExpert(model_cfg, rngs=nnx.Rngs(0)))
     graphdef, abstract_state = nnx.split(abstract)
     model_state = bundle.read_params(directory, abstract_state)

@@ -240,3 +240,22 @@ def test_a_config_edited_to_another_model_names_the_parameters(parts, tmp_path):
     with pytest.raises(ValueError, match=rf"^bundle parameters {re.escape(params)} do not restore "
                                          r"into the model of config\.json"):
         policy_lib.load(written)
+
+
+def test_eval_py_reports_a_tampered_bundle_in_one_line(parts, tmp_path):
+    import subprocess
+    import sys
+
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    path = os.path.join(written, bundle.CONFIG_FILE)
+    fields = json.load(open(path))
+    fields["sampling"]["lambda0"] = float("nan")
+    with open(path, "w") as f:
+        json.dump(fields, f)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "eval.py", "--checkpoint", written, "--tasks", "0",
+                           "--episodes", "1"], capture_output=True, text=True, timeout=300,
+                          cwd=root)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"FATAL bundle config {path}: field 'sampling.lambda0'" in proc.stderr

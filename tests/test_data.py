@@ -413,3 +413,25 @@ def test_an_empty_version_directory_is_no_dataset(tmp_path, episodes):
     with pytest.raises(FileExistsError, match=r"already exists .*delete it, or call "
                                               r"write_dataset with overwrite=True"):
         write_dataset(episodes[:2], data_dir)
+
+
+def test_train_py_reports_a_damaged_dataset_in_one_line(tmp_path, episodes):
+    import glob
+    import subprocess
+    import sys
+
+    data_dir = str(tmp_path / "data")
+    path = write_dataset(episodes, data_dir, "libero_mjx_synthetic")
+    record = glob.glob(os.path.join(path, "*.array_record-*"))[0]
+    content = bytearray(open(record, "rb").read())
+    content[64:128] = bytes(b ^ 0xFF for b in content[64:128])
+    with open(record, "wb") as f:
+        f.write(content)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run(
+        [sys.executable, "train.py", "--config", "configs/debug.py",
+         f"--config.data.dir={data_dir}", f"--config.train.workdir={tmp_path / 'run'}"],
+        capture_output=True, text=True, timeout=300, cwd=root)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"FATAL dataset {path}: cannot read {os.path.basename(record)}" in proc.stderr
+    assert f"delete {os.path.dirname(path)}" in proc.stderr

@@ -17,7 +17,7 @@ import numpy as np
 from freqfm_jax import embodiment, spectrum
 from freqfm_jax.data import chunks, schema
 from freqfm_jax.data.builder import check_name
-from freqfm_jax.data.reader import Episode, load_episodes
+from freqfm_jax.data.reader import DatasetError, Episode, load_episodes
 from freqfm_jax.observation import Observation
 
 Tokenize = Callable[[str], tuple]  # str -> (ids [L] int, mask [L] bool)
@@ -193,7 +193,8 @@ def _cached_stats(path, horizon, normalization, num_chunks):
     except spectrum.NonFiniteStatsError as e:
         # Not stale but poisoned: every batch would be NaN. The data were checked finite, so the
         # file was written from other data or damaged; recomputing silently would hide that.
-        raise ValueError(f"{e}; delete it to recompute the statistics from the dataset") from None
+        raise DatasetError(f"{e}; delete it to recompute the statistics from the dataset") \
+            from None
     except (ValueError, KeyError, OSError):
         return None  # unreadable or of an older format: recompute and overwrite
     if (stats.horizon != horizon or stats.normalization != normalization

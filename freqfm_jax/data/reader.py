@@ -16,6 +16,11 @@ from freqfm_jax.data import schema
 from freqfm_jax.data.builder import check_name, dataset_path
 
 
+class DatasetError(ValueError):
+    """A dataset that cannot be trained on as it is: a damaged file or a non-finite value. The
+    message names the file or the episode and field, and the remedy."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Episode:
     """One demonstration as numpy arrays; T is its number of steps."""
@@ -35,7 +40,7 @@ class Episode:
         return int(self.actions.shape[0])
 
     def check_finite(self, index: int, where: str = "") -> None:
-        """ValueError naming episode `index` (and its suite, task and seed), the field and the
+        """DatasetError naming episode `index` (and its suite, task and seed), the field and the
         position of its first NaN / infinity; `where` prefixes the message (the dataset)."""
         for field, array in (("steps/action", self.actions),
                              ("steps/observation/state", self.state),
@@ -44,7 +49,7 @@ class Episode:
             bad = ~np.isfinite(array)
             if np.any(bad):
                 position = np.argwhere(bad)[0].tolist()
-                raise ValueError(
+                raise DatasetError(
                     f"{where}episode {index} ({self.suite} task {self.task_id}, seed {self.seed}):"
                     f" field '{field}' holds a non-finite value ({array[tuple(position)]}) at "
                     f"step {position[0]}, index {position[1:]}")
@@ -134,11 +139,11 @@ def _decode_episode(example: dict, index: int, fast: bool = True) -> Episode:
         task_name=_text(metadata["task_name"]))
 
 
-def _damaged(path, what, error) -> ValueError:
+def _damaged(path, what, error) -> DatasetError:
     detail = str(error).strip().rstrip(".")
     detail = f"{type(error).__name__}: {detail}" if detail else type(error).__name__
     # The dataset's directory, with the statistics cached from it: both go.
-    return ValueError(
+    return DatasetError(
         f"dataset {path}: cannot read {what} ({detail}). The files are damaged: delete "
         f"{os.path.dirname(path)} and build the dataset again (train.py rebuilds a missing one "
         f"when data.generate_if_missing=True)")
