@@ -10,5 +10,5 @@ from freqfm_jax.data.reader import DatasetError, Episode, dataset_exists, load_e
 from freqfm_jax.data.synthetic import synthetic_episodes
 
 __all__ = ["Batch", "BatchSampler", "ConcatenatedEpisodes", "DatasetError", "Episode", "TrainData",
-           "chunk_index", "dataset_exists", "dataset_path", "gather_chunks", "load_episodes", "stats_path",
-           "synthetic_episodes", "validate_episode", "write_dataset"]
+           "chunk_index", "dataset_exists", "dataset_path", "gather_chunks", "load_episodes",
+           "stats_path", "synthetic_episodes", "validate_episode", "write_dataset"]
