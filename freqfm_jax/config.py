@@ -338,8 +338,8 @@ def _validate_eval(cfg) -> None:
             _fail("eval.suites", f"unknown suite {suite!r} (built: {', '.join(tasks_lib.SUITES)})")
     if not e.suites and not e.tasks:
         _fail("eval.suites", "select at least one suite (or eval.tasks)")
-    for t in e.tasks:
-        if not isinstance(t, int) or isinstance(t, bool) or t < 0:  # the registry's range is checked by the evaluator
+    for t in e.tasks:  # the registry's range is checked by the evaluator
+        if not isinstance(t, int) or isinstance(t, bool) or t < 0:
             _fail("eval.tasks", f"task ids must be integers >= 0, got {t!r}")
     if not 1 <= int(e.episodes_per_task) <= 250:
         _fail("eval.episodes_per_task", f"must be in [1, 250], got {e.episodes_per_task}")

@@ -6,6 +6,7 @@ import pytest
 
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import experts, robot, tasks
+from freqfm_jax.sim import rollout as sim_rollout
 
 
 @pytest.fixture(scope="session")
@@ -74,7 +75,7 @@ def expert_rollouts(spatial_env):
         ts = [tasks.get(i) for i in env.task_ids]
         ids = np.repeat([t.id for t in ts], ROLLOUT_SEEDS)
         seeds = np.concatenate([tasks.seeds(t.id, "demo", ROLLOUT_SEEDS) for t in ts])
-        d = experts.rollout_demos(env, ids, seeds, ROLLOUT_STEPS)
+        d = experts.rollout_demos(sim_rollout.Runner(env), ids, seeds, ROLLOUT_STEPS)
         out[env.scene] = (ids, jax.device_get(d))
     return out
 

@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from freqfm_jax import embodiment
+from freqfm_jax import embodiment, provenance
 from freqfm_jax.data import generate, load_episodes
 from freqfm_jax.sim import experts, tasks
 
@@ -17,7 +17,7 @@ def test_noop_mask():
     assert generate.noop_mask(a).tolist() == [False, False, True, True, False]
 
 
-def _fake_rollout(env, task_ids, seeds, max_steps):
+def _fake_rollout(runner, task_ids, seeds, max_steps, expert=None):
     """Demos where even seeds succeed at step 6 and odd seeds never do; steps 0-1 are no-ops."""
     b, t = len(task_ids), 10
     action = np.full((b, t, 7), 0.3, np.float32)
@@ -46,6 +46,8 @@ def test_filtering_with_fake_rollouts(tmp_path, monkeypatch):
         assert e.seed % 2 == 0
     table = json.load(open(tmp_path / "demo_test" / "expert_success.json"))
     assert all(0.0 < row["success_rate"] < 1.0 for row in table.values())
+    saved = json.load(open(tmp_path / "demo_test" / "provenance.json"))
+    assert saved["versions"] == provenance.versions()  # the simulator the table was made on
 
 
 @pytest.mark.slow
@@ -68,8 +70,8 @@ def test_round_trip_with_real_expert_rollouts(tmp_path):
 
 
 def test_fails_naming_the_task(tmp_path, monkeypatch):
-    def never(env, task_ids, seeds, max_steps):
-        d = _fake_rollout(env, task_ids, seeds, max_steps)
+    def never(runner, task_ids, seeds, max_steps, expert=None):
+        d = _fake_rollout(runner, task_ids, seeds, max_steps)
         return d._replace(success=np.zeros_like(d.success))
     monkeypatch.setattr(experts, "rollout_demos", never)
     with pytest.raises(RuntimeError, match="put_the_wine_bottle_on_the_rack"):

@@ -1,13 +1,15 @@
-"""Generate the demonstration dataset: scripted experts in MJX, success-filtered (DESIGN.md 4).
+"""Generate the demonstration dataset: scripted experts in MJX, success-filtered
+(docs/design.md §4).
 
     python -m freqfm_jax.data.generate --data_dir data --demos_per_task 50 --suites spatial,goal
 
-Per scene, batches of (task, demo seed) run through one compiled rollout
+Per scene, batches of (task, demo seed) run through one compiled episode program
 (`freqfm_jax.sim.experts.rollout_demos`); successful episodes are trimmed at their first success,
 no-op steps are dropped as OpenVLA did for LIBERO (|translation, rotation| ~ 0 and the same
 gripper command as the previous kept step), and failed seeds are replaced by fresh demo seeds
 until every task has `demos_per_task` demonstrations. The expert's success rate per task before
-filtering is printed and written to <data_dir>/<name>/expert_success.json.
+filtering is printed and written to <data_dir>/<name>/expert_success.json, the versions and
+device that produced it to provenance.json beside it.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import time
 
 import numpy as np
 
+from freqfm_jax import provenance
 from freqfm_jax.data import builder, schema
 
 ACCELERATOR_BATCH = 1024  # envs per expert rollout on a GPU: a scene's first round (10 tasks x 77
@@ -71,6 +74,7 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
 
     from freqfm_jax.sim import env as env_lib
     from freqfm_jax.sim import experts, tasks
+    from freqfm_jax.sim import rollout as rollout_lib
 
     builder.check_name(name)
     if not isinstance(demos_per_task, int) or demos_per_task < 1:
@@ -107,7 +111,8 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
     start = time.time()
     for scene in dict.fromkeys(t.scene for t in chosen):
         scene_tasks = [t for t in chosen if t.scene == scene]
-        env = env_lib.Env(scene)
+        runner = rollout_lib.Runner(env_lib.Env(scene))  # its compiled program, reused below
+        expert = experts.Expert(runner.env)
         max_steps = max(t.max_steps for t in scene_tasks)
         size = batch_size or (10 * len(scene_tasks) if on_cpu else ACCELERATOR_BATCH)
         all_seeds = {t.id: np.roll(tasks.seeds(t.id, "demo", tasks.SEEDS_PER_TASK),
@@ -136,7 +141,7 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
                 pad = size - len(chunk)
                 ids = [t.id for t, _ in chunk] + [chunk[0][0].id] * pad
                 sds = [s for _, s in chunk] + [chunk[0][1]] * pad
-                demos = experts.rollout_demos(env, ids, sds, max_steps)
+                demos = experts.rollout_demos(runner, ids, sds, max_steps, expert)
                 demos = jax.tree_util.tree_map(np.asarray, demos)
                 ok = demos.success.any(axis=1)
                 for b, (t, s) in enumerate(chunk):
@@ -161,6 +166,9 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
     path = builder.write_dataset(episodes, data_dir, name, overwrite=overwrite)
     with open(os.path.join(os.fspath(data_dir), name, "expert_success.json"), "w") as f:
         json.dump({str(k): v for k, v in table.items()}, f, indent=1)
+    # Beside the table, not in it: its keys are task ids. Expert success moves with the simulator.
+    with open(os.path.join(os.fspath(data_dir), name, "provenance.json"), "w") as f:
+        json.dump(provenance.record(), f, indent=1)
     return path
 
 
