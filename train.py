@@ -57,15 +57,15 @@ def main(argv):
     if not flags.FLAGS["verbosity"].present:  # orbax / tfds log every file at INFO
         logging.set_verbosity(logging.WARNING)
     from freqfm_jax import experiment  # after flag parsing: JAX starts only for a valid run
-    from freqfm_jax import compile_cache
+    from freqfm_jax import bundle, compile_cache, data
     from freqfm_jax.train.workdir import RunError
 
     compile_cache.enable()  # $JAX_COMPILATION_CACHE_DIR, else ~/.cache/freqfm_jax/xla
 
     try:
         result = experiment.run(_CONFIG.value)
-    except RunError as e:  # its message names the problem and the remedy: no traceback
-        sys.exit(f"error: {e}")
+    except (RunError, data.DatasetError, bundle.BundleError) as e:  # the message names the
+        sys.exit(f"FATAL {e}")  # problem and its remedy: no traceback
     print(f"trained {result['step']} steps; workdir {result['workdir']}")
     if "export" in result:
         print(f"inference bundle: {result['export']}")

@@ -15,6 +15,7 @@ import json
 import math
 import os
 
+import jax
 import numpy as np
 
 from freqfm_jax import dct
@@ -23,6 +24,18 @@ NORMALIZATIONS = ("zscore", "quantile")
 _NORM_EPS = 1e-6  # as openpi: std + 1e-6, q99 - q01 + 1e-6
 _FORMAT = "freqfm_jax.DatasetStats"
 _VERSION = 1
+_NORM_FIELDS = ("mean", "std", "q01", "q99")
+
+
+class NonFiniteStatsError(ValueError):
+    """Statistics with a NaN or an infinity: every chunk normalised with them would be too."""
+
+
+def _check_finite(value, name):
+    bad = ~np.isfinite(value)
+    if np.any(bad):
+        raise NonFiniteStatsError(f"{name} holds a non-finite value ({value[bad].flat[0]}) at "
+                                  f"{np.argwhere(bad)[0].tolist()}")
 
 
 def _check_mode(mode, name="normalization"):
@@ -41,12 +54,13 @@ class NormStats:
 
     def __post_init__(self):
         shape = None
-        for field in ("mean", "std", "q01", "q99"):
+        for field in _NORM_FIELDS:
             value = np.asarray(getattr(self, field), np.float32)
             if value.ndim != 1:
                 raise ValueError(f"NormStats.{field} must be 1-D [D], got shape {value.shape}")
             if shape is not None and value.shape != shape:
                 raise ValueError(f"NormStats.{field} has shape {value.shape}, expected {shape}")
+            _check_finite(value, f"NormStats.{field}")
             shape = value.shape
             value.setflags(write=False)
             object.__setattr__(self, field, value)
@@ -54,7 +68,7 @@ class NormStats:
     def __eq__(self, other):
         return isinstance(other, NormStats) and all(
             np.array_equal(getattr(self, f), getattr(other, f))
-            for f in ("mean", "std", "q01", "q99"))
+            for f in _NORM_FIELDS)
 
     __hash__ = None
 
@@ -95,11 +109,27 @@ class NormStats:
         return (x + 1.0) * 0.5 * self._denominator(mode) + self.q01
 
     def to_dict(self):
-        return {f: getattr(self, f).tolist() for f in ("mean", "std", "q01", "q99")}
+        return {f: getattr(self, f).tolist() for f in _NORM_FIELDS}
 
     @classmethod
     def from_dict(cls, d):
-        return cls(**{f: np.asarray(d[f], np.float32) for f in ("mean", "std", "q01", "q99")})
+        return cls(**{f: np.asarray(d[f], np.float32) for f in _NORM_FIELDS})
+
+
+
+def _unflatten_norm_stats(_, leaves):
+    # Inside jit the leaves are tracers: bypass __post_init__'s numpy conversion.
+    stats = object.__new__(NormStats)
+    for field, value in zip(_NORM_FIELDS, leaves):
+        object.__setattr__(stats, field, value)
+    return stats
+
+
+# A pytree, so that jitted programs take the statistics as traced arguments: programs of bundles
+# that differ only in their statistics are one compiled program.
+jax.tree_util.register_pytree_node(
+    NormStats, lambda s: (tuple(getattr(s, f) for f in _NORM_FIELDS), None),
+    _unflatten_norm_stats)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -130,6 +160,7 @@ class DatasetStats:
             if value.shape[1] != self.action.mean.shape[0]:
                 raise ValueError(f"DatasetStats.{field} has D={value.shape[1]} but action stats "
                                  f"have D={self.action.mean.shape[0]}")
+            _check_finite(value, f"DatasetStats.{field}")
             value.setflags(write=False)
             object.__setattr__(self, field, value)
         if self.power_time.shape != self.power_freq.shape:
@@ -184,9 +215,16 @@ class DatasetStats:
     @classmethod
     def from_json(cls, s: str) -> "DatasetStats":
         d = json.loads(s)
-        if d.get("format") != _FORMAT:
-            raise ValueError(f"not a {_FORMAT} JSON document (format={d.get('format')!r})")
-        return cls(action=NormStats.from_dict(d["action"]), state=NormStats.from_dict(d["state"]),
+        if not isinstance(d, dict) or d.get("format") != _FORMAT:
+            raise ValueError(f"not a {_FORMAT} JSON document (format="
+                             f"{d.get('format') if isinstance(d, dict) else None!r})")
+        groups = {}
+        for group in ("action", "state"):
+            try:
+                groups[group] = NormStats.from_dict(d[group])
+            except NonFiniteStatsError as e:  # name the group: action or state
+                raise NonFiniteStatsError(f"DatasetStats.{group}: {e}") from None
+        return cls(action=groups["action"], state=groups["state"],
                    power_freq=np.asarray(d["power_freq"], np.float64),
                    power_time=np.asarray(d["power_time"], np.float64),
                    smooth_mask=np.asarray(d["smooth_mask"], bool),
@@ -206,8 +244,18 @@ class DatasetStats:
 
     @classmethod
     def load(cls, path) -> "DatasetStats":
-        with open(os.fspath(path)) as f:
-            return cls.from_json(f.read())
+        """The statistics saved at `path`; errors (unreadable, not statistics, non-finite
+        values) name the file (NonFiniteStatsError for the last)."""
+        path = os.fspath(path)
+        with open(path) as f:
+            text = f.read()
+        try:
+            return cls.from_json(text)
+        except NonFiniteStatsError as e:
+            raise NonFiniteStatsError(f"statistics file {path}: {e}") from None
+        except (ValueError, KeyError, TypeError) as e:  # JSONDecodeError is a ValueError
+            raise ValueError(f"statistics file {path}: not readable statistics "
+                             f"({type(e).__name__}: {e})") from None
 
 
 class _Moments:
@@ -305,6 +353,10 @@ def compute_stats(batches, smooth_mask, normalization: str, horizon: int, *,
                              f"({actions.shape[2]}, {state.shape[1]} vs {action_dim}, {state_dim})")
         if actions.shape[0] == 0:
             continue
+        for name, array in (("actions", actions), ("state", state)):
+            if not np.all(np.isfinite(array)):
+                raise NonFiniteStatsError(f"batch {i}: {name} hold a non-finite value at "
+                                          f"{np.argwhere(~np.isfinite(array))[0].tolist()}")
         if shift is None:
             # A provisional per-dim offset keeps the raw sums well conditioned when |mean| >> std.
             shift = actions[:, 0].mean(axis=0)

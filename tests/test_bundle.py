@@ -100,3 +100,162 @@ def test_reading_names_the_missing_file(parts, tmp_path):
         bundle.read_stats(written)
     with pytest.raises(FileNotFoundError, match="missing stats.json"):
         policy_lib.load(written)
+
+
+def test_bundles_differing_only_in_statistics_share_one_program(parts, tmp_path):
+    """The statistics are traced arguments, not constants baked into the sampler: a second
+    bundle of the same model with other statistics reuses the compiled sampler and the rollout
+    program (same agent key, same lowered program text), and samples with its own statistics."""
+    from freqfm_jax import sampling
+    from freqfm_jax.evaluation import agents
+
+    cfg_dict, state, stats = parts
+    other = spectrum.DatasetStats(
+        action=spectrum.NormStats(stats.action.mean + 1, stats.action.std * 2,
+                                  stats.action.q01 - 1, stats.action.q99 + 1),
+        state=stats.state, power_freq=stats.power_freq * 3, power_time=stats.power_time * 3,
+        smooth_mask=stats.smooth_mask, normalization=stats.normalization,
+        num_chunks=stats.num_chunks + 5)
+    first = policy_lib.load(bundle.write(tmp_path / "a", state, cfg_dict, stats))
+    second = policy_lib.load(bundle.write(tmp_path / "b", state, cfg_dict, other))
+    rng = np.random.default_rng(1)
+    obs = {"instruction": "open the drawer", "state": rng.normal(size=8).astype(np.float32),
+           "object_state": rng.normal(size=(embodiment.MAX_OBJECTS,
+                                            embodiment.OBJECT_FEATURES)).astype(np.float32)}
+    g = sampling.Guidance(kind="stb", lambda0=1.5, beta=0.5, num_steps=3)
+    before = policy_lib._sample_jit._cache_size()
+    a = np.asarray(first.sample(obs, jax.random.key(0), **_overrides(g)))
+    b = np.asarray(second.sample(obs, jax.random.key(0), **_overrides(g)))
+    assert policy_lib._sample_jit._cache_size() == before + 1
+    assert not np.allclose(a, b)  # each bundle samples with its own statistics
+    agent_a, agent_b = agents.policy_agent(first, g), agents.policy_agent(second, g)
+    assert agent_a.key == agent_b.key
+
+    def lowered(agent):
+        sample = first.sample_fn(g)
+        prepared = first.prepare(obs)
+        return jax.jit(sample).lower(agent.params["model_state"], agent.params["stats"],
+                                     prepared, jax.random.key(0), agent.params["lambda0"],
+                                     agent.params["beta"]).as_text()
+
+    assert lowered(agent_a) == lowered(agent_b)
+
+
+def _overrides(g):
+    return dict(guidance=g.kind, lambda0=g.lambda0, beta=g.beta, num_steps=g.num_steps)
+
+
+@pytest.mark.parametrize("edit,message", [
+    (lambda c: c["sampling"].update(lambda0=float("nan")),
+     r"field 'sampling\.lambda0': lambda0 must be a finite number >= 0, got nan"),
+    (lambda c: c["sampling"].update(num_steps=0), r"field 'sampling\.num_steps'"),
+    (lambda c: c["flow"].update(coords="wavelet"), r"FlowSpec\.coords"),
+    (lambda c: c["model"].update(depth=0), r"ModelConfig\.depth: must be a positive integer"),
+    (lambda c: c["data"].update(horizon=12), r"field 'data\.horizon': 12, but the statistics"),
+    (lambda c: c.pop("flow"), r"flow"),
+])
+def test_a_tampered_bundle_config_names_the_file_and_field(parts, tmp_path, edit, message):
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    path = os.path.join(written, bundle.CONFIG_FILE)
+    fields = json.load(open(path))
+    edit(fields)
+    with open(path, "w") as f:
+        json.dump(fields, f)
+    with pytest.raises(ValueError, match=rf"^bundle config {re.escape(path)}: .*{message}"):
+        policy_lib.load(written)
+
+
+def test_a_damaged_bundle_names_the_file(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    config, stats_file = (os.path.join(written, f) for f in (bundle.CONFIG_FILE,
+                                                             bundle.STATS_FILE))
+    with open(config, "w") as f:
+        f.write('{"model": ')  # torn
+    with pytest.raises(ValueError, match=rf"^bundle config {re.escape(config)}: not JSON"):
+        bundle.read_config(written)
+    with open(config, "w") as f:
+        f.write("[1, 2]")
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        bundle.read_config(written)
+    saved = json.load(open(stats_file))
+    saved["state"]["mean"][0] = float("nan")
+    with open(stats_file, "w") as f:
+        json.dump(saved, f)
+    with pytest.raises(ValueError, match=rf"^statistics file {re.escape(stats_file)}: "
+                                         r"DatasetStats\.state: NormStats\.mean holds a "
+                                         r"non-finite value \(nan\) at \[0\]"):
+        bundle.read_stats(written)
+    with open(stats_file, "w") as f:
+        f.write("")
+    with pytest.raises(ValueError, match=rf"^statistics file {re.escape(stats_file)}: not "
+                                         r"readable statistics \(JSONDecodeError"):
+        bundle.read_stats(written)
+
+
+def test_policy_inputs_fail_with_clear_messages(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    policy = policy_lib.load(bundle.write(tmp_path / "export", state, cfg_dict, stats))
+    rng = np.random.default_rng(0)
+    obs = {"instruction": ["open the drawer"] * 3,
+           "state": rng.normal(size=(2, 8)).astype(np.float32),
+           "object_state": np.zeros((2, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES),
+                                    np.float32)}
+    with pytest.raises(ValueError, match=r"observation has 3 instructions for a batch of 2 "
+                                         r"states \(give one, or one per state\)"):
+        policy.prepare(obs)
+    # RLDS stores instructions as UTF-8 bytes: they are the same instruction as the str.
+    as_bytes = policy.prepare(dict(obs, instruction=b"open the drawer"))
+    as_str = policy.prepare(dict(obs, instruction="open the drawer"))
+    np.testing.assert_array_equal(as_bytes.tokens, as_str.tokens)
+    np.testing.assert_array_equal(
+        policy.prepare(dict(obs, instruction=[b"open the drawer", "open the drawer"])).tokens,
+        as_str.tokens)
+    with pytest.raises(ValueError, match=r"'instruction' \[1\] must be a str \(or UTF-8 bytes\), "
+                                         r"got int 7"):
+        policy.prepare(dict(obs, instruction=["open the drawer", 7]))
+    with pytest.raises(ValueError, match=r"'instruction' \[0\]: bytes that are not UTF-8"):
+        policy.prepare(dict(obs, instruction=b"\xff\xfe"))
+    with pytest.raises(ValueError, match="must be a str or a list of strs, got int"):
+        policy.prepare(dict(obs, instruction=3))
+    one = dict(obs, instruction="open the drawer")
+    for kwargs, message in ((dict(num_steps=0), "num_steps must be a positive integer, got 0"),
+                            (dict(beta=-1.0), "beta must be >= 0"),
+                            (dict(lambda0=float("nan")), "lambda0 must be a finite number"),
+                            (dict(guidance="pid"), "guidance must be one of")):
+        with pytest.raises(ValueError, match=message):
+            policy.sample(one, jax.random.key(0), **kwargs)
+
+
+def test_a_config_edited_to_another_model_names_the_parameters(parts, tmp_path):
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    path = os.path.join(written, bundle.CONFIG_FILE)
+    fields = json.load(open(path))
+    fields["model"]["width"] *= 2
+    with open(path, "w") as f:
+        json.dump(fields, f)
+    params = os.path.join(written, bundle.PARAMS_DIR)
+    with pytest.raises(ValueError, match=rf"^bundle parameters {re.escape(params)} do not restore "
+                                         r"into the model of config\.json"):
+        policy_lib.load(written)
+
+
+def test_eval_py_reports_a_tampered_bundle_in_one_line(parts, tmp_path):
+    import subprocess
+    import sys
+
+    cfg_dict, state, stats = parts
+    written = bundle.write(tmp_path / "export", state, cfg_dict, stats)
+    path = os.path.join(written, bundle.CONFIG_FILE)
+    fields = json.load(open(path))
+    fields["sampling"]["lambda0"] = float("nan")
+    with open(path, "w") as f:
+        json.dump(fields, f)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "eval.py", "--checkpoint", written, "--tasks", "0",
+                           "--episodes", "1"], capture_output=True, text=True, timeout=300,
+                          cwd=root)
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert f"FATAL bundle config {path}: field 'sampling.lambda0'" in proc.stderr

@@ -323,7 +323,7 @@ def test_train_py_on_a_locked_workdir_names_the_holder(reference, tmp_path):
                               timeout=300)
     assert proc.returncode == 1
     assert proc.stderr.strip().splitlines()[-1].startswith(
-        f"error: train.workdir {cfg.train.workdir} is in use by pid {os.getpid()} on "
+        f"FATAL train.workdir {cfg.train.workdir} is in use by pid {os.getpid()} on "
         f"{socket.gethostname()}")
     assert "Traceback" not in proc.stderr
     assert sorted(os.listdir(cfg.train.workdir)) == [".lock"]  # nothing else was written
