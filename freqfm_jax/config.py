@@ -3,6 +3,9 @@
 Every field is defined and documented here once; `configs/*.py` only override values. `validate`
 runs before anything is compiled and names the offending field in its error; `load` reads a
 config file with command-line overrides, for every entry point.
+
+One module of ~460 lines: the schema, its checks and the parsing of overrides against it are one
+contract (a field is documented, checked and typed in one place), so they stay together.
 """
 import ast
 import importlib.util

@@ -9,6 +9,9 @@ only known after the pass, but it is a per-dim affine map `a_n = α a + c`, so
 and accumulating E[Ca] and E[(Ca)²] (and E[a], E[a²] for the per-timestep counterpart) in
 float64 recovers P of the normalised chunks exactly. The stats are stored with the dataset and
 inside every checkpoint (JSON).
+
+One module of ~420 lines: the statistics, their one estimator, their file format and their figure
+(the paper's Figure 1) are one concept, read together whenever one of them changes.
 """
 import dataclasses
 import json
