@@ -180,6 +180,18 @@ def test_summary_rows(counter_rollouts):
     assert tasks.instruction(0) in text and "**overall**" in text
 
 
+def test_report_writes_per_episode_outcomes(counter_rollouts, tmp_path):
+    eps = metrics.episode_outcomes(counter_rollouts)
+    assert eps == {"task_id": [0, 1], "seed": [1, 2], "success": [1, 0],
+                   "length": [15, 20 + rollout_lib.NUM_WAIT_STEPS], "jerk": [0.0, 0.0]}
+    paths = report.write(str(tmp_path), {"summary": metrics.summarize(counter_rollouts),
+                                         "settings": {}, "episodes": eps})
+    with open(paths["json"]) as f:
+        text = f.read()
+    assert json.loads(text)["episodes"] == eps
+    assert '"success": [1, 0]' in text  # a column stays on one line
+
+
 def test_replan_every_5_executes_the_first_5_actions():
     horizon = 8
 
@@ -333,6 +345,7 @@ def test_trained_policy_end_to_end(trained_with_eval, tmp_path):
         saved = json.load(f)
     assert saved["settings"]["task_ids"] == [0]
     assert saved["summary"]["tasks"][0]["instruction"] == tasks.instruction(0)
+    assert saved["episodes"]["task_id"] == [0, 0] and len(saved["episodes"]["success"]) == 2
     with open(os.path.join(out, "results.md")) as f:
         assert "**overall**" in f.read()
 

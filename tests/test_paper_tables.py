@@ -1,7 +1,7 @@
 """scripts/paper_tables.py end to end on configs/debug.py (2 variants x 1 backbone, 30 train steps,
 2 episodes of task 0 of at most 10 agent steps): the tables exist and start with the command,
-every delta is recomputed from results.json, a rerun skips finished runs, and bad names or changed
-settings fail before any training."""
+every delta is recomputed from results.json (paired on the stored per-episode outcomes), a rerun
+skips finished runs, and bad names or changed settings fail before any training."""
 import json
 import os
 import shutil
@@ -11,7 +11,7 @@ import sys
 import pytest
 
 from freqfm_jax import paper
-from freqfm_jax.evaluation import metrics, pipeline, report
+from freqfm_jax.evaluation import metrics, paired, pipeline, report
 from freqfm_jax.paper import cli, plan, render, runner
 from freqfm_jax.train import loop
 
@@ -99,8 +99,13 @@ def test_tables_exist_and_record_the_run(produced):
 @pytest.mark.slow
 def test_deltas_are_recomputed_from_results_json(produced):
     out, _, _, saved = produced
-    temporal = saved["runs"]["temporal_pi0_s0"]["evals"]["none"]["summary"]
-    freqfm = saved["runs"]["freqfm_pi0_s0"]["evals"]["stb"]["summary"]
+    temporal_eval = saved["runs"]["temporal_pi0_s0"]["evals"]["none"]
+    freqfm_eval = saved["runs"]["freqfm_pi0_s0"]["evals"]["stb"]
+    temporal, freqfm = temporal_eval["summary"], freqfm_eval["summary"]
+    for ev in (temporal_eval, freqfm_eval):  # per-episode outcomes, as results.json stored them
+        assert ev["episodes"]["task_id"] == [0, 0] and len(ev["episodes"]["seed"]) == 2
+        with open(os.path.join(ev["dir"], "results.json")) as f:
+            assert json.load(f)["episodes"] == ev["episodes"]
     main = saved["tables"]["main"]["pi0"]
     groups = saved["tables"]["groups"]
     assert groups == ["spatial", "overall"]
@@ -109,19 +114,32 @@ def test_deltas_are_recomputed_from_results_json(produced):
     for i, group in enumerate(groups):
         f, t = report.group_row(freqfm, group), report.group_row(temporal, group)
         delta = f["success_rate"] - t["success_rate"]
-        assert main["delta"][group]["delta"] == delta
-        assert main["delta"][group]["ci95"] == list(metrics.difference_interval(
-            f["successes"], f["episodes"], t["successes"], t["episodes"]))
+        d = main["delta"][group]
+        assert d["delta"] == pytest.approx(delta, abs=1e-12)
+        assert d == paired.compare([freqfm_eval["episodes"]], [temporal_eval["episodes"]], group)
+        assert d["interval"] == "paired bootstrap" and d["pairs"] == 2
+        assert d["p_mcnemar"] == paired.mcnemar_exact(*d["discordant"])
         assert delta_row[1 + i].startswith(f"{100 * delta:+.1f} [")
+        assert _row(text, "McNemar p")[1 + i] == render.p_cell(d)
+        assert _row(text, "MDE")[1 + i] == render.mde_cell(d)
         assert f_row[1 + i].startswith(f"{100 * f['success_rate']:.1f} [")
         assert main["rows"]["freqfm"][group]["ci95"] == list(
             metrics.wilson_interval(f["successes"], f["episodes"]))
+    assert "MDE (overall, FreqFM vs temporal; α = 0.05 two-sided, power 0.8)" in text
+    assert "paired bootstrap interval" in text and "Newcombe" not in text
     overall = freqfm["overall"]["success_rate"] - temporal["overall"]["success_rate"]
     abl = saved["tables"]["ablations"]["pi0"]
-    assert abl["freqfm"]["delta_vs_temporal"]["delta"] == overall
-    assert abl["temporal"]["delta_vs_freqfm"]["delta"] == -overall
+    assert abl["freqfm"]["delta_vs_temporal"]["delta"] == pytest.approx(overall, abs=1e-12)
+    assert abl["temporal"]["delta_vs_freqfm"]["delta"] == pytest.approx(-overall, abs=1e-12)
     assert abl["freqfm"]["delta_vs_freqfm"] is None
-    assert _row(_md(out, "ablations.md"), "FreqFM")[-1].startswith(f"{100 * overall:+.1f} [")
+    atext = _md(out, "ablations.md")
+    header = _row(atext, "Variant")
+    assert header[-3:] == ["McNemar p vs FreqFM", "McNemar p vs temporal",
+                           "MDE vs FreqFM (points)"]
+    f_abl = _row(atext, "FreqFM")
+    assert f_abl[header.index("Δ vs temporal (overall)")].startswith(f"{100 * overall:+.1f} [")
+    assert f_abl[-2] == render.p_cell(abl["freqfm"]["delta_vs_temporal"])
+    assert f_abl[-1] == render.mde_cell(abl["freqfm"]["delta_vs_temporal"])
     # jerk.md: the same freqfm policy under CFG and STB-CFG.
     cfg = saved["runs"]["freqfm_pi0_s0"]["evals"]["cfg"]["summary"]["overall"]
     jerk = saved["tables"]["jerk"]["pi0"]
@@ -130,8 +148,13 @@ def test_deltas_are_recomputed_from_results_json(produced):
     assert jerk["stb_vs_cfg_jerk"] == pytest.approx(
         freqfm["overall"]["mean_jerk"] / cfg["mean_jerk"] - 1, rel=1e-12)
     jtext = _md(out, "jerk.md")
-    assert _row(jtext, "Standard CFG")[-2] == report.jerk_cell(jerk["cfg"]["overall"])
-    assert _row(jtext, "STB-CFG")[-1] == f"{100 * jerk['stb_vs_cfg_jerk']:+.1f}%"
+    assert _row(jtext, "Standard CFG")[-4] == report.jerk_cell(jerk["cfg"]["overall"])
+    stb_row, d = _row(jtext, "STB-CFG"), jerk["stb_minus_cfg_success"]
+    assert stb_row[-3] == f"{100 * jerk['stb_vs_cfg_jerk']:+.1f}%"
+    assert d == paired.compare([freqfm_eval["episodes"]],
+                               [saved["runs"]["freqfm_pi0_s0"]["evals"]["cfg"]["episodes"]])
+    assert stb_row[-2:] == [render.delta_cell(d), render.p_cell(d)]
+    assert "MDE (overall success, STB-CFG vs CFG" in jtext
 
 
 @pytest.mark.slow
@@ -186,7 +209,7 @@ def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_p
     text = _md(copy, "ablations.md")
     assert "· 2/3 runs finished" in text
     assert f"- runs made by `{saved['command']}` (commit {saved['git']['commit'][:12]}" in text
-    assert _row(text, "&emsp;w/o Matched Source")[2:] == ["-"] * 4
+    assert _row(text, "&emsp;w/o Matched Source")[2:] == ["-"] * 7
     assert _row(text, "FreqFM")[2] == _row(_md(out, "ablations.md"), "FreqFM")[2]
     assert not os.path.exists(os.path.join(copy, "runs", "no_source_pi0_s0"))
 

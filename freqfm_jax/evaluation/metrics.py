@@ -79,6 +79,20 @@ def _summary(success, jerk, length):
                                     else float("nan"))}
 
 
+def episode_outcomes(rollouts, jerk=None, dt: float = physics.CONTROL_DT) -> dict:
+    """Per-episode columns {"task_id", "seed", "success" (0/1), "length", "jerk"}, lists in
+    episode order: what pairs two evaluations on identical initial states after the fact
+    (evaluation/paired.py). Columns, not rows, so 1000 episodes stay a few kB of JSON; jerk
+    (nan -> None when written) kept to 4 significant digits."""
+    jerk = episode_jerks(rollouts, dt) if jerk is None else np.asarray(jerk)
+    return {"task_id": [int(t) for t in np.asarray(rollouts.task_id)],
+            "seed": [int(s) for s in np.asarray(rollouts.seed)],
+            "success": [int(bool(x)) for x in np.asarray(rollouts.success)],
+            "length": [int(x) for x in np.asarray(rollouts.length)],
+            "jerk": [float(f"{x:.4g}") if math.isfinite(x) else float("nan")
+                     for x in jerk.tolist()]}
+
+
 def summarize(rollouts, dt: float = physics.CONTROL_DT) -> dict:
     """{"tasks": [per-task rows], "suites": {suite: row}, "overall": row}. A row has episodes,
     successes, success_rate, ci95 [low, high], mean_jerk (rad/s^3), mean_length (env steps,

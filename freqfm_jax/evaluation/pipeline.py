@@ -91,6 +91,7 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
         settings["num_steps"], max_steps, videos, replan_every=replan_every, envs=envs, log=log)
     settings["wall_s"] = time.perf_counter() - t0
     result.update(summary=summary, settings=settings,
+                  episodes=metrics.episode_outcomes(rollouts),
                   title=f"{policy.config.variant} ({guidance}, lambda0={settings['lambda0']:g}, "
                         f"beta={settings['beta']:g}), {split}, {episodes} episodes per task")
     if out:

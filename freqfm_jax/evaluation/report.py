@@ -54,16 +54,32 @@ def json_plain(x):
     """A JSON-safe copy: numpy to lists / scalars, nan -> None, inf -> "inf" (as write() does)."""
     return _plain(x)
 
+
+def dumps(x, indent: int = 2, _level: int = 0) -> str:
+    """json.dumps(json_plain(x), indent=indent), except that a list of scalars stays on one line:
+    the per-episode columns would otherwise take a line per episode."""
+    x = _plain(x) if _level == 0 else x
+    pad, inner = " " * (indent * _level), " " * (indent * (_level + 1))
+    if isinstance(x, dict) and x:
+        items = [f"{inner}{json.dumps(k if isinstance(k, str) else json.dumps(k))}: "
+                 f"{dumps(v, indent, _level + 1)}" for k, v in x.items()]  # keys as json.dump
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(x, list) and any(isinstance(v, (dict, list)) for v in x):
+        items = [inner + dumps(v, indent, _level + 1) for v in x]
+        return "[\n" + ",\n".join(items) + "\n" + pad + "]"
+    return json.dumps(x, allow_nan=False)
+
+
 def write(out_dir: str, result: dict, name: str = "results") -> dict:
-    """result: {"summary": ..., "settings": ..., ...} -> out_dir/{name}.json and {name}.md. The
-    JSON also holds "provenance" (versions, device, commit, date): the result's own if it has one
-    (taken when its run began), else provenance.record() now."""
+    """result: {"summary": ..., "settings": ..., "episodes" (per-episode columns), ...} ->
+    out_dir/{name}.json and {name}.md. The JSON also holds "provenance" (versions, device,
+    commit, date): the result's own if it has one (taken when its run began), else
+    provenance.record() now."""
     os.makedirs(out_dir, exist_ok=True)
     paths = {"json": os.path.join(out_dir, f"{name}.json"),
              "markdown": os.path.join(out_dir, f"{name}.md")}
     with open(paths["json"], "w") as f:
-        json.dump(_plain({**result, "provenance": result.get("provenance") or provenance.record()}),
-                  f, indent=2)
+        f.write(dumps({**result, "provenance": result.get("provenance") or provenance.record()}))
     text = markdown(result["summary"], result.get("title", ""))
     if "sweep" in result:
         text += "\n" + sweep_markdown(result["sweep"])

@@ -57,10 +57,69 @@ def _group_label(g):
 
 MAIN_LEGEND = (
     "Success rate (%) [95% Wilson interval of the pooled episodes]; with several training seeds "
-    "the mean ± sample sd over seeds. Δ: {method} − {ref} in percentage points, paired seed by "
-    "seed, [95% Newcombe interval of the pooled episodes]. † the paired temporal Flow Matching "
-    "baseline: same architecture, data, optimizer, training budget and evaluation protocol. "
-    "Each policy is evaluated with its variant's own guidance (in parentheses); {scales}.\n")
+    "the mean ± sample sd over seeds. Δ: {method} − {ref} in percentage points (mean ± sd over "
+    "seeds of the per-seed difference when several); {interval} † the paired temporal Flow "
+    "Matching baseline: same architecture, data, optimizer, training budget and evaluation "
+    "protocol. Each policy is evaluated with its variant's own guidance (in parentheses); "
+    "{scales}.\n")
+PAIRED_TEXT = (
+    "[95% paired bootstrap interval: both policies on identical initial states, tasks resampled, "
+    "then episodes within each task and training seed, pooled over seeds; conservative where "
+    "episode noise dominates the task-to-task variation; results.json's ci95_fixed_tasks keeps "
+    "the tasks]. McNemar p: exact "
+    "two-sided test on the discordant pairs (a succeeds where b fails / the reverse, pooled over "
+    "seeds). MDE: the smallest difference detectable at two-sided α = 0.05 with power 0.8 "
+    "(evaluation/paired.py: McNemar's approximation at the observed discordant rate; in "
+    "parentheses the same from the clustered bootstrap's standard error).")
+UNPAIRED_TEXT = (
+    "‡ [95% Newcombe interval of the pooled episodes, unpaired]: these evaluations stored no "
+    "per-episode outcomes, so they cannot be paired by initial state; no McNemar test, and the "
+    "MDE assumes independent outcomes (discordant rate 2 p0 (1 − p0), p0 the reference's "
+    "success rate).")
+
+
+def _interval_text(deltas):
+    """The legend's sentences for the interval kinds among `deltas`."""
+    kinds = {d["interval"] for d in deltas if d is not None}
+    text = [PAIRED_TEXT] if "paired bootstrap" in kinds else []
+    text += [UNPAIRED_TEXT] if "newcombe" in kinds else []
+    return " ".join(text) or "[no comparison finished yet]."
+
+
+def delta_cell(d):
+    """report.delta_cell, with ‡ on an unpaired (Newcombe) interval."""
+    return report.delta_cell(d) + ("‡" if d and d.get("interval") == "newcombe" else "")
+
+
+def p_cell(d):
+    """"0.031 (12/4)": McNemar's exact p (a-only / b-only successes); "-" when unpaired."""
+    if d is None or d.get("p_mcnemar") is None:
+        return "-"
+    p = d["p_mcnemar"]
+    return f"{'<0.001' if p < 0.001 else f'{p:.3f}'} ({d['discordant'][0]}/{d['discordant'][1]})"
+
+
+def mde_cell(d):
+    """"4.1 (5.0)": MDE in percentage points (McNemar approximation (clustered bootstrap))."""
+    if d is None or d.get("mde") is None:
+        return "-"
+    boot = f" ({100 * d['mde_bootstrap']:.1f})" if d.get("mde_bootstrap") is not None else ""
+    return f"{100 * d['mde']:.1f}{boot}"
+
+
+def mde_line(d, what):
+    """The sentence under a table: its design and minimum detectable effect."""
+    if d is None or d.get("mde") is None:
+        return f"MDE ({what}): no finished comparison.\n"
+    if d["interval"] == "newcombe":
+        design = (f"{d['episodes']} episodes per policy over {d['seeds']} seed(s), independent "
+                  "outcomes‡")
+    else:
+        design = (f"{d['pairs']} pairs = {d['tasks']} task(s) × {d['episodes_per_task']:g} "
+                  f"episodes × {d['seeds']} seed(s), observed discordant rate "
+                  f"{d['discordant_rate']:.3f}")
+    return (f"MDE ({what}; α = 0.05 two-sided, power 0.8): {mde_cell(d)} points, for "
+            f"{design}.\n")
 
 
 def _scales_legend(record):
@@ -82,15 +141,23 @@ def main_markdown(record, tables):
                                                           for g in groups],
                 [f"FreqFM ({label}, {g_met})"] + [report.rate_cell(m["rows"][METHOD][g])
                                                    for g in groups],
-                ["**Δ**"] + [report.delta_cell(m["delta"][g]) for g in groups]]
+                ["**Δ**"] + [delta_cell(m["delta"][g]) for g in groups],
+                ["McNemar p (FreqFM-only / temporal-only)"] + [p_cell(m["delta"][g])
+                                                                for g in groups],
+                ["MDE (points)"] + [mde_cell(m["delta"][g]) for g in groups]]
         text += f"## {label}\n\n" + report.markdown_table(
             ["Method"] + [_group_label(g) for g in groups], rows) + "\n"
-    return text + MAIN_LEGEND.format(method=METHOD, ref=REFERENCE, scales=_scales_legend(record))
+        text += mde_line(m["delta"]["overall"], "overall, FreqFM vs temporal") + "\n"
+    deltas = [tables["main"][bb]["delta"][g] for bb in record["plan"]["backbones"]
+              for g in groups]
+    return text + MAIN_LEGEND.format(method=METHOD, ref=REFERENCE, scales=_scales_legend(record),
+                                     interval=_interval_text(deltas))
 
 
 def ablations_markdown(record, tables):
     text = _header(record, "Ablations")
     groups = tables["groups"]
+    all_deltas = []
     for bb in record["plan"]["backbones"]:
         label = BACKBONE_LABELS[bb]
         rows = []
@@ -98,17 +165,27 @@ def ablations_markdown(record, tables):
                         key=lambda v: list(ABLATION_LABELS).index(v) if v in ABLATION_LABELS
                         else len(ABLATION_LABELS)):
             row = tables["ablations"][bb][v]
-            deltas = [("—" if v == ref else report.delta_cell(row[f"delta_vs_{ref}"]))
+            deltas = [("—" if v == ref else delta_cell(row[f"delta_vs_{ref}"]))
                       for ref in (METHOD, REFERENCE)]
+            # vs FreqFM for every variant, and FreqFM itself vs temporal
+            ref = REFERENCE if v == METHOD else METHOD
+            main_d = row[f"delta_vs_{ref}"]
+            all_deltas += [row[f"delta_vs_{r}"] for r in (METHOD, REFERENCE)]
             rows.append([ABLATION_LABELS.get(v, v).format(bb=label),
                          record["guidance_of"].get(v, "?")]
-                        + [report.rate_cell(row[g]) for g in groups] + deltas)
+                        + [report.rate_cell(row[g]) for g in groups] + deltas
+                        + [p_cell(row[f"delta_vs_{r}"]) if v != r else "—"
+                           for r in (METHOD, REFERENCE)]
+                        + [mde_cell(main_d)])
         text += f"## {label}\n\n" + report.markdown_table(
             ["Variant", "guidance"] + [_group_label(g) for g in groups]
-            + ["Δ vs FreqFM (overall)", "Δ vs temporal (overall)"], rows) + "\n"
+            + ["Δ vs FreqFM (overall)", "Δ vs temporal (overall)", "McNemar p vs FreqFM",
+               "McNemar p vs temporal", "MDE vs FreqFM (points)"], rows) + "\n"
     return text + (
         "Success rate (%) [95% Wilson interval]; mean ± sd over seeds when several. Δ columns: "
-        "percentage points of overall success, paired by seed, [95% Newcombe interval]. "
+        "percentage points of overall success, the variant minus the reference; "
+        + _interval_text(all_deltas) + " MDE vs FreqFM: of each variant's comparison with "
+        "FreqFM (FreqFM's own row: with temporal). "
         "Time-Domain Components: time coordinates with the per-timestep counterparts of all "
         "three stages; each w/o variant removes one component from FreqFM "
         "(config.VARIANT_SWITCHES);"
@@ -119,25 +196,30 @@ def jerk_markdown(record, tables):
     text = _header(record, "Trajectory smoothness: standard CFG vs STB-CFG at the same λ0 "
                            "(the FreqFM policy)")
     groups = tables["groups"]
+    deltas = []
     for bb in record["plan"]["backbones"]:
         j, label = tables["jerk"][bb], BACKBONE_LABELS[bb]
         lam, beta = _scale_text(j["scales"], "lambda0"), _scale_text(j["scales"], "beta")
         chosen = " (selected on the validation split)" if record["plan"].get("sweep") else ""
-        rel = j["stb_vs_cfg_jerk"]
+        rel, d = j["stb_vs_cfg_jerk"], j["stb_minus_cfg_success"]
         rows = [["Standard CFG (β → ∞)"] + [report.rate_cell(j["cfg"][g]) for g in groups]
-                + [report.jerk_cell(j["cfg"]["overall"]), "—"],
+                + [report.jerk_cell(j["cfg"]["overall"]), "—", "—", "—"],
                 [f"STB-CFG (β = {beta})"]
                 + [report.rate_cell(j["stb"][g]) for g in groups]
                 + [report.jerk_cell(j["stb"]["overall"]),
-                   "-" if rel is None else f"{100 * rel:+.1f}%"]]
+                   "-" if rel is None else f"{100 * rel:+.1f}%", delta_cell(d), p_cell(d)]]
         text += (f"## FreqFM ({label}), λ0 = {lam}{chosen}\n\n" + report.markdown_table(
             ["Guidance"] + [f"{_group_label(g)} success %" for g in groups]
-            + ["Mean abs. jerk (rad/s³)", "Jerk vs CFG"], rows) + "\n")
+            + ["Mean abs. jerk (rad/s³)", "Jerk vs CFG", "Δ success vs CFG (overall)",
+               "McNemar p (STB-only / CFG-only)"], rows) + "\n")
+        text += mde_line(d, "overall success, STB-CFG vs CFG") + "\n"
+        deltas.append(d)
     return text + (
         "One trained FreqFM policy per seed, evaluated twice on the same initial states. Jerk: "
         "per episode the time average of ||Δ³q|| / dt³ over the commanded arm joint targets of "
         "the executed agent steps, averaged over episodes (freqfm_jax/evaluation/metrics.py); "
-        "mean ± sd over seeds when several. Success: % [95% Wilson interval].\n")
+        "mean ± sd over seeds when several. Success: % [95% Wilson interval]. Δ success: "
+        "STB-CFG − CFG in percentage points; " + _interval_text(deltas) + "\n")
 
 
 def _swept_policies(record, backbone):
@@ -248,5 +330,5 @@ def write_outputs(out, record):
                   "(pip install 'freqfm-jax[plot]')", flush=True)
     tmp = os.path.join(out, ".results.json.tmp")
     with open(tmp, "w") as f:
-        json.dump(report.json_plain(record), f, indent=2)
+        f.write(report.dumps(record))
     os.replace(tmp, os.path.join(out, "results.json"))

@@ -66,6 +66,8 @@ def evaluate_run(run, guidance, log):
                "scales": {k: result["settings"][k] for k in ("lambda0", "beta")}}
         if "sweep" in result:
             rec["sweep"] = result["sweep"]
+        if "episodes" in result:  # per-episode outcomes: the tables pair on them
+            rec["episodes"] = result["episodes"]
         return rec
 
     if os.path.exists(saved):
@@ -116,7 +118,7 @@ def execute(todo, record, out, eval_workers, log):
         result = run_record(run, train, evals, made_by)
         result["wall_s"] = time.perf_counter() - t0
         with open(run.path("result.json"), "w") as f:
-            json.dump(report.json_plain(result), f, indent=2)
+            f.write(report.dumps(result))
         record["runs"][run.name] = round_trip(result)
         write_outputs(out, record)
         log(f"{run.name}: done in {format_duration(result['wall_s'])}; tables updated in {out}")
