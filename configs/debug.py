@@ -23,6 +23,7 @@ def get_config(arg: str = "freqfm"):
     cfg.model.compute_dtype = "float32"
     cfg.optim.lr = 1e-3
     cfg.optim.warmup_steps = 20
+    cfg.optim.log_scale_lr = 0.1  # s reaches log E[l_bar] within 200 steps (bench/log_scale.py)
     cfg.train.steps = 200
     cfg.train.log_every = 20
     cfg.train.ckpt_every = 100

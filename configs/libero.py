@@ -25,6 +25,9 @@ def get_config(arg: str = "freqfm"):
     cfg.variant = variant
     if backbone:
         cfg.model.backbone = backbone
+    # the backbone's official normalisation, as the paper follows (docs/design.md §4)
+    cfg.data.normalization = config_lib.BACKBONE_NORMALIZATION.get(cfg.model.backbone,
+                                                                   cfg.data.normalization)
     size = size or config_lib.MODEL_PRESET_DEFAULT
     config_lib.apply_model_preset(cfg, size)
     config_lib.apply_variant(cfg)

@@ -26,14 +26,22 @@ from freqfm_jax.sim import tasks as tasks_lib
 # The named variants: each fixes the three FreqFM stages (flow.coords / source / objective) and
 # the guidance. `time_components` is the paper's time-domain control: time coordinates with the
 # per-timestep counterparts of all three stages (power_time for P).
+# `p_drop` is the condition dropout (flow.p_drop): the paper's 0.05 where the null prefix is
+# sampled (guided variants), 0 for the unguided temporal baseline, which never uses it.
+P_DROP = 0.05
 VARIANT_SWITCHES: dict[str, dict] = {
-    "freqfm": dict(coords="dct", source="matched", objective="adaptive", guidance="stb"),
-    "temporal": dict(coords="time", source="white", objective="mse", guidance="none"),
+    "freqfm": dict(coords="dct", source="matched", objective="adaptive", guidance="stb",
+                   p_drop=P_DROP),
+    "temporal": dict(coords="time", source="white", objective="mse", guidance="none",
+                     p_drop=0.0),
     "time_components": dict(coords="time", source="matched", objective="adaptive",
-                            guidance="stb"),
-    "no_source": dict(coords="dct", source="white", objective="adaptive", guidance="stb"),
-    "no_objective": dict(coords="dct", source="matched", objective="mse", guidance="stb"),
-    "no_budget": dict(coords="dct", source="matched", objective="adaptive", guidance="cfg"),
+                            guidance="stb", p_drop=P_DROP),
+    "no_source": dict(coords="dct", source="white", objective="adaptive", guidance="stb",
+                      p_drop=P_DROP),
+    "no_objective": dict(coords="dct", source="matched", objective="mse", guidance="stb",
+                         p_drop=P_DROP),
+    "no_budget": dict(coords="dct", source="matched", objective="adaptive", guidance="cfg",
+                      p_drop=P_DROP),
 }
 VARIANTS = tuple(VARIANT_SWITCHES)
 
@@ -58,6 +66,11 @@ MODEL_PRESETS = {
 }
 MODEL_PRESET_DEFAULT = "small"
 
+# Each backbone's action / state normalisation (data.normalization) as its official
+# configuration, which the paper follows: openpi normalises pi0 by mean / std and pi05 by the
+# q01 / q99 quantiles (`use_quantile_norm = model_type != PI0`), as LeRobot's pi0 / pi05 do.
+BACKBONE_NORMALIZATION = {"pi0": "zscore", "pi05": "quantile"}
+
 
 def default_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
@@ -76,7 +89,9 @@ def default_config() -> ml_collections.ConfigDict:
     #                           random trajectories (CPU debug runs and tests only)
     c.data.demos_per_task = 50  # demonstrations generated per task when building the dataset
     c.data.horizon = 10  # H: action-chunk length (LIBERO: 10)
-    c.data.normalization = "quantile"  # "quantile" (q01/q99 -> [-1, 1], as pi05) or "zscore"
+    # "zscore" (mean / std, as pi0) or "quantile" (q01 / q99 -> [-1, 1], as pi05); configs/libero.py
+    # sets the backbone's (BACKBONE_NORMALIZATION).
+    c.data.normalization = "zscore"
     c.data.batch_size = 256  # global batch size, split over the data axis of the mesh
     c.data.max_tokens = 24  # language tokens per instruction (padded / truncated)
 
@@ -109,7 +124,8 @@ def default_config() -> ml_collections.ConfigDict:
     c.flow.rho = 0.25  # PSD-normalisation exponent of eq. (psd_normalized_error), in [0, 1]
     c.flow.eps = 1e-6  # stabiliser epsilon of P + eps (kept well below min P)
     c.flow.time_sampling = "beta"  # "beta" (pi0's Beta(1.5, 1), mapped to t=0 source) or "uniform"
-    c.flow.p_drop = 0.05  # probability of replacing the prefix by the learned null prefix
+    # Probability of replacing the prefix by the learned null prefix (the variant sets it).
+    c.flow.p_drop = P_DROP
 
     c.sampling = ml_collections.ConfigDict()
     c.sampling.guidance = "stb"  # "none" (conditional), "cfg" (standard) or "stb" (STB-CFG)
@@ -119,6 +135,10 @@ def default_config() -> ml_collections.ConfigDict:
 
     c.optim = ml_collections.ConfigDict()
     c.optim.lr = 2.5e-4  # peak learning rate, > 0
+    # Peak learning rate of the log-scales s[k,d] (Adam, the schedule of optim.lr scaled to it),
+    # > 0: large enough that s reaches its inner optimum log E[l_bar] early in the run (eq.
+    # adaptive_loss; docs/decisions.md, "Training"). optim.lr here gives s the model's rate.
+    c.optim.log_scale_lr = 0.03
     c.optim.warmup_steps = 500  # linear warmup from 0 to lr; <= train.steps (ends within training)
     c.optim.end_lr_ratio = 0.1  # in [0, 1]: cosine decays to lr * end_lr_ratio at train.steps
     c.optim.weight_decay = 1e-4  # AdamW decay, >= 0; never applied to the learned log-scales s[k,d]
@@ -172,7 +192,7 @@ def apply_model_preset(cfg, name: str) -> None:
 
 
 def apply_variant(config, variant: str | None = None):
-    """Writes VARIANT_SWITCHES[variant] into config.flow.{coords, source, objective} and
+    """Writes VARIANT_SWITCHES[variant] into config.flow.{coords, source, objective, p_drop} and
     config.sampling.guidance (variant defaults to config.variant; if given, config.variant is set
     too). Mutates and returns `config` (an ml_collections ConfigDict of default_config())."""
     name = config.variant if variant is None else variant
@@ -183,6 +203,7 @@ def apply_variant(config, variant: str | None = None):
     config.flow.coords = switches["coords"]
     config.flow.source = switches["source"]
     config.flow.objective = switches["objective"]
+    config.flow.p_drop = switches["p_drop"]
     config.sampling.guidance = switches["guidance"]
     return config
 
@@ -310,6 +331,7 @@ def validate(cfg) -> None:
 
 def _validate_optim(cfg) -> None:
     _in_range(cfg, "optim.lr", 0.0, None, low_open=True)
+    _in_range(cfg, "optim.log_scale_lr", 0.0, None, low_open=True)
     _in_range(cfg, "optim.clip_norm", 0.0, None, low_open=True,
               why=" (0 zeroes every update, a negative threshold ascends the gradient)")
     _in_range(cfg, "optim.b1", 0.0, 1.0, high_open=True)

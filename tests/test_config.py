@@ -43,6 +43,9 @@ def test_apply_variant(variant):
     want = config_lib.VARIANT_SWITCHES[variant]
     assert (cfg.flow.coords, cfg.flow.source, cfg.flow.objective, cfg.sampling.guidance) == (
         want["coords"], want["source"], want["objective"], want["guidance"])
+    # the null prefix is trained exactly where guidance samples it (the paper's p_drop = 0.05)
+    assert cfg.flow.p_drop == (0.0 if want["guidance"] == "none" else 0.05)
+    assert flow.FlowSpec.from_config(cfg.flow).p_drop == cfg.flow.p_drop
     spec = flow.FlowSpec.from_config(cfg.flow)
     assert hash(spec) == hash(flow.FlowSpec.from_config(cfg.flow))
     assert spec.coords == want["coords"] and spec.rho == 0.25
@@ -53,7 +56,8 @@ def test_variant_table():
     assert config_lib.VARIANTS == tuple(config_lib.VARIANT_SWITCHES)
     assert config_lib.VARIANTS[:2] == ("freqfm", "temporal")  # the paper tables' run order
     assert config_lib.VARIANT_SWITCHES["temporal"] == dict(coords="time", source="white",
-                                                           objective="mse", guidance="none")
+                                                           objective="mse", guidance="none",
+                                                           p_drop=0.0)
     assert config_lib.VARIANT_SWITCHES["no_budget"]["guidance"] == "cfg"
     for switches in config_lib.VARIANT_SWITCHES.values():  # every switch a valid option
         flow.FlowSpec(coords=switches["coords"], source=switches["source"],
@@ -257,3 +261,17 @@ def test_bad_values_on_the_command_line_give_one_line():
         assert proc.returncode != 0
         assert needle in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
         assert len(proc.stderr.strip().splitlines()) <= 2, proc.stderr
+
+
+@pytest.mark.parametrize("backbone,normalization", [("pi0", "zscore"), ("pi05", "quantile")])
+def test_each_backbone_normalises_as_its_official_config(backbone, normalization):
+    assert libero.get_config(f"freqfm,{backbone}").data.normalization == normalization
+    assert libero.get_config(f"temporal,{backbone}").data.normalization == normalization
+
+
+def test_log_scale_lr_is_a_positive_field():
+    assert config_lib.default_config().optim.log_scale_lr == 0.03
+    cfg = config_lib.default_config()
+    cfg.optim.log_scale_lr = 0.0
+    with pytest.raises(ValueError, match="optim.log_scale_lr"):
+        config_lib.validate(cfg)

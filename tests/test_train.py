@@ -61,6 +61,9 @@ def test_loss_falls_and_everything_is_written(trained):
     assert np.asarray(records[-1]["log_scale"]).shape == (cfg.data.horizon, 7)
     # The adaptive objective moves s away from its zero initialisation.
     assert np.abs(np.asarray(records[-1]["log_scale"])[:, :6]).max() > 1e-3
+    # ... towards its target log E[l_bar]: the batch mean of l_bar is logged beside it
+    lbar = np.asarray(records[-1]["lbar"])
+    assert lbar.shape == (cfg.data.horizon, 7) and np.all(lbar > 0)
     assets = os.path.join(cfg.train.workdir, "assets")
     for name in ("stats.json", "config.json", "spectrum.png"):
         assert os.path.getsize(os.path.join(assets, name)) > 0

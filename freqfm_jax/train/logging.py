@@ -101,7 +101,7 @@ def read_metrics(workdir: str) -> list[dict]:
 def plot_metrics(records: list[dict], path, title: str = "training") -> None:
     """The run at a glance as a PNG: loss and grad norm against step; the per-frequency loss of
     the last record; the learned s[k, d] (eq. adaptive loss), averaged over the smooth dims d,
-    per k against step."""
+    per k against step, beside its target log E[l_bar] (dotted)."""
     # Imported here: only the plots need matplotlib, and it is slow to import.
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -123,9 +123,18 @@ def plot_metrics(records: list[dict], path, title: str = "training") -> None:
     log_scale = np.array([r["log_scale"] for r in train])  # [T, H, D]
     smooth = np.asarray(embodiment.SMOOTH_DIMS, bool)  # s of the gripper dim is never trained
     mean_s = log_scale[..., smooth].mean(axis=2)
+    # Its target, the inner optimum s* = log E[l_bar] (eq. adaptive_loss), from the logged batch
+    # means of l_bar; not drawn where s is not trained (the mse objective) or not logged.
+    target = None
+    if np.any(log_scale) and all("lbar" in r for r in train):
+        lbar = np.array([r["lbar"] for r in train])  # [T, H, D]
+        target = np.log(np.maximum(lbar[..., smooth], 1e-30)).mean(axis=2)
     for k in range(mean_s.shape[1]):
         s_ax.plot(steps, mean_s[:, k], color=f"C{k % 10}", label=f"k={k}")
-    s_ax.set(xlabel="step", ylabel="learned s[k, d] (mean over smooth d)")
+        if target is not None:
+            s_ax.plot(steps, target[:, k], color=f"C{k % 10}", ls=":", lw=1)
+    s_ax.set(xlabel="step", ylabel="learned s[k, d] (mean over smooth d)",
+             title=None if target is None else "dotted: log of the batch mean of l_bar")
     s_ax.legend(fontsize=7, ncol=2)
     for ax in (loss_ax, grad_ax, freq_ax, s_ax):
         ax.grid(True, alpha=0.3)

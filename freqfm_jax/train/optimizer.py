@@ -1,4 +1,10 @@
-"""optax AdamW with linear warmup + cosine decay, global-norm clipping, and EMA of parameters."""
+"""optax AdamW with linear warmup + cosine decay, global-norm clipping, and EMA of parameters.
+
+The learned log-scales s[k,d] get Adam of their own learning rate (`optim.log_scale_lr`), on the
+same warmup + cosine shape: at the model's rate Adam moves s by at most ~lr per step, far too
+little to reach the inner optimum s* = log E[l_bar] of eq. (adaptive_loss) (docs/decisions.md,
+"Training").
+"""
 import jax
 import jax.numpy as jnp
 import optax
@@ -7,14 +13,16 @@ import optax
 LOG_SCALE_KEY = "log_scale"
 
 
-def learning_rate_schedule(optim_cfg, total_steps: int) -> optax.Schedule:
+def learning_rate_schedule(optim_cfg, total_steps: int, peak=None) -> optax.Schedule:
+    """Linear warmup to `peak` (default optim.lr), cosine decay to peak * end_lr_ratio."""
+    peak = optim_cfg.lr if peak is None else peak
     decay_steps = max(int(total_steps), int(optim_cfg.warmup_steps) + 1)
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
-        peak_value=optim_cfg.lr,
+        peak_value=peak,
         warmup_steps=int(optim_cfg.warmup_steps),
         decay_steps=decay_steps,
-        end_value=optim_cfg.lr * optim_cfg.end_lr_ratio,
+        end_value=peak * optim_cfg.end_lr_ratio,
     )
 
 
@@ -32,15 +40,36 @@ def weight_decay_mask(params):
     return jax.tree_util.tree_map_with_path(decay, params)
 
 
+def param_labels(params):
+    """"log_scale" for s[k,d], "model" for every other leaf (the keys of make_optimizer's parts)."""
+    def label(path, _):
+        top = path[0].key if hasattr(path[0], "key") else str(path[0])
+        return LOG_SCALE_KEY if top == LOG_SCALE_KEY else "model"
+
+    return jax.tree_util.tree_map_with_path(label, params)
+
+
+def log_scale_lr(optim_cfg) -> float:
+    """optim.log_scale_lr; absent (a config from before the field existed) it is optim.lr."""
+    return float(optim_cfg.get("log_scale_lr", optim_cfg.lr))
+
+
 def make_optimizer(optim_cfg, total_steps: int) -> optax.GradientTransformation:
+    """Clipping over the whole gradient, then AdamW on the model and Adam (no decay) on s.
+    With optim.log_scale_lr == optim.lr this is the single AdamW of both, update for update."""
+    adam = dict(b1=optim_cfg.b1, b2=optim_cfg.b2)
     return optax.chain(
         optax.clip_by_global_norm(optim_cfg.clip_norm),
-        optax.adamw(
-            learning_rate_schedule(optim_cfg, total_steps),
-            b1=optim_cfg.b1,
-            b2=optim_cfg.b2,
-            weight_decay=optim_cfg.weight_decay,
-            mask=weight_decay_mask,
+        optax.multi_transform(
+            {
+                "model": optax.adamw(learning_rate_schedule(optim_cfg, total_steps), **adam,
+                                     weight_decay=optim_cfg.weight_decay,
+                                     mask=weight_decay_mask),
+                LOG_SCALE_KEY: optax.adam(
+                    learning_rate_schedule(optim_cfg, total_steps, log_scale_lr(optim_cfg)),
+                    **adam),
+            },
+            param_labels,
         ),
     )
 

@@ -84,6 +84,8 @@ def train_step(state: TrainState, batch, power, *, graphdef, spec, smooth_mask, 
         "grad_norm": optax.tree.norm(grads),
         "per_freq_loss": aux["per_freq_loss"],
         "log_scale": params[optimizer_lib.LOG_SCALE_KEY],
+        # the batch mean of l_bar [H, D]: its log is the target s* = log E[l_bar]
+        "lbar": aux["per_coef_lbar"],
     }
     return new_state, metrics
 
