@@ -1,10 +1,9 @@
-"""The training pipeline end to end on the CPU: train, checkpoint, kill, resume, export, shard."""
+"""The training pipeline end to end on the CPU: train, checkpoint, resume, export, shard (a run
+killed at random points and resumed: tests/test_faults.py)."""
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import jax
 import numpy as np
@@ -35,12 +34,6 @@ def small_config(tmp, name="run", variant="freqfm"):
     cfg.train.log_every = LOG_EVERY
     cfg.train.ckpt_every = CKPT_EVERY
     return cfg
-
-
-def overrides(cfg):
-    return [f"--config.data.dir={cfg.data.dir}", f"--config.train.workdir={cfg.train.workdir}",
-            f"--config.train.steps={STEPS}", f"--config.train.log_every={LOG_EVERY}",
-            f"--config.train.ckpt_every={CKPT_EVERY}"]
 
 
 @pytest.fixture(scope="module")
@@ -158,39 +151,6 @@ def test_missing_dataset_fails_fast(tmp_path):
     cfg.data.generate_if_missing = False
     with pytest.raises(FileNotFoundError, match="data.dir"):
         loop.prepare_run(cfg)
-
-
-@pytest.mark.slow
-def test_kill_then_resume_gives_the_same_losses(trained, tmp_path):
-    reference_cfg, _ = trained
-    cfg = small_config(str(tmp_path), name="killed")
-    cfg.data.dir = reference_cfg.data.dir  # the same dataset
-    cmd = [sys.executable, "train.py", "--config", "configs/debug.py"] + overrides(cfg)
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-    committed = os.path.join(cfg.train.workdir, "checkpoints", str(CKPT_EVERY))
-    for _ in range(6000):  # a watchdog of ~5 minutes, not a speed check
-        if os.path.exists(os.path.join(committed, "commit_success.txt")):
-            break
-        assert proc.poll() is None, proc.stderr.read()
-        time.sleep(0.05)
-    else:
-        proc.kill()
-        pytest.fail("the run wrote no checkpoint")
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    logged = log_lib.read_metrics(cfg.train.workdir)
-    assert logged[-1]["step"] < STEPS, "the run finished before it was killed"
-    resumed = subprocess.run(cmd + ["--config.resume=True"], cwd=ROOT, env=env,
-                             capture_output=True, text=True, timeout=600)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    got = log_lib.read_metrics(cfg.train.workdir)
-    want = log_lib.read_metrics(reference_cfg.train.workdir)
-    assert [r["step"] for r in got] == [r["step"] for r in want]
-    np.testing.assert_allclose([r["loss"] for r in got], [r["loss"] for r in want], rtol=1e-5)
-    np.testing.assert_allclose([r["grad_norm"] for r in got], [r["grad_norm"] for r in want],
-                               rtol=1e-4)
 
 
 SHARDED_SCRIPT = r"""
