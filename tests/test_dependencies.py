@@ -56,6 +56,7 @@ def test_pyproject_pins_agree_with_constraints():
 
 
 def test_record_names_the_real_versions_device_and_commit():
+    before = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)  # ISO seconds
     rec = provenance.record()
     assert set(rec) == {"versions", "device", "git_commit", "git_dirty", "date"}
     v = rec["versions"]
@@ -73,7 +74,7 @@ def test_record_names_the_real_versions_device_and_commit():
         assert rec["git_commit"] is None and rec["git_dirty"] is None
     date = datetime.datetime.fromisoformat(rec["date"])
     assert date.tzinfo is not None
-    assert abs(datetime.datetime.now(datetime.timezone.utc) - date).total_seconds() < 60
+    assert before <= date <= datetime.datetime.now(datetime.timezone.utc)  # the date it was made
     line = provenance.describe(rec)
     assert f"mujoco {v['mujoco']}" in line and f"mujoco-mjx {v['mujoco-mjx']}" in line
     assert rec["device"]["kind"] in line

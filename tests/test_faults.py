@@ -105,10 +105,8 @@ def test_kill_at_a_random_point_then_resume_is_the_same_run(reference, tmp_path,
     cfg = config(reference.data.dir, str(tmp_path / "killed"))
     proc = subprocess.Popen(command(cfg), cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 300  # a watchdog, not a speed check
-    while not kill_point(cfg.train.workdir, kind, n):
+    while not kill_point(cfg.train.workdir, kind, n):  # the run ends by itself if it never comes
         assert proc.poll() is None, f"ended before the kill point: {proc.stderr.read()[-2000:]}"
-        assert time.time() < deadline, "the kill point never came"
         time.sleep(0.001)
     time.sleep(rng.uniform(0.0, 0.05) if kind != "export" else 0.0)
     proc.send_signal(signal.SIGKILL)
