@@ -21,7 +21,7 @@ import os
 import jax
 import numpy as np
 
-from freqfm_jax import dct
+from freqfm_jax import dct, files
 
 NORMALIZATIONS = ("zscore", "quantile")
 _NORM_EPS = 1e-6  # as openpi: std + 1e-6, q99 - q01 + 1e-6
@@ -234,16 +234,8 @@ class DatasetStats:
                    normalization=d["normalization"], num_chunks=d["num_chunks"])
 
     def save(self, path) -> None:
-        """Atomic write: a temporary file beside `path`, then os.replace."""
-        path = os.fspath(path)
-        parent = os.path.dirname(os.path.abspath(path))
-        os.makedirs(parent, exist_ok=True)
-        tmp = f"{path}.tmp.{os.getpid()}"
-        with open(tmp, "w") as f:
-            f.write(self.to_json())
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        """Atomic: a reader (or a kill) never sees half a file."""
+        files.write_atomic(path, self.to_json())
 
     @classmethod
     def load(cls, path) -> "DatasetStats":

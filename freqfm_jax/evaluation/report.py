@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 
-from freqfm_jax import provenance
+from freqfm_jax import files, provenance
 from freqfm_jax.evaluation import metrics
 
 
@@ -78,8 +78,8 @@ def write(out_dir: str, result: dict, name: str = "results") -> dict:
     os.makedirs(out_dir, exist_ok=True)
     paths = {"json": os.path.join(out_dir, f"{name}.json"),
              "markdown": os.path.join(out_dir, f"{name}.md")}
-    with open(paths["json"], "w") as f:
-        f.write(dumps({**result, "provenance": result.get("provenance") or provenance.record()}))
+    files.write_atomic(paths["json"], dumps(
+        {**result, "provenance": result.get("provenance") or provenance.record()}))
     text = markdown(result["summary"], result.get("title", ""))
     if "sweep" in result:
         text += "\n" + sweep_markdown(result["sweep"])

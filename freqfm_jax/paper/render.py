@@ -3,6 +3,7 @@
 import json
 import os
 
+from freqfm_jax import files
 from freqfm_jax.evaluation import report
 from freqfm_jax.paper.plan import METHOD, REFERENCE
 from freqfm_jax.paper.tables import compute_tables
@@ -323,12 +324,5 @@ def write_outputs(out, record):
         with open(os.path.join(out, name), "w") as f:
             f.write(fn(record, record["tables"]))
     if record["plan"].get("sweep"):
-        try:
-            sweep_figure(record, os.path.join(out, "sweep.png"))
-        except ImportError:
-            print("[paper_tables] no matplotlib: sweep.png not drawn "
-                  "(pip install 'freqfm-jax[plot]')", flush=True)
-    tmp = os.path.join(out, ".results.json.tmp")
-    with open(tmp, "w") as f:
-        f.write(report.dumps(record))
-    os.replace(tmp, os.path.join(out, "results.json"))
+        sweep_figure(record, os.path.join(out, "sweep.png"))
+    files.write_atomic(os.path.join(out, "results.json"), report.dumps(record))

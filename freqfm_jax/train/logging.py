@@ -12,7 +12,7 @@ import warnings
 
 import numpy as np
 
-from freqfm_jax import embodiment
+from freqfm_jax import embodiment, files
 
 FILE = "metrics.jsonl"
 _NON_FINITE = {"nan": math.nan, "inf": math.inf, "-inf": -math.inf}
@@ -47,13 +47,7 @@ class MetricsLogger:
         self.path = os.path.join(workdir, FILE)
         if resume_from is not None and os.path.exists(self.path):
             kept = [r for r in read_metrics(workdir) if r["step"] <= resume_from]
-            tmp = self.path + ".tmp"
-            with open(tmp, "w") as f:
-                for record in kept:
-                    f.write(_dumps(record) + "\n")
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
+            files.write_atomic(self.path, "".join(_dumps(r) + "\n" for r in kept))
             self._file = open(self.path, "a")
         else:
             self._file = open(self.path, "w")

@@ -23,6 +23,8 @@ import socket
 import sys
 import warnings
 
+from freqfm_jax import files
+
 
 class RunError(RuntimeError):
     """A run that cannot safely go on; the message names what is wrong and the remedy (train.py
@@ -113,10 +115,7 @@ def _now() -> str:
 
 def write_json(path, value) -> None:
     """Atomic: a reader (or a kill) never sees half a file."""
-    tmp = f"{path}.tmp.{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(value, f, indent=2)
-    os.replace(tmp, path)
+    files.write_atomic(path, json.dumps(value, indent=2))
 
 
 def check_recorded_config(path, recorded: dict) -> None:
