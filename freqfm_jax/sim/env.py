@@ -107,15 +107,21 @@ class Env:
                                        dtype=np.int32)
 
     # --- observations -------------------------------------------------------------------------
-    def _object_state(self, data):
+    def _object_state(self, data, task_id):
         if self.registry is None:
             return jnp.zeros((embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES), jnp.float32)
-        return scenes.object_state(self.model, data, self.scene)
+        # The objects a task parks (LIBERO-Object) read as padding rows; scenes that park none
+        # keep their program as it was.
+        parks = not layouts.LAYOUTS[self.scene]["present"].all()
+        present = layouts.presence(self.scene, task_id) if parks and task_id is not None else None
+        return scenes.object_state(self.model, data, self.scene, present)
 
-    def observe(self, data) -> dict:
+    def observe(self, data, task_id=None) -> dict:
+        """The observation of `data`; `task_id` (a registry scene's task) zeroes the rows of the
+        objects that task parks."""
         return {"state": self.controller.proprio(data),
                 "joint_state": self.controller.arm_q(data),
-                "object_state": self._object_state(data)}
+                "object_state": self._object_state(data, task_id)}
 
     def _success(self, data, task_id):
         if self.registry is None:
@@ -142,7 +148,7 @@ class Env:
         data = mjx.kinematics(self.mjx_model, data)
         zero = jnp.zeros((), jnp.float32)
         return State(
-            data=data, obs=self.observe(data), reward=zero, done=jnp.zeros((), bool),
+            data=data, obs=self.observe(data, task_id), reward=zero, done=jnp.zeros((), bool),
             success=jnp.zeros((), bool), metrics={"success": zero, "diverged": zero},
             info={"task_id": task_id, "step": jnp.zeros((), jnp.int32), "joint_target": arm_q,
                   "diverged": jnp.zeros((), bool), "last_good_qpos": qpos})
@@ -168,7 +174,7 @@ class Env:
         success = (state.success | success_now) & ~diverged
         max_steps = jnp.take(jnp.asarray(self._max_steps), task_id, mode="clip")
         done = state.done | success | diverged | (step >= max_steps)
-        obs = self.observe(data)
+        obs = self.observe(data, task_id)
         obs = _tree_where(diverged, _sanitize(state.obs), obs)
         return State(
             data=data, obs=obs, reward=success_now.astype(jnp.float32), done=done,

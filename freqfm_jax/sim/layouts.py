@@ -4,12 +4,17 @@ LAYOUTS[scene] holds, per task of the scene, every free object's nominal positio
 its support (stacks), and the drawers' and knob's initial values; `initial_qpos(model, task_id,
 rng)` turns one row into an [nq] qpos, jittable in task_id and rng, so one program serves every
 task of a scene.
+
+A task may leave some of its scene's objects out (LIBERO-Object: each task holds seven of the
+scene's eleven): it places them ("park",) at scenes.PARKING, without noise, and
+`presence(scene, task_id)` zeroes their object-state rows.
 """
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from freqfm_jax import embodiment
 from freqfm_jax.sim import objects, physics, robot, scenes, tasks, world
 
 PLACE_CLEARANCE = 0.002  # m, objects start this far above their support
@@ -34,12 +39,16 @@ def _place(scene, task, placement, resolved):
     """World (x, y, z) of a placement, and the support object's name (stacks) or None."""
     top = physics.TABLE_HEIGHT
     kind = placement[0]
+    if kind == "park":
+        return None, None
     if kind == "table":
         x, y = scenes.world_xy(placement[1:3])
         return np.array([x, y, top]), None
     if kind == "on":
         sup = placement[1]
         cat = dict((n, c) for c, n in scenes.FREE_OBJECTS[scene])[sup]
+        if resolved[sup][0] is None:
+            raise ValueError(f"task {task.name!r}: {placement!r} stacks on a parked object")
         p = resolved[sup][0].copy()
         p[2] += objects.FOOTPRINT[cat][1]
         return p, sup
@@ -64,13 +73,15 @@ def _place(scene, task, placement, resolved):
 
 def articulated_joints(scene: str) -> tuple:
     """Names of the scene's drawer and knob joints, in the order of the joint_init arrays."""
-    return tuple(f"{scenes.CABINET}_{lv}_level" for lv in scenes.DRAWERS) + (
-        f"{scenes.STOVE}_knob",)
+    fixtures = {name for _, name, _, _ in scenes.FIXTURES[scene]}
+    drawers = tuple(f"{scenes.CABINET}_{lv}_level" for lv in scenes.DRAWERS
+                    if scenes.CABINET in fixtures)
+    return drawers + ((f"{scenes.STOVE}_knob",) if scenes.STOVE in fixtures else ())
 
 
 def _compile_layouts(scene):
     """numpy arrays over the scene's tasks: pos [T, n, 3], yaw [T, n], noise [T, n],
-    yaw_noise [T, n], support [T, n] (-1 or object index), joints [T, J]."""
+    yaw_noise [T, n], support [T, n] (-1 or object index), joints [T, J], present [T, n]."""
     names = [n for _, n in scenes.FREE_OBJECTS[scene]]
     joints = articulated_joints(scene)
     ts = tasks.tasks_of_scene(scene)
@@ -79,6 +90,7 @@ def _compile_layouts(scene):
     noise = np.zeros((len(ts), len(names)))
     yaw_noise = np.zeros((len(ts), len(names)))
     jvals = np.zeros((len(ts), len(joints)))
+    present = np.ones((len(ts), len(names)))
     for i, t in enumerate(ts):
         layout = dict(t.layout)
         if set(layout) != set(names):
@@ -98,13 +110,18 @@ def _compile_layouts(scene):
                 pending.remove(n)
         for j, n in enumerate(names):
             p, sup = resolved[n]
+            if p is None:  # parked: at its spot, unturned, no noise, absent from observations
+                x, y = scenes.world_xy(scenes.PARKING[scene][n])
+                pos[i, j] = (x, y, physics.TABLE_HEIGHT + PLACE_CLEARANCE)
+                present[i, j] = 0.0
+                continue
             pos[i, j] = p + [0, 0, PLACE_CLEARANCE]
             support[i, j] = -1 if sup is None else names.index(sup)
             # a stacked object adds only a small offset to its support's noise
             noise[i, j] = t.noise * (0.5 if sup is not None else 1.0)
-            yaw_noise[i, j] = t.yaw_noise
+            yaw_noise[i, j] = 0.0 if n in tasks.UNTURNED_OBJECTS else t.yaw_noise
     return dict(pos=pos, yaw=np.zeros_like(noise), noise=noise, yaw_noise=yaw_noise,
-                support=support, joints=jvals)
+                support=support, joints=jvals, present=present)
 
 
 LAYOUTS = {s: _compile_layouts(s) for s in scenes.SCENES}
@@ -119,13 +136,22 @@ def _local_index(scene, task_id):
     return jnp.asarray(tasks.scene_rows(scene))[jnp.clip(task_id, 0, len(tasks.TASKS) - 1)]
 
 
+def presence(scene: str, task_id):
+    """[MAX_OBJECTS] float32, 1 for the object-state rows of the objects `task_id` places (and of
+    the fixtures' joints), 0 for the objects it parks (and for padding). Jittable in task_id."""
+    n_free = len(scenes.FREE_OBJECTS[scene])
+    rows = np.ones((len(tasks.tasks_of_scene(scene)), embodiment.MAX_OBJECTS), np.float32)
+    rows[:, :n_free] = LAYOUTS[scene]["present"]
+    return jnp.asarray(rows)[_local_index(scene, task_id)]
+
+
 def _qpos_index(model, scene):
     """Free joints' and articulated joints' qpos addresses, and the base qpos (robot at home).
 
     Not cached: ~65 us of name look-ups, once per trace of initial_qpos."""
     jid = lambda n: scenes._id(model, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
     free = np.array([model.jnt_qposadr[jid(f"{n}_free")] for _, n in scenes.FREE_OBJECTS[scene]])
-    art = np.array([model.jnt_qposadr[jid(n)] for n in articulated_joints(scene)])
+    art = np.array([model.jnt_qposadr[jid(n)] for n in articulated_joints(scene)], np.int64)
     # scenes.standalone_model (no robot) keeps its qpos0
     has_robot = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, robot.ARM_JOINTS[0]) >= 0
     base = world.home_qpos(model) if has_robot else np.array(model.qpos0, np.float64)

@@ -28,7 +28,7 @@ The table's collision box is TABLE_COLLISION_HALF_Z deep (its top surface is the
 object the hand presses into the table is pushed back up, never through it (a thin slab flips the
 box-box normal once the object's centre passes its mid-plane, and the object then falls through).
 
-One module of ~420 lines: each size is read by its builder below and by the code that places and
+One module of ~520 lines: each size is read by its builder below and by the code that places and
 grasps what it builds (FOOTPRINT, layouts.py, the experts); split, each object would span two files.
 """
 import dataclasses
@@ -47,6 +47,15 @@ CATEGORIES = (
     "mug", "other",
 )
 CATEGORY_INDEX = {c: i for i, c in enumerate(CATEGORIES)}
+# Object kinds (the builders of BUILDERS) whose observation category is a shared one: the
+# one-hot has 16 entries, fewer than LIBERO's grocery items, so the items share categories by
+# shape and a slot's learned embedding tells them apart (scenes.object_slots).
+CATEGORY_OF = {
+    "alphabet_soup": "can", "tomato_sauce": "can",
+    "salad_dressing": "bottle_small", "bbq_sauce": "bottle_small", "ketchup": "bottle_small",
+    "butter": "cookie_box", "chocolate_pudding": "cookie_box",  # small boxes
+    "milk": "other", "orange_juice": "other",  # cartons
+}
 
 # Contact parameters. Graspable objects' geoms say condim 4, but in the registry scenes every
 # contact is an explicit <pair> whose own condim wins (scenes.ROBOT_CONDIM, 3 for the supports).
@@ -75,6 +84,43 @@ RACK_HALF = 0.06
 RACK_WALL = 0.005
 RACK_HEIGHT = 0.06
 RACK_INNER = RACK_HALF - 2 * RACK_WALL  # 0.05: slot half width
+
+# LIBERO-Object's grocery items (LIBERO's HOPE meshes are not shipped): cans and bottles stand
+# upright as a square base box (the support) under a vertical capsule (what the pads pinch:
+# round, so no grasp yaw), boxes and cartons are solid boxes (pinched across their y side, the
+# grasp turning with them). Sizes are the HOPE toy groceries' (cm: soup can 6.6 x 8.3, bottles
+# 4-5 wide and 14-17 tall, butter 10 x 5 x 3, cartons 7 x 7 x 19), the cartons narrowed to 6 cm
+# so that the 8 cm finger opening keeps 1 cm each side (docs/decisions.md, "LIBERO-Object").
+# kind -> ("upright", radius, height, mass) or ("box", half extents, mass).
+GROCERIES = {
+    "alphabet_soup": ("upright", 0.033, 0.083, 0.15),
+    "tomato_sauce": ("upright", 0.033, 0.080, 0.15),
+    "salad_dressing": ("upright", 0.024, 0.170, 0.15),
+    "bbq_sauce": ("upright", 0.024, 0.160, 0.15),
+    "ketchup": ("upright", 0.022, 0.140, 0.12),
+    "butter": ("box", (0.05, 0.026, 0.014), 0.08),
+    "chocolate_pudding": ("box", (0.043, 0.025, 0.015), 0.08),
+    "milk": ("box", (0.03, 0.03, 0.085), 0.12),
+    "orange_juice": ("box", (0.03, 0.03, 0.085), 0.12),
+}
+GROCERY_RGBA = {
+    "alphabet_soup": "0.8 0.15 0.1 1", "tomato_sauce": "0.85 0.3 0.15 1",
+    "salad_dressing": "0.9 0.85 0.6 1", "bbq_sauce": "0.35 0.15 0.05 1",
+    "ketchup": "0.75 0.05 0.05 1", "butter": "0.95 0.9 0.45 1",
+    "chocolate_pudding": "0.4 0.25 0.15 1", "milk": "0.95 0.95 0.95 1",
+    "orange_juice": "1 0.6 0.1 1",
+}
+UPRIGHT_BASE_HALF_Z = 0.005  # the base box under a can's or bottle's capsule
+UPRIGHT_BASE_SCALE = 0.85  # base half width / radius: inside the round outline
+# The basket (LIBERO's contain_region site: half extents 6.1 x 6.1 x 6.9 cm, its centre 7.2 cm
+# above the basket's origin; the scanned basket mesh is not shipped): thin walls around a square
+# floor, low enough for a carried item's bottom to clear them at the experts' carry height.
+BASKET_HALF = 0.07
+BASKET_HEIGHT = 0.07
+BASKET_WALL = 0.004
+BASKET_BASE_HALF_Z = 0.005
+BASKET_REGION_HALF = (0.061, 0.061, 0.069)
+BASKET_REGION_Z = 0.072
 
 # Wooden cabinet (LIBERO: 25 cm wide, 19 cm deep, 22 cm tall; drawers travel 16 cm).
 CABINET_HALF = (0.095, 0.125)  # x depth, y width
@@ -240,6 +286,55 @@ def cookie_box(name, pos, yaw=0.0):
 def cream_cheese(name, pos, yaw=0.0):
     """LIBERO's cream-cheese box."""
     return _solid_box(name, "cream_cheese", pos, yaw, CREAM_CHEESE_HALF, "0.35 0.55 0.9 1", 0.06)
+
+
+def upright_item(name, pos, yaw=0.0, kind="alphabet_soup"):
+    """A can or bottle standing upright: a base box (support) and a vertical capsule (the side
+    the pads pinch; its lowest point 3 mm above the bottom, so only the base meets a support)."""
+    _, r, h, mass = GROCERIES[kind]
+    rgba = GROCERY_RGBA[kind]
+    bh = UPRIGHT_BASE_SCALE * r
+    base = _box(f"{name}_base", (0, 0, UPRIGHT_BASE_HALF_Z), (bh, bh, UPRIGHT_BASE_HALF_Z), rgba,
+                mass=0.2 * mass, condim=4)
+    body = (f'<geom name="{name}_body" type="capsule" fromto="0 0 {r + 0.003:g} 0 0 {h - r:g}" '
+            f'size="{r:g}" rgba="{rgba}" contype="0" conaffinity="0" condim="4" '
+            f'friction="{OBJECT_FRICTION}" solref="{SOLREF}" solimp="{SOLIMP}" '
+            f'mass="{0.8 * mass:g}"/>')
+    xml = (_open_body(name, pos, yaw, True, mass, h / 2) + "\n  " + base + "\n  " + body
+           + "\n</body>")
+    return ObjectFragment(name, CATEGORY_OF[kind], xml,
+                          dict(support=f"{name}_base", body=f"{name}_body", catch=f"{name}_catch",
+                               touch=(f"{name}_body",)))
+
+
+def box_item(name, pos, yaw=0.0, kind="butter"):
+    """A boxed grocery item or a carton: one solid box (support, sides and robot contact)."""
+    _, half, mass = GROCERIES[kind]
+    f = _solid_box(name, CATEGORY_OF[kind], pos, yaw, half, GROCERY_RGBA[kind], mass)
+    return dataclasses.replace(f, roles={**f.roles, "body": f"{name}_box"})
+
+
+def grocery(kind):
+    """The builder of grocery item `kind` (GROCERIES)."""
+    shape = GROCERIES[kind][0]
+    build = upright_item if shape == "upright" else box_item
+    return lambda name, pos, yaw=0.0: build(name, pos, yaw, kind)
+
+
+def basket(name, pos, yaw=0.0):
+    """LIBERO's basket: a floor and four thin walls; the site `{name}_contain_region` is the box
+    LIBERO's In(obj, basket_1_contain_region) tests the object's origin against."""
+    geoms = _square_container(name, BASKET_HALF, BASKET_HEIGHT, BASKET_WALL, BASKET_BASE_HALF_Z,
+                              "0.6 0.45 0.25 1", mass=0.3)
+    walls = tuple(f"{name}_wall_{t}" for t in ("px", "nx", "py", "ny"))
+    site = (f'<site name="{name}_contain_region" type="box" pos="0 0 {BASKET_REGION_Z:g}" '
+            f'size="{_v(BASKET_REGION_HALF)}" rgba="0 1 0 0"/>')
+    body = (_open_body(name, pos, yaw, True, 0.3, BASKET_HALF) + "\n  " + "\n  ".join(geoms)
+            + "\n  " + site + "\n</body>")
+    return ObjectFragment(name, "basket", body,
+                          dict(support=f"{name}_base", floor=f"{name}_base", walls=walls,
+                               contain_region=f"{name}_contain_region", catch=f"{name}_catch",
+                               touch=walls))
 
 
 def wine_bottle(name, pos, yaw=0.0):
@@ -416,9 +511,13 @@ FOOTPRINT = {
     "cookie_box": (COOKIE_HALF[:2], 2 * COOKIE_HALF[2]),
     "cream_cheese": (CREAM_CHEESE_HALF[:2], 2 * CREAM_CHEESE_HALF[2]),
     "wine_bottle": ((BOTTLE_RADIUS, BOTTLE_RADIUS), BOTTLE_HEIGHT),
+    "basket": ((BASKET_HALF, BASKET_HALF), BASKET_HEIGHT),
+    **{k: ((g[1], g[1]), g[2]) if g[0] == "upright" else (g[1][:2], 2 * g[1][2])
+       for k, g in GROCERIES.items()},
 }
 BUILDERS = {
     "bowl": bowl, "plate": plate, "ramekin": ramekin, "cookie_box": cookie_box,
     "cream_cheese": cream_cheese, "wine_bottle": wine_bottle, "wine_rack": wine_rack,
-    "wooden_cabinet": wooden_cabinet, "flat_stove": flat_stove,
+    "wooden_cabinet": wooden_cabinet, "flat_stove": flat_stove, "basket": basket,
+    **{k: grocery(k) for k in GROCERIES},
 }

@@ -6,6 +6,10 @@ Scenes (LIBERO names kept for every object, fixture and region):
       cookies_1; fixtures wooden_cabinet_1 (3 drawers), flat_stove_1.
   "kitchen_goal" (LIBERO-Goal): akita_black_bowl_1, plate_1, cream_cheese_1, wine_bottle_1;
       fixtures wooden_cabinet_1, flat_stove_1, wine_rack_1.
+  "living_room_floor" (LIBERO-Object): basket_1 and the ten grocery items; no fixtures. LIBERO's
+      floor workspace is our table top (docs/decisions.md, "LIBERO-Object"). Each task places
+      the basket and six items (LIBERO's seven objects of that task) and parks the other four at
+      PARKING, out of the robot's reach, their object-state rows zeroed (layouts.presence).
 
 World frame (physics.py): table top at TABLE_HEIGHT, LIBERO's table-region coordinates are offsets
 from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBERO samples them in
@@ -40,21 +44,33 @@ import numpy as np
 from freqfm_jax import embodiment
 from freqfm_jax.sim import objects, physics, robot
 
-SCENES = ("kitchen_table", "kitchen_goal")
+SCENES = ("kitchen_table", "kitchen_goal", "living_room_floor")
 TABLE = "main_table"
 CABINET = "wooden_cabinet_1"
 STOVE = "flat_stove_1"
 RACK = "wine_rack_1"
 DRAWERS = ("top", "middle", "bottom")
 
-# Free objects per scene: (category, name). Order = their order in the layout arrays (layouts.py).
+# Free objects per scene: (kind, name); kind is the builder (objects.BUILDERS), the observation
+# category is objects.CATEGORY_OF.get(kind, kind). Order = their order in the layout arrays
+# (layouts.py) and object-state rows.
 FREE_OBJECTS = {
     "kitchen_table": (("bowl", "akita_black_bowl_1"), ("bowl", "akita_black_bowl_2"),
                       ("plate", "plate_1"), ("ramekin", "glazed_rim_porcelain_ramekin_1"),
                       ("cookie_box", "cookies_1")),
     "kitchen_goal": (("bowl", "akita_black_bowl_1"), ("plate", "plate_1"),
                      ("cream_cheese", "cream_cheese_1"), ("wine_bottle", "wine_bottle_1")),
+    # LIBERO-Object's items in its benchmark's task order, the basket first.
+    "living_room_floor": (("basket", "basket_1"),) + tuple(
+        (k, f"{k}_1") for k in ("alphabet_soup", "cream_cheese", "salad_dressing", "bbq_sauce",
+                                "ketchup", "tomato_sauce", "butter", "milk", "chocolate_pudding",
+                                "orange_juice")),
 }
+# Where a scene's objects absent from a task wait (offsets from TABLE_CENTER, unturned, no noise):
+# a row along the table's far edge, over 1 m from the robot's base (the arm reaches 0.86 m), 10 cm
+# apart. Also the objects' default pose (qpos0).
+PARKING = {"living_room_floor": {n: (0.42, -0.5 + 0.1 * i)
+                                 for i, (_, n) in enumerate(FREE_OBJECTS["living_room_floor"])}}
 # Fixtures: (category, name, (x, y) offset from TABLE_CENTER, yaw). The cabinet's front faces
 # the robot (-x); LIBERO-Spatial turns it ~26 deg, we keep it square to the table so drawer pulls
 # are along -x (noted for the scripted expert).
@@ -64,11 +80,13 @@ FIXTURES = {
     "kitchen_goal": (("wooden_cabinet", CABINET, (0.03, -0.24), 0.0),
                      ("flat_stove", STOVE, (-0.41, 0.21), 0.0),
                      ("wine_rack", RACK, (-0.26, -0.26), 0.0)),
+    "living_room_floor": (),
 }
 # Table regions that goals refer to: name -> (cx, cy, half x, half y) from LIBERO's bddl ranges.
 TABLE_REGIONS = {
     "kitchen_table": {},
     "kitchen_goal": {"stove_front_region": (-0.05, 0.21, 0.04, 0.04)},
+    "living_room_floor": {},
 }
 TABLE_REGION_HALF_Z = 0.001
 # Fragments whose touch geoms the finger pads collide with (objects.py: roles["touch"]). LIBERO-
@@ -77,6 +95,7 @@ TABLE_REGION_HALF_Z = 0.001
 ROBOT_TOUCH = {
     "kitchen_table": (TABLE,) + tuple(n for _, n in FREE_OBJECTS["kitchen_table"]),
     "kitchen_goal": (TABLE, CABINET, STOVE) + tuple(n for _, n in FREE_OBJECTS["kitchen_goal"]),
+    "living_room_floor": (TABLE,) + tuple(n for _, n in FREE_OBJECTS["living_room_floor"]),
 }
 PAD_GEOMS = (f"{robot.PREFIX}pad_left", f"{robot.PREFIX}pad_right")
 PALM_GEOM = f"{robot.PREFIX}hand_palm"
@@ -99,7 +118,9 @@ PALM_PAIR_FRICTION = "1 1 0.01 0.001 0.001"
 # The box-box group holds the robot's pairs and the supports (5 always taken by objects x table, 3
 # by pads / palm x table). It must hold every contact that touches at once in the experts'
 # episodes: a smaller budget drops the ones the drawer and cabinet grasps need.
-CONTACT_BUDGET = {"kitchen_table": (20, 36), "kitchen_goal": (20, 36)}
+# living_room_floor: eleven objects always rest on the table (11 + 3 pairs, 4 points each).
+CONTACT_BUDGET = {"kitchen_table": (20, 36), "kitchen_goal": (20, 36),
+                  "living_room_floor": (24, 64)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,7 +153,7 @@ def fragments(scene: str) -> dict:
     # Default free-object poses (qpos0): a row along the front of the table; every episode
     # overwrites them with the task's layout (layouts.initial_qpos).
     for i, (cat, name) in enumerate(FREE_OBJECTS[scene]):
-        x, y = world_xy((0.25, -0.3 + 0.15 * i))
+        x, y = world_xy(PARKING[scene][name] if scene in PARKING else (0.25, -0.3 + 0.15 * i))
         out[name] = objects.BUILDERS[cat](name, (x, y, physics.TABLE_HEIGHT + 0.002), 0.0)
     return out
 
@@ -141,10 +162,20 @@ def _pairs(scene):
     """(geom1, geom2) explicit contact pairs of `scene` (object supports and task insertions)."""
     f = fragments(scene)
     table_top = f[TABLE].roles["top"]
+    pairs = [(f[n].roles["support"], table_top) for _, n in FREE_OBJECTS[scene]]
+    if scene == "living_room_floor":
+        # Every item into the basket: its support on the basket's floor, its side against the
+        # walls. Items never meet each other (their paths to the basket pass 10 cm or more apart;
+        # docs/decisions.md, "LIBERO-Object").
+        bk = f["basket_1"].roles
+        for _, n in FREE_OBJECTS[scene][1:]:
+            r = f[n].roles
+            pairs += [(r["support"], bk["floor"])] + [(r.get("body", r["support"]), w)
+                                                       for w in bk["walls"]]
+        return tuple(pairs)
     cab = f[CABINET].roles
     top_drawer = cab["drawers"]["top"]
     burner = f[STOVE].roles["burner"]
-    pairs = [(f[n].roles["support"], table_top) for _, n in FREE_OBJECTS[scene]]
     if scene == "kitchen_table":
         plate, ramekin, cookies = (f[n].roles["top"] for n in
                                    ("plate_1", "glazed_rim_porcelain_ramekin_1", "cookies_1"))
@@ -222,11 +253,18 @@ def pairs(scene: str) -> tuple:
 def regions(scene: str) -> dict:
     """LIBERO region name -> Region for `scene`."""
     f = fragments(scene)
-    out = {f"{CABINET}_top_side": Region(f[CABINET].roles["top_side"], CABINET),
-           f"{STOVE}_cook_region": Region(f[STOVE].roles["cook_region"], STOVE)}
-    for level, d in f[CABINET].roles["drawers"].items():
-        # LIBERO's In() treats site regions as always "in contact" (SiteObjectState.check_contact).
-        out[f"{CABINET}_{level}_region"] = Region(d["region"], None, d["joint"])
+    out = {}
+    if CABINET in f:
+        out[f"{CABINET}_top_side"] = Region(f[CABINET].roles["top_side"], CABINET)
+        for level, d in f[CABINET].roles["drawers"].items():
+            # LIBERO's In() treats site regions as always "in contact"
+            # (SiteObjectState.check_contact).
+            out[f"{CABINET}_{level}_region"] = Region(d["region"], None, d["joint"])
+    if STOVE in f:
+        out[f"{STOVE}_cook_region"] = Region(f[STOVE].roles["cook_region"], STOVE)
+    for _, name in FREE_OBJECTS[scene]:
+        if "contain_region" in f[name].roles:  # a container's region moves with it
+            out[f"{name}_contain_region"] = Region(f[name].roles["contain_region"], None)
     if RACK in f:
         out[f"{RACK}_top_region"] = Region(f[RACK].roles["top_region"], RACK)
     for rname in TABLE_REGIONS[scene]:
@@ -237,13 +275,16 @@ def regions(scene: str) -> dict:
 def object_slots(scene: str) -> list:
     """[(body name, joint name or None, category)] in object-state row order (<= MAX_OBJECTS)."""
     f = fragments(scene)
-    slots = [(name, None, cat) for cat, name in FREE_OBJECTS[scene]]
+    slots = [(name, None, objects.CATEGORY_OF.get(kind, kind)) for kind, name in
+             FREE_OBJECTS[scene]]
     if RACK in f:
         slots.append((RACK, None, "wine_rack"))
-    for level in DRAWERS:
-        d = f[CABINET].roles["drawers"][level]
-        slots.append((d["body"], d["joint"], "drawer"))
-    slots.append((f[STOVE].roles["knob_body"], f[STOVE].roles["knob_joint"], "stove_knob"))
+    if CABINET in f:
+        for level in DRAWERS:
+            d = f[CABINET].roles["drawers"][level]
+            slots.append((d["body"], d["joint"], "drawer"))
+    if STOVE in f:
+        slots.append((f[STOVE].roles["knob_body"], f[STOVE].roles["knob_joint"], "stove_knob"))
     assert len(slots) <= embodiment.MAX_OBJECTS
     return slots
 
@@ -281,10 +322,11 @@ def slot_index(model: mujoco.MjModel, scene: str):
     return body, qadr, static
 
 
-def object_state(model: mujoco.MjModel, data, scene: str):
+def object_state(model: mujoco.MjModel, data, scene: str, present=None):
     """[MAX_OBJECTS, OBJECT_FEATURES] object tokens from an mjx.Data (or anything with xpos,
     xquat, qpos): pos (3), quat wxyz (4), joint position (1), category one-hot, present flag.
-    Padding rows are all zero."""
+    Padding rows are all zero. `present` [MAX_OBJECTS] (layouts.presence): rows of 0 are zeroed
+    too (the objects a task parks), so they read as padding."""
     body, qadr, static = slot_index(model, scene)
     n = len(body)
     pos = data.xpos[body]
@@ -293,7 +335,8 @@ def object_state(model: mujoco.MjModel, data, scene: str):
     dyn = jnp.concatenate([pos, quat, joint[:, None]], axis=-1)  # [S, 8]
     dyn = jnp.pad(dyn, ((0, embodiment.MAX_OBJECTS - n), (0, 0)))
     out = jnp.asarray(static)
-    return out.at[:, :8].set(dyn.astype(out.dtype))
+    out = out.at[:, :8].set(dyn.astype(out.dtype))
+    return out if present is None else out * jnp.asarray(present, out.dtype)[:, None]
 
 
 def standalone_xml(scene: str) -> str:

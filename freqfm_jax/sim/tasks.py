@@ -1,4 +1,4 @@
-"""The task registry: LIBERO-Spatial and LIBERO-Goal, as data.
+"""The task registry: LIBERO-Spatial, LIBERO-Object and LIBERO-Goal, as data.
 
 A task is a frozen `Task`: LIBERO's bddl name and exact instruction, its scene, max steps, goal
 (a tuple of predicate specs, AND-ed) and initial layout (a placement per free object + initial
@@ -16,7 +16,12 @@ Goal specs (LIBERO's names): ("on", obj, obj_or_region), ("in", obj, region), ("
 
 Placements: ("table", x, y) a table point (offset from TABLE_CENTER); ("on", obj) stacked on another
 free object (inherits its noise); ("fixture", region) on the cabinet top / the stove's cook region
-/ inside a drawer region (the drawer's initial opening is taken from the task's joint_init).
+/ inside a drawer region (the drawer's initial opening is taken from the task's joint_init);
+("park",) an object of the scene the task leaves out (scenes.PARKING; layouts.presence).
+
+Ids: a task's id is its index in TASKS; the suites were added in the order Spatial (0-9), Goal
+(10-19), Object (20-29), and ids never move (the seeds follow from them). SUITES lists the suites
+in LIBERO's order, the order reports show them in.
 
 Seeds: DEMO_SEEDS, VALIDATION_SEEDS, TEST_SEEDS are disjoint ranges; task k of the registry owns
 the block [start + k * SEEDS_PER_TASK, start + (k + 1) * SEEDS_PER_TASK) of each split, so no two
@@ -29,8 +34,8 @@ import numpy as np
 
 from freqfm_jax.sim import scenes
 
-SUITES = ("spatial", "goal")
-MAX_STEPS = {"spatial": 220, "goal": 300}  # LIBERO's (openpi's LIBERO example)
+SUITES = ("spatial", "object", "goal")
+MAX_STEPS = {"spatial": 220, "object": 280, "goal": 300}  # LIBERO's (openpi's LIBERO example)
 MAX_GOAL_TERMS = 2
 SPLITS = ("validation", "test")  # the evaluation initial states; demonstrations use "demo"
 DEMO_SEEDS = range(0, 10_000)
@@ -43,6 +48,9 @@ NOISE = 0.01  # m, uniform +-NOISE in x and y (LIBERO's placement regions are 2 
 YAW_NOISE = 0.3  # rad, uniform +-: the experts' grasps turn with the objects (sim/experts/skills.py)
 # A pushed plate turned by the noise meets the pads with a corner and spins off its path.
 UNTURNED = ("push_the_plate_to_the_front_of_the_stove",)
+# Objects that start unturned in every task: LIBERO's In(obj, region) tests a box of half
+# extents |R size| (SiteObject.in_box), which a turned basket shrinks (by 35% in x at 0.3 rad).
+UNTURNED_OBJECTS = ("basket_1",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,6 +134,41 @@ _GOAL = (
 )
 
 
+# --- LIBERO-Object: one scene, each task's seven objects on LIBERO's floor regions -----------
+# The regions (centres; tests/test_libero_source.py checks them against each task's file): the
+# basket's bin_region, then the target's region and other_object_region_0..4. The target sits on
+# one of the first two points and other_object_region_0 on the other; regions 1-4 are the same in
+# every task.
+OBJECT_BIN = (0.0, 0.26)
+OBJECT_POINTS = ((-0.12, -0.24), (0.05, -0.10), (-0.15, 0.06), (0.10, -0.20), (0.15, 0.03),
+                 (-0.20, -0.08))
+# (target item, the target's point index (0 or 1), the other five items in region order)
+_OBJECT = (
+    ("alphabet_soup", 0, ("salad_dressing", "cream_cheese", "milk", "tomato_sauce", "butter")),
+    ("cream_cheese", 1, ("alphabet_soup", "milk", "tomato_sauce", "butter", "orange_juice")),
+    ("salad_dressing", 1, ("ketchup", "alphabet_soup", "cream_cheese", "milk", "tomato_sauce")),
+    ("bbq_sauce", 1, ("chocolate_pudding", "ketchup", "salad_dressing", "alphabet_soup",
+                      "cream_cheese")),
+    ("ketchup", 0, ("bbq_sauce", "salad_dressing", "alphabet_soup", "cream_cheese", "milk")),
+    ("tomato_sauce", 1, ("milk", "butter", "orange_juice", "chocolate_pudding", "bbq_sauce")),
+    ("butter", 0, ("tomato_sauce", "orange_juice", "chocolate_pudding", "bbq_sauce", "ketchup")),
+    ("milk", 0, ("cream_cheese", "tomato_sauce", "butter", "orange_juice", "chocolate_pudding")),
+    ("chocolate_pudding", 0, ("orange_juice", "bbq_sauce", "ketchup", "salad_dressing",
+                              "alphabet_soup")),
+    ("orange_juice", 1, ("butter", "chocolate_pudding", "bbq_sauce", "ketchup",
+                         "salad_dressing")),
+)
+
+
+def _object_layout(target, at, others):
+    points = [OBJECT_POINTS[at], OBJECT_POINTS[1 - at]] + list(OBJECT_POINTS[2:])
+    placed = {"basket_1": ("table",) + OBJECT_BIN}
+    for item, xy in zip((target,) + others, points):
+        placed[f"{item}_1"] = ("table",) + xy
+    return tuple((n, placed.get(n, ("park",)))
+                 for _, n in scenes.FREE_OBJECTS["living_room_floor"])
+
+
 def _build_tasks():
     tasks = []
     for what, bowl1, bowl2 in _SPATIAL:
@@ -143,6 +186,12 @@ def _build_tasks():
         tasks.append(Task(len(tasks), "goal", name, name.replace("_", " "), "kitchen_goal",
                           MAX_STEPS["goal"], goal, _GOAL_LAYOUT,
                           yaw_noise=0.0 if name in UNTURNED else YAW_NOISE))
+    for target, at, others in _OBJECT:
+        name = f"pick_up_the_{target}_and_place_it_in_the_basket"
+        tasks.append(Task(len(tasks), "object", name, name.replace("_", " "),
+                          "living_room_floor", MAX_STEPS["object"],
+                          (("in", f"{target}_1", "basket_1_contain_region"),),
+                          _object_layout(target, at, others)))
     return tuple(tasks)
 
 

@@ -88,7 +88,7 @@ class Expert:
 
     def __init__(self, env):
         if env.registry is None:
-            raise ValueError("Expert needs a registry scene (kitchen_table / kitchen_goal)")
+            raise ValueError("Expert needs a registry scene (scenes.SCENES)")
         self.env = env
         model = env.model
         self.scene = env.scene

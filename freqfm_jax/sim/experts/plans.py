@@ -1,11 +1,11 @@
-"""Per-task plans: the phase list (skills.py) of every LIBERO-Spatial and LIBERO-Goal task.
+"""Per-task plans: the phase list (skills.py) of every LIBERO-Spatial, -Object and -Goal task.
 
 The constants below are where the plans' geometry and speeds are chosen; docs/decisions.md
 ("Simulation and rollouts") records the demo-seed success rates they were chosen on.
 """
 import numpy as np
 
-from freqfm_jax.sim import objects, robot, scenes, tasks
+from freqfm_jax.sim import objects, physics, robot, scenes, tasks
 from freqfm_jax.sim.experts.skills import (DONE, MAX_PHASES, PUSH, REACH, Phase, hook_pull,
                                            pad_tip, pick_place, push)
 
@@ -138,10 +138,48 @@ def _goal_phases(task):
     raise ValueError(f"no scripted expert for task {name!r}")
 
 
+# LIBERO-Object: the item's origin (its bottom centre) is carried at OBJECT_CARRY_Z, its bottom
+# then 13 cm over the table, clear of the basket's 7 cm walls, and lowered to
+# OBJECT_RELEASE_DZ above the basket's floor. The pads pinch a can's or bottle's capsule at
+# UPRIGHT_GRASP_Z (at most 45% of its height: below its centre of mass, on the straight part),
+# a carton at CARTON_GRASP_Z, a flat box at its mid-height but no lower than PAD_LOW_Z, where the
+# pads' lower edge meets the table.
+OBJECT_CARRY_Z = physics.TABLE_HEIGHT + 0.13
+OBJECT_RELEASE_DZ = 2 * objects.BASKET_BASE_HALF_Z + 0.008
+UPRIGHT_GRASP_Z = 0.07
+CARTON_GRASP_Z = 0.07
+PAD_LOW_Z = 0.016
+# The open pads come down onto the item from this far above its top (tall items: they would
+# otherwise sweep into the top on the way in).
+OBJECT_APPROACH_CLEARANCE = 0.04
+
+
+def _object_phases(task):
+    (_, item, _), = task.goal
+    kind = item[:-len("_1")]
+    if kind in objects.GROCERIES:
+        shape, size = objects.GROCERIES[kind][:2]
+    else:  # the cream cheese, LIBERO-Goal's box
+        shape, size = "box", objects.CREAM_CHEESE_HALF
+    if shape == "upright":
+        height = objects.GROCERIES[kind][2]
+        grasp_z = min(UPRIGHT_GRASP_Z, 0.45 * height)
+    else:
+        height = 2 * size[2]
+        grasp_z = CARTON_GRASP_Z if height > 2 * CARTON_GRASP_Z else max(size[2], PAD_LOW_Z)
+    approach = max(0.08, height - grasp_z + OBJECT_APPROACH_CLEARANCE)
+    # Boxes are pinched across their y side, the hand turned with them; cans and bottles are
+    # round, so the hand keeps its yaw.
+    return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1",
+                      (0.0, 0.0, OBJECT_RELEASE_DZ), OBJECT_CARRY_Z, align=shape == "box",
+                      approach=approach)
+
+
 def task_phases(task_id: int) -> list:
     """The phase list of registry task `task_id`."""
     task = tasks.get(task_id)
-    phases = _spatial_phases(task) if task.suite == "spatial" else _goal_phases(task)
+    plan = {"spatial": _spatial_phases, "goal": _goal_phases, "object": _object_phases}
+    phases = plan[task.suite](task)
     if len(phases) >= MAX_PHASES:
         raise ValueError(f"task {task.name!r}: {len(phases)} phases > {MAX_PHASES - 1}")
     return phases + [Phase(DONE, "entry", grip=phases[-1].grip, tol=1.0, timeout=10**6)]

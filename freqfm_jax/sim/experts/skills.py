@@ -93,12 +93,12 @@ def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6, 
 
 
 def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_speed=0.5,
-               grasp_at=None, pitch=0.0, align=False):
+               grasp_at=None, pitch=0.0, align=False, approach=0.08):
     """pick + place; `grasp_at`: a part of `obj` (a geom reference) the grasp aims at, with
     grasp_offset relative to it; `pitch`: the hand's pitch throughout; `align`: the grasp follows
-    the object's yaw (pick)."""
+    the object's yaw (pick); `approach`: how far above the grasp the descent starts (pick)."""
     return (pick(grasp_at or obj, grasp_offset, lift_z=carry_z, lift_speed=lift_speed,
-                 held=obj, pitch=pitch, align=align)
+                 held=obj, pitch=pitch, align=align, approach=approach)
             + place(obj, dest, offset, carry_z, carry_speed=carry_speed, pitch=pitch, align=align))
 
 
