@@ -1,6 +1,7 @@
 """Scripted-expert success rate per task (before filtering), batched on device, one program a scene.
 
-    python bench/experts.py [--seeds 16] [--opt ls_iterations=2 ...]
+    python bench/experts.py [--seeds 16] [--scenes living_room_floor] [--suites object]
+                            [--opt ls_iterations=2 ...]
 
 For each failed episode the expert's phase at the end says which skill stage it stalled in.
 `--opt NAME=VALUE` replaces a MuJoCo solver option of physics.py, as in bench/env.py.
@@ -26,10 +27,16 @@ from freqfm_jax.sim import rollout
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, default=16)
+    p.add_argument("--suites", nargs="+", default=None, choices=tasks.SUITES,
+                   help="only these suites' tasks (default: every task of --scenes)")
     args, options = common.parse_env_args(p)
     rows = []
+    wanted = set(tasks.select_tasks(args.suites))
     for scene in args.scenes:
-        runner = rollout.Runner(env_lib.Env(scene, physics_options=options))
+        ids = [t.id for t in tasks.tasks_of_scene(scene) if t.id in wanted]
+        if not ids:
+            continue
+        runner = rollout.Runner(env_lib.Env(scene, tasks=ids, physics_options=options))
         env = runner.env
         ts = [tasks.get(i) for i in env.task_ids]
         task_ids = np.repeat([t.id for t in ts], args.seeds)

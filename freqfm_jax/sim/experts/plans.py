@@ -150,8 +150,11 @@ UPRIGHT_GRASP_Z = 0.07
 CARTON_GRASP_Z = 0.07
 PAD_LOW_Z = 0.016
 # The open pads come down onto the item from this far above its top (tall items: they would
-# otherwise sweep into the top on the way in).
+# otherwise sweep into the top on the way in), once the hand is within OBJECT_APPROACH_TOL of
+# that point: the open pads clear a 6 cm carton by 1 cm a side, and a reach that ends at the
+# default 1.5 cm still carries that much speed into the descent, landing a pad on the top.
 OBJECT_APPROACH_CLEARANCE = 0.04
+OBJECT_APPROACH_TOL = 0.005
 
 
 def _object_phases(task):
@@ -172,7 +175,7 @@ def _object_phases(task):
     # round, so the hand keeps its yaw.
     return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1",
                       (0.0, 0.0, OBJECT_RELEASE_DZ), OBJECT_CARRY_Z, align=shape == "box",
-                      approach=approach)
+                      approach=approach, approach_tol=OBJECT_APPROACH_TOL)
 
 
 def task_phases(task_id: int) -> list:
