@@ -6,7 +6,7 @@ import pytest
 
 from freqfm_jax.data import generate, quality
 from freqfm_jax.sim import env as env_lib
-from freqfm_jax.sim import experts, robot, tasks
+from freqfm_jax.sim import experts, layouts, robot, tasks
 from freqfm_jax.sim import rollout as sim_rollout
 
 
@@ -139,6 +139,30 @@ def test_every_expert_succeeds(expert_rollouts, scene):
     # length = steps to the first success, and qpos is recorded for rendering
     assert np.all(d.length[ok] == np.argmax(d.success[ok], axis=1) + 1)
     assert d.qpos.shape[:2] == d.action.shape[:2]
+
+
+# LIBERO-Object: one seed per task, one compiled rollout; its experts succeed by step ~70.
+OBJECT_ROLLOUT_STEPS = 100
+
+
+@pytest.mark.slow
+def test_every_object_expert_succeeds():
+    env = env_lib.Env("living_room_floor")
+    ids = np.array(env.task_ids)
+    seeds = np.array([tasks.seeds(int(t), "demo", 1)[0] for t in ids])
+    d = jax.device_get(experts.rollout_demos(sim_rollout.Runner(env), ids, seeds,
+                                             OBJECT_ROLLOUT_STEPS))
+    ok = np.asarray(d.success).any(axis=1)
+    assert np.all(np.abs(np.asarray(d.action)) <= 1.0)
+    # one failure in ten is allowed: the experts' success before filtering is >= 75% a task
+    assert ok.sum() >= len(ids) - 1, [tasks.get(int(t)).name for t in ids[~ok]]
+    # the parked objects never move, and their object-state rows stay padding
+    lay = layouts.LAYOUTS["living_room_floor"]
+    for b, t in enumerate(ids):
+        row = list(env.task_ids).index(t)
+        parked = np.flatnonzero(lay["present"][row] == 0)
+        assert len(parked) == 4
+        assert not np.asarray(d.obs["object_state"][b, :, parked]).any()
 
 
 @pytest.mark.slow

@@ -11,6 +11,7 @@ import math
 import pickle
 import zipfile
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -74,9 +75,14 @@ FIXTURE_YAW_OFFSET = {"wooden_cabinet": math.pi, "wine_rack": math.pi, "flat_sto
 # akita_black_bowl_1), and ours is the same.
 GOAL_DEVIATIONS = {}
 
-# LIBERO's object categories (mesh assets) -> our primitive categories (objects.CATEGORIES).
+# LIBERO's object categories (mesh assets) -> our object kinds (scenes.FREE_OBJECTS, the builders
+# of objects.BUILDERS); LIBERO-Object's items keep their names.
 CATEGORY = {"akita_black_bowl": "bowl", "plate": "plate", "glazed_rim_porcelain_ramekin": "ramekin",
-            "cookies": "cookie_box", "cream_cheese": "cream_cheese", "wine_bottle": "wine_bottle"}
+            "cookies": "cookie_box", "cream_cheese": "cream_cheese", "wine_bottle": "wine_bottle",
+            "basket": "basket", **{k: k for k in objects.GROCERIES}}
+# LIBERO's workspace fixture -> ours: LIBERO-Object's floor is our table top, at the robot base's
+# height as LIBERO's floor is at its ground-mounted Panda's (docs/decisions.md, "LIBERO-Object").
+WORKSPACE_FIXTURE = {"main_table": ("main_table", "table"), "floor": ("main_table", "floor")}
 
 DRAWER_OPEN_MAX = 0.16  # m, WoodenCabinet default_open_ranges [-0.16, -0.14]
 ROBOT_HOME_SPREAD = 0.15  # rad, LIBERO's initial arm joints stay this close to the home pose
@@ -356,13 +362,13 @@ def test_the_registry_follows_libero_benchmark_order():
             ls.LIBERO_SUITE[suite])
 
 
-def test_the_missing_tasks_are_exactly_libero_object_and_long():
+def test_the_missing_tasks_are_exactly_libero_long():
     registered = {t.name for t in tasks.TASKS}
     wanted = {n for s in ls.LIBERO_SUITE.values() for n in ls.task_names(s)}
     assert registered <= wanted
     missing = wanted - registered
-    assert missing == set(ls.task_names("libero_object")) | set(ls.task_names("libero_10"))
-    assert len(missing) == 20 and len(wanted) == 40
+    assert missing == set(ls.task_names("libero_10"))
+    assert len(missing) == 10 and len(wanted) == 40
 
 
 @pytest.mark.parametrize("task", tasks.TASKS, ids=lambda t: f"{t.id}")
@@ -382,16 +388,22 @@ def test_goal_matches_libero(task):
 
 @pytest.mark.parametrize("task", tasks.TASKS, ids=lambda t: f"{t.id}")
 def test_objects_and_fixtures_match_libero(task):
+    """The task's objects are LIBERO's: the ones it places; the scene's others it parks."""
     b = _bddl(task)
+    layout = dict(task.layout)
+    placed = {n for n, pl in layout.items() if pl != ("park",)}
     assert {n: CATEGORY[c] for n, c in b.objects.items()} == {
-        n: c for c, n in scenes.FREE_OBJECTS[task.scene]}
-    assert b.fixtures == {scenes.TABLE: "table",
-                          **{n: c for c, n, _, _ in scenes.FIXTURES[task.scene]}}
+        n: c for c, n in scenes.FREE_OBJECTS[task.scene] if n in placed}
+    ws = ls.workspace(b)[0]
+    ours, category = WORKSPACE_FIXTURE[ws]
+    assert ours == scenes.TABLE
+    assert b.fixtures == {ws: category, **{n: c for c, n, _, _ in scenes.FIXTURES[task.scene]}}
 
 
 def _region_deviations():
-    """(suite, LIBERO table region) -> {our points} over the registered tasks placing an object
-    in it; the placements that are not on a table region are compared by kind."""
+    """(suite, LIBERO workspace region, its centre) -> {our points} over the registered tasks
+    placing an object in it (LIBERO-Object's files give one region name different centres); the
+    placements that are not on a workspace region are compared by kind."""
     ours_at = collections.defaultdict(set)
     for t in tasks.TASKS:
         b = _bddl(t)
@@ -402,7 +414,7 @@ def _region_deviations():
                 assert (pred, ours) == ("on", ("on", target)), (t.name, obj)
             elif b.regions[target].ranges:  # a table region
                 assert pred == "on" and ours[0] == "table", (t.name, obj)
-                ours_at[(t.suite, target)].add(ours[1:])
+                ours_at[(t.suite, target, b.regions[target].centre)].add(ours[1:])
             else:  # a fixture's region: on the cabinet / stove, in a drawer
                 assert ours == ("fixture", target), (t.name, obj)
     return ours_at
@@ -428,7 +440,7 @@ def test_placement_regions_match_libero_within_tolerance():
                 assert dev > REGION_EXACT  # a listed deviation is a real one
             else:
                 assert dev <= REGION_EXACT, (t.name, target, dev, "list it in REGION_DEVIATIONS")
-    assert set(REGION_DEVIATIONS) <= set(points)  # no stale entries
+    assert set(REGION_DEVIATIONS) <= {k[:2] for k in points}  # no stale entries
 
 
 def test_fixture_poses_match_libero():
@@ -463,6 +475,37 @@ def test_goal_regions_match_libero_exactly():
                 cx, cy, hx, hy = scenes.TABLE_REGIONS[t.scene][local]
                 assert (cx, cy) == pytest.approx(region.centre, abs=1e-9)
                 assert (hx, hy) == pytest.approx(region.half_size, abs=1e-9)
+
+
+def test_object_goal_region_is_the_basket_contain_region():
+    """LIBERO-Object's goal region, basket_1_contain_region, is a region of the basket's own (it
+    moves with the basket; In needs no contact), our site of LIBERO's size."""
+    m = scenes.standalone_model("living_room_floor")
+    for t in tasks.tasks_of_suite("object"):
+        (term,) = _bddl(t).goal
+        assert term[0] == "in" and term[2] == "basket_1_contain_region"
+        region = _bddl(t).regions[term[2]]
+        assert (region.target, region.ranges) == ("basket_1", ())
+    r = scenes.regions("living_room_floor")["basket_1_contain_region"]
+    assert r.parent is None and r.joint is None
+    sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, r.site)
+    assert m.body(m.site_bodyid[sid]).name == "basket_1"
+    np.testing.assert_allclose(m.site_size[sid], objects.BASKET_REGION_HALF)
+
+
+def test_object_workspace_is_the_floor_at_the_robot_base():
+    """LIBERO-Object's problem is LIBERO's floor workspace (offset z -0.035 m, the robot on the
+    ground without a mount), every task's seven objects on floor regions, the basket first among
+    the regions; our scene holds the union of the suite's objects, eleven."""
+    union = set()
+    for b in ls.load_suite("libero_object"):
+        assert b.problem == "libero_floor_manipulation"
+        assert ls.workspace(b) == ("floor", (0.0, 0.0, -0.035))
+        assert len(b.objects) == 7 and "basket_1" in b.objects
+        union |= set(b.objects)
+        for obj, (pred, region) in _placements(b).items():
+            assert pred == "on" and b.regions[region].target == "floor"
+    assert union == {n for _, n in scenes.FREE_OBJECTS["living_room_floor"]}
 
 
 @pytest.mark.parametrize("task", tasks.TASKS, ids=lambda t: f"{t.id}")
@@ -503,6 +546,10 @@ def test_libero_initial_states_of_registered_tasks(task):
         np.testing.assert_allclose(quat, np.broadcast_to(quat[0], quat.shape), atol=1e-9,
                                    err_msg=obj)
     opened = {p[1] for p in b.init if p[0] == "open"}
+    if scenes.CABINET not in b.fixtures:  # LIBERO-Object: the floor and free objects only
+        assert lay.fixture_joints.stop == lay.fixture_joints.start and not opened
+        assert np.abs(s[:, lay.arm] - robot.HOME_QPOS).max() < ROBOT_HOME_SPREAD
+        return
     # The cabinet's joints come first among the fixtures' (it is the first fixture after the
     # table), top, middle, bottom; LIBERO's slides open negatively.
     assert list(b.fixtures)[1] == scenes.CABINET

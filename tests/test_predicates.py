@@ -218,3 +218,43 @@ def test_success_jitted_on_mjx(mjx_goal_scene):
     d.qpos[:] = np.asarray(layouts.initial_qpos(m, 18, jax.random.key(0)))
     dx = forward(mx, mjx.put_data(m, d))
     assert not np.asarray(jax.vmap(lambda i: goals.success(table, dx, i))(ids)).any()
+
+
+def _basket_state(item, offset, basket_yaw=0.0, lift=0.0):
+    """living_room_floor with the basket at the table's centre (turned by basket_yaw) and `item`
+    standing on its floor `offset` (x, y) m from its centre, raised by `lift`."""
+    floor = TOP + 2 * objects.BASKET_BASE_HALF_Z - 2 * SINK
+    pos = (offset[0], offset[1], floor + lift)
+    yaw = (np.cos(basket_yaw / 2), 0.0, 0.0, np.sin(basket_yaw / 2))
+    return _state_posed("living_room_floor", {"basket_1": ((0.0, 0.0, TOP - SINK), yaw),
+                                              item: (pos, (1, 0, 0, 0))})
+
+
+@pytest.mark.parametrize("item, offset, basket_yaw, lift, want", [
+    ("milk_1", (0.0, 0.0), 0.0, 0.0, True),  # standing on the basket's floor
+    ("alphabet_soup_1", (0.03, -0.03), 0.0, 0.0, True),
+    ("milk_1", (0.0, 0.0), 0.0, 0.2, False),  # held 20 cm above it
+    ("butter_1", (0.15, 0.0), 0.0, -2 * objects.BASKET_BASE_HALF_Z, False),  # beside it
+    # LIBERO's |R size| box: a basket turned 0.3 rad shrinks the region's x half to 4 cm
+    ("ketchup_1", (0.05, 0.0), 0.0, 0.0, True),
+    ("ketchup_1", (0.05, 0.0), 0.3, 0.0, False),
+])
+def test_in_basket_contain_region(item, offset, basket_yaw, lift, want):
+    m, d = _basket_state(item, offset, basket_yaw, lift)
+    region = "basket_1_contain_region"
+    kind, a, sid, ssize, parent = _region_term(m, "living_room_floor", ("in", item, region))
+    assert kind == P.KIND_INDEX["in_region"] and parent == -1
+    assert bool(P.in_region(P.from_mujoco(d), a, sid, ssize)) == want
+
+
+def test_object_task_success_on_constructed_states():
+    """Only the task whose item is in the basket is solved; the basket's contents of another
+    task's item do not count."""
+    scene = "living_room_floor"
+    table = goals.goal_table(scenes.standalone_model(scene))
+    ids = [t.id for t in tasks.tasks_of_scene(scene)]
+    for item in ("milk_1", "ketchup_1"):
+        _, d = _basket_state(item, (0.0, 0.0))
+        s = P.from_mujoco(d)
+        got = [tasks.get(i).goal[0][1] for i in ids if bool(goals.success_from_state(table, s, i))]
+        assert got == [item]

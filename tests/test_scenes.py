@@ -59,7 +59,11 @@ def test_objects_settle_on_initial_layout(task):
     assert np.abs(d.qvel).max() < 0.05
 
 
-@pytest.mark.parametrize("scene", scenes.SCENES)
+CABINET_SCENES = [s for s in scenes.SCENES
+                  if any(f == scenes.CABINET for _, f, _, _ in scenes.FIXTURES[s])]
+
+
+@pytest.mark.parametrize("scene", CABINET_SCENES)
 def test_object_state_rows(scene):
     m = scenes.standalone_model(scene)
     d = mujoco.MjData(m)
@@ -87,6 +91,30 @@ def test_object_state_rows(scene):
     assert s[row, 0] == pytest.approx(d.xpos[cab][0] - 0.12, abs=1e-6)
 
 
+def test_object_state_rows_of_the_floor_scene():
+    """living_room_floor: the basket and the ten items, in FREE_OBJECTS' order, items in shared
+    shape categories; a task's parked objects read as padding rows."""
+    scene = "living_room_floor"
+    m = scenes.standalone_model(scene)
+    d = mujoco.MjData(m)
+    task = tasks.tasks_of_suite("object")[0]
+    d.qpos[:] = np.asarray(layouts.initial_qpos(m, task.id, jax.random.key(0)))
+    mujoco.mj_forward(m, d)
+    slots = scenes.object_slots(scene)
+    assert [b for b, _, _ in slots] == [n for _, n in scenes.FREE_OBJECTS[scene]]
+    cats = dict((b, c) for b, _, c in slots)
+    assert (cats["basket_1"], cats["alphabet_soup_1"], cats["ketchup_1"], cats["milk_1"],
+            cats["cream_cheese_1"]) == ("basket", "can", "bottle_small", "other", "cream_cheese")
+    full = np.asarray(scenes.object_state(m, d, scene))
+    present = np.asarray(layouts.presence(scene, task.id))
+    s = np.asarray(scenes.object_state(m, d, scene, present))
+    mask = np.asarray(embodiment.object_mask(s))
+    assert mask.sum() == 7 and np.asarray(embodiment.object_mask(full)).sum() == len(slots)
+    parked = [i for i, (b, _, _) in enumerate(slots) if dict(task.layout)[b] == ("park",)]
+    assert len(parked) == 4 and not mask[parked].any() and np.all(s[parked] == 0)
+    np.testing.assert_array_equal(s[mask], full[mask])
+
+
 def _slots(model):
     return len(collision_driver.make_condim(model))
 
@@ -107,14 +135,48 @@ def test_contact_budget(scene):
     # every contact is an explicit pair: nothing collides through contype / conaffinity
     assert all(ip >= 0 for _, _, ip in collision_driver.geom_pairs(m))
     names = {tuple(sorted(p)) for p in world.collision_pairs(m)}
-    for pad in scenes.PAD_GEOMS:
-        for wall in scenes.fragments(scene)["akita_black_bowl_1"].roles["walls"]:
-            assert tuple(sorted((pad, wall))) in names
+    for pad in scenes.PAD_GEOMS:  # the pads touch every free object and the table
+        for _, obj in scenes.FREE_OBJECTS[scene]:
+            for g in scenes.fragments(scene)[obj].roles["touch"]:
+                assert tuple(sorted((pad, g))) in names
         assert tuple(sorted((pad, f"{scenes.TABLE}_top"))) in names
     if scene == "kitchen_goal":  # the pads operate the drawers and the knob
         for level in scenes.DRAWERS:
             assert tuple(sorted((scenes.PAD_GEOMS[0], f"{scenes.CABINET}_{level}_handle"))) in names
         assert tuple(sorted((scenes.PAD_GEOMS[1], f"{scenes.STOVE}_knob_fin"))) in names
+
+
+def _check_pinched_item_in_basket(m, d, world, robot, task):
+    """living_room_floor's busiest state: the last task's item (the orange-juice carton) pinched
+    by the pads as it stands on the basket's floor, the other objects where the task put them."""
+    from freqfm_jax.sim import controller
+
+    d.qpos[:] = np.asarray(layouts.initial_qpos(m, task.id, jax.random.key(0)))
+    mujoco.mj_forward(m, d)
+    basket = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "basket_1")].copy()
+    floor_top = basket[2] + 2 * objects.BASKET_BASE_HALF_Z - 0.0005
+    grasp_z = 0.07  # plans.CARTON_GRASP_Z
+    home = np.asarray(robot.HOME_QPOS, np.float32)
+    _, rot, _, _ = controller.forward_kinematics(home)
+    tcp = np.array([basket[0], basket[1], floor_top + grasp_z], np.float32)
+    idx = world.robot_indices("living_room_floor")
+    d.qpos[idx.arm_qpos] = np.asarray(controller.solve_ik(home, tcp, rot))
+    half = objects.GROCERIES["orange_juice"][1][1]
+    d.qpos[idx.finger_qpos] = (half - 0.002, -half + 0.002)  # pads 2 mm into the carton
+    mujoco.mj_forward(m, d)
+    pl, pr = (d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g)]
+              for g in scenes.PAD_GEOMS)
+    mid = (pl + pr) / 2
+    a = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "orange_juice_1_free")]
+    d.qpos[a:a + 7] = (mid[0], mid[1], floor_top, 1, 0, 0, 0)
+    mujoco.mj_forward(m, d)
+    touching = {tuple(sorted(g)) for g, dist in zip(d.contact.geom[:d.ncon],
+                                                     d.contact.dist[:d.ncon]) if dist < 0}
+    box = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "orange_juice_1_box")
+    floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "basket_1_base")
+    assert sum(box in t for t in touching) >= 3  # both pads and the basket's floor
+    assert tuple(sorted((box, floor))) in touching
+    assert not _culled_touching_pairs(m, d)
 
 
 def _culled_touching_pairs(m, d):
@@ -151,6 +213,9 @@ def test_pair_budget_keeps_touching_pairs(scene):
             mujoco.mj_step(m, d)
         assert d.ncon > 0
         assert not _culled_touching_pairs(m, d), task.name
+    if "akita_black_bowl_1" not in scenes.fragments(scene):
+        _check_pinched_item_in_basket(m, d, world, robot, task)
+        return
     # the pads pinching the +y wall of bowl_1 (what the scripted expert grasps), mocked by moving
     # the bowl onto the closed pads: its wall centred between them
     d.qpos[:] = world.home_qpos(m)

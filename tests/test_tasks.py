@@ -20,6 +20,9 @@ SPATIAL = [
     "pick up the black bowl next to the plate and place it on the plate",
     "pick up the black bowl on the wooden cabinet and place it on the plate",
 ]
+OBJECT = [f"pick up the {x} and place it in the basket" for x in (
+    "alphabet soup", "cream cheese", "salad dressing", "bbq sauce", "ketchup", "tomato sauce",
+    "butter", "milk", "chocolate pudding", "orange juice")]
 GOAL = [
     "open the middle drawer of the cabinet",
     "put the bowl on the stove",
@@ -37,14 +40,19 @@ GOAL = [
 def test_instructions_exact_and_registry():
     assert [t.instruction for t in tasks.tasks_of_suite("spatial")] == SPATIAL
     assert [t.instruction for t in tasks.tasks_of_suite("goal")] == GOAL
-    assert [tasks.instruction(i) for i in range(20)] == SPATIAL + GOAL
-    assert [t.id for t in tasks.TASKS] == list(range(20))
+    assert [t.instruction for t in tasks.tasks_of_suite("object")] == OBJECT
+    # ids never move: Object was added after Spatial and Goal
+    assert [tasks.instruction(i) for i in range(30)] == SPATIAL + GOAL + OBJECT
+    assert [t.id for t in tasks.TASKS] == list(range(30))
+    assert tasks.SUITES == ("spatial", "object", "goal")  # LIBERO's order
     assert {t.max_steps for t in tasks.tasks_of_suite("spatial")} == {220}
+    assert {t.max_steps for t in tasks.tasks_of_suite("object")} == {280}
     assert {t.max_steps for t in tasks.tasks_of_suite("goal")} == {300}
     assert all(t.goal == (("on", "akita_black_bowl_1", "plate_1"),)
                for t in tasks.tasks_of_suite("spatial"))
+    assert {t.scene for t in tasks.tasks_of_suite("object")} == {"living_room_floor"}
     with pytest.raises(ValueError, match="task_id"):
-        tasks.get(20)
+        tasks.get(30)
     with pytest.raises(ValueError, match="suite"):
         tasks.tasks_of_suite("libero_99")
 
@@ -89,7 +97,11 @@ def test_noise_bounded_and_jittable(scene):
             sup = lay["support"][row, j]
             bound = lay["noise"][row, j] + (lay["noise"][row, sup] if sup >= 0 else 0.0)
             assert np.abs(dev).max() <= bound + 1e-6
-            assert np.abs(dev).max() > 0.3 * bound  # the noise is actually applied
+            if lay["present"][row, j]:
+                assert np.abs(dev).max() > 0.3 * bound  # the noise is actually applied
+            else:  # parked: still, unturned
+                assert bound == 0.0 and lay["yaw_noise"][row, j] == 0.0
+                np.testing.assert_array_equal(q[:, a + 3:a + 7], [[1, 0, 0, 0]] * len(q))
             np.testing.assert_allclose(q[:, a + 2], lay["pos"][row, j, 2], atol=1e-6)
         # same key, same state
         q2 = np.asarray(sample(jnp.full((64,), t.id), keys))
@@ -152,6 +164,30 @@ def test_stacked_and_fixture_placements():
         layouts.initial_qpos(m, 12, jax.random.key(0))
 
 
+def test_object_tasks_park_what_libero_leaves_out():
+    """Each Object task places the basket and six items (unturned basket, turned items) and parks
+    the scene's four others at their spots, whose object-state rows read as padding."""
+    scene = "living_room_floor"
+    m = scenes.standalone_model(scene)
+    names = [n for _, n in scenes.FREE_OBJECTS[scene]]
+    for t in tasks.tasks_of_suite("object"):
+        layout = dict(t.layout)
+        parked = [n for n in names if layout[n] == ("park",)]
+        assert len(parked) == 4 and layout["basket_1"] == ("table",) + tasks.OBJECT_BIN
+        q = np.asarray(layouts.initial_qpos(m, t.id, jax.random.key(t.id)))
+        p = _free_positions(m, q, scene)
+        for n in parked:
+            x, y = scenes.world_xy(scenes.PARKING[scene][n])
+            np.testing.assert_allclose(p[n][:2], (x, y), atol=1e-6)
+            # out of the arm's reach (0.855 m from the shoulder at the base's height)
+            assert np.hypot(x - physics.ROBOT_BASE_POS[0], y) > 1.0
+        a = m.jnt_qposadr[scenes._id(m, 3, "basket_1_free")]
+        np.testing.assert_allclose(q[a + 3:a + 7], (1, 0, 0, 0))
+        present = np.asarray(layouts.presence(scene, t.id))
+        np.testing.assert_array_equal(present[:len(names)], [n not in parked for n in names])
+        assert not present[len(names):].any()
+
+
 def test_goal_table_shapes():
     for scene in scenes.SCENES:
         m = scenes.standalone_model(scene)
@@ -162,8 +198,9 @@ def test_goal_table_shapes():
 
 
 def test_select_tasks_by_suite_id_and_bddl_name():
-    assert tasks.select_tasks() == list(range(20))
+    assert tasks.select_tasks() == list(range(10)) + list(range(20, 30)) + list(range(10, 20))
     assert tasks.select_tasks(["goal"]) == list(range(10, 20))
+    assert tasks.select_tasks(["object"]) == list(range(20, 30))
     name = tasks.get(12).name
     assert tasks.select_tasks(tasks=[name, "3", 7]) == [12, 3, 7]
     assert tasks.select_tasks(["goal"], tasks=[name, "3"]) == [12]  # suites filter the tasks
@@ -171,8 +208,8 @@ def test_select_tasks_by_suite_id_and_bddl_name():
         tasks.select_tasks(["long"])
     with pytest.raises(ValueError, match="unknown task 'pick_up_the_moon'"):
         tasks.select_tasks(tasks=["pick_up_the_moon"])
-    with pytest.raises(ValueError, match=r"task_id must be in \[0, 20\), got 20"):
-        tasks.select_tasks(tasks=["20"])
+    with pytest.raises(ValueError, match=r"task_id must be in \[0, 30\), got 30"):
+        tasks.select_tasks(tasks=["30"])
 
 
 @pytest.mark.parametrize("ids, episodes, split, error", [

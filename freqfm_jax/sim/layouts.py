@@ -140,7 +140,8 @@ def presence(scene: str, task_id):
     """[MAX_OBJECTS] float32, 1 for the object-state rows of the objects `task_id` places (and of
     the fixtures' joints), 0 for the objects it parks (and for padding). Jittable in task_id."""
     n_free = len(scenes.FREE_OBJECTS[scene])
-    rows = np.ones((len(tasks.tasks_of_scene(scene)), embodiment.MAX_OBJECTS), np.float32)
+    rows = np.zeros((len(tasks.tasks_of_scene(scene)), embodiment.MAX_OBJECTS), np.float32)
+    rows[:, :len(scenes.object_slots(scene))] = 1.0
     rows[:, :n_free] = LAYOUTS[scene]["present"]
     return jnp.asarray(rows)[_local_index(scene, task_id)]
 
