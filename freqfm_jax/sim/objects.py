@@ -90,11 +90,12 @@ RACK_INNER = RACK_HALF - 2 * RACK_WALL  # 0.05: slot half width
 # round, so no grasp yaw), boxes and cartons are solid boxes (pinched across their y side, the
 # grasp turning with them). Sizes are the HOPE toy groceries' (cm: soup can 6.6 x 8.3, bottles
 # 4-5 wide and 14-17 tall, butter 10 x 5 x 3, cartons 7 x 7 x 19), the cartons narrowed to 6 cm
-# so that the 8 cm finger opening keeps 1 cm each side (docs/decisions.md, "LIBERO-Object").
+# and the cans to 5.6 cm, so that the 8 cm finger opening clears them by 1 cm a side and a can's
+# capsule keeps a 2.4 cm straight side to pinch (docs/decisions.md, "LIBERO-Object").
 # kind -> ("upright", radius, height, mass) or ("box", half extents, mass).
 GROCERIES = {
-    "alphabet_soup": ("upright", 0.033, 0.083, 0.15),
-    "tomato_sauce": ("upright", 0.033, 0.080, 0.15),
+    "alphabet_soup": ("upright", 0.028, 0.083, 0.15),
+    "tomato_sauce": ("upright", 0.028, 0.080, 0.15),
     "salad_dressing": ("upright", 0.024, 0.170, 0.15),
     "bbq_sauce": ("upright", 0.024, 0.160, 0.15),
     "ketchup": ("upright", 0.022, 0.140, 0.12),

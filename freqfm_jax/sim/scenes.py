@@ -170,8 +170,10 @@ def _pairs(scene):
         bk = f["basket_1"].roles
         for _, n in FREE_OBJECTS[scene][1:]:
             r = f[n].roles
-            pairs += [(r["support"], bk["floor"])] + [(r.get("body", r["support"]), w)
-                                                       for w in bk["walls"]]
+            side = r.get("body", r["support"])
+            pairs += [(r["support"], bk["floor"])] + [(side, w) for w in bk["walls"]]
+            if side != r["support"]:  # a can or bottle knocked over lies on its capsule
+                pairs += [(side, table_top), (side, bk["floor"])]
         return tuple(pairs)
     cab = f[CABINET].roles
     top_drawer = cab["drawers"]["top"]

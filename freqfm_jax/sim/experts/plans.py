@@ -155,6 +155,9 @@ PAD_LOW_Z = 0.016
 # default 1.5 cm still carries that much speed into the descent, landing a pad on the top.
 OBJECT_APPROACH_CLEARANCE = 0.04
 OBJECT_APPROACH_TOL = 0.005
+# The descent's speed (action units: 0.25 = 12.5 mm per step): at the default 0.35 the arm
+# strayed up to 1.2 cm sideways while it came down, and a pad landed on a can's top.
+OBJECT_DESCENT_SPEED = 0.25
 
 
 def _object_phases(task):
@@ -175,7 +178,8 @@ def _object_phases(task):
     # round, so the hand keeps its yaw.
     return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1",
                       (0.0, 0.0, OBJECT_RELEASE_DZ), OBJECT_CARRY_Z, align=shape == "box",
-                      approach=approach, approach_tol=OBJECT_APPROACH_TOL)
+                      approach=approach, approach_tol=OBJECT_APPROACH_TOL,
+                      descent_speed=OBJECT_DESCENT_SPEED)
 
 
 def task_phases(task_id: int) -> list:

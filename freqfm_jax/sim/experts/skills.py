@@ -55,20 +55,20 @@ class Phase:
 
 # --- skills (phase lists) ------------------------------------------------------------------
 def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5, held=None,
-         pitch=0.0, align=False, approach_tol=0.015):
+         pitch=0.0, align=False, approach_tol=0.015, descent_speed=0.35):
     """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z).
 
     `held`: the body that is carried (default `obj`); `obj` may then be a part of it (a geom) that
     the approach and the grasp aim at. `pitch`: the hand's pitch in every phase (Phase.pitch).
     `align`: the hand turns with the held body's yaw and grasp_offset is in its frame (YAW_OBJECT),
     and keeps the grasp's yaw while lifting (YAW_GRASP). `approach_tol`: how close to the point
-    above the grasp the hand gets before it descends."""
+    above the grasp the hand gets before it descends, and `descent_speed` how fast."""
     held = held or obj
     gx, gy, gz = grasp_offset
     yaw = {"held": held, "align": YAW_OBJECT if align else YAW_FIXED}
     out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), pitch=pitch, speed=0.8,
                  tol=approach_tol, group=group, **yaw),
-           Phase(REACH, obj, offset=(gx, gy, gz), pitch=pitch, speed=0.35, tol=0.005,
+           Phase(REACH, obj, offset=(gx, gy, gz), pitch=pitch, speed=descent_speed, tol=0.005,
                  timeout=40, group=group, **yaw),
            Phase(GRASP, obj, offset=(gx, gy, gz), grip=1.0, pitch=pitch, speed=0.2, tol=1.0,
                  hold=7, group=group, **yaw)]
@@ -94,13 +94,14 @@ def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6, 
 
 
 def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_speed=0.5,
-               grasp_at=None, pitch=0.0, align=False, approach=0.08, approach_tol=0.015):
+               grasp_at=None, pitch=0.0, align=False, approach=0.08, approach_tol=0.015,
+               descent_speed=0.35):
     """pick + place; `grasp_at`: a part of `obj` (a geom reference) the grasp aims at, with
     grasp_offset relative to it; `pitch`: the hand's pitch throughout; `align`: the grasp follows
-    the object's yaw (pick); `approach`, `approach_tol`: where the descent starts (pick)."""
+    the object's yaw (pick); `approach`, `approach_tol`, `descent_speed`: the descent (pick)."""
     return (pick(grasp_at or obj, grasp_offset, lift_z=carry_z, lift_speed=lift_speed,
                  held=obj, pitch=pitch, align=align, approach=approach,
-                 approach_tol=approach_tol)
+                 approach_tol=approach_tol, descent_speed=descent_speed)
             + place(obj, dest, offset, carry_z, carry_speed=carry_speed, pitch=pitch, align=align))
 
 
