@@ -2,7 +2,7 @@
 
     python eval.py --checkpoint runs/libero_freqfm/export [--suites spatial,goal] [--episodes 50]
         [--guidance stb --lambda0 1 --beta 1] [--split test] [--sweep] [--videos 2] [--out DIR]
-        [--nodeterministic]
+        [--nodeterministic] [--init_states libero]
 
 DIR may be an export bundle or a train workdir holding export/. Prints the markdown table and
 writes results.json / results.md (+ videos/*.gif) to --out. Protocol: freqfm_jax/evaluation/rollout.py.
@@ -32,6 +32,9 @@ _SWEEP = flags.DEFINE_bool("sweep", False, "select lambda0 then beta on the vali
 _VIDEOS = flags.DEFINE_integer("videos", 0, "render the first episode of this many tasks to GIF")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", None, "override the registry's max steps")
 _OUT = flags.DEFINE_string("out", None, "directory for results.json / results.md / videos")
+_INIT_STATES = flags.DEFINE_enum(
+    "init_states", "registry", ["registry", "libero"], "initial states: the registry's seeded "
+    "layouts of --split, or LIBERO's own 50 per task (sim/libero_states.py; --episodes <= 50)")
 _DETERMINISTIC = flags.DEFINE_bool(
     "deterministic", True, "compile with XLA:GPU's deterministic ops, so that reruns give the "
     "same episodes (--nodeterministic: XLA's defaults; no effect on a CPU)")
@@ -52,7 +55,8 @@ def main(argv):
         suites=_SUITES.value or None, tasks=_TASKS.value or None, episodes=_EPISODES.value,
         guidance=_GUIDANCE.value, lambda0=_LAMBDA0.value, beta=_BETA.value,
         num_steps=_NUM_STEPS.value, split=_SPLIT.value, do_sweep=_SWEEP.value,
-        videos=_VIDEOS.value, max_steps=_MAX_STEPS.value, deterministic=_DETERMINISTIC.value)
+        videos=_VIDEOS.value, max_steps=_MAX_STEPS.value, deterministic=_DETERMINISTIC.value,
+        init_states=_INIT_STATES.value)
     try:  # a bad flag is one line, as absl reports its own
         pipeline.check_request(_CHECKPOINT.value, **request)
     except ValueError as e:

@@ -1,9 +1,15 @@
 """Scripted-expert success rate per task (before filtering), batched on device, one program a scene.
 
-    python bench/experts.py [--seeds 16] [--opt ls_iterations=2 ...]
+    python bench/experts.py [--seeds 16] [--opt ls_iterations=2 ...] [--init_states libero]
+    python bench/experts.py --eval [--seeds 50] [--init_states libero] [--out DIR]
 
 For each failed episode the expert's phase at the end says which skill stage it stalled in.
 `--opt NAME=VALUE` replaces a MuJoCo solver option of physics.py, as in bench/env.py.
+`--init_states libero` starts episode b of a task from LIBERO's own initial state b
+(sim/libero_states.py; --seeds <= 50) instead of demo seed b's layout (the seed still keys the
+expert's noise). `--eval` runs the evaluation protocol instead of the demonstrations' (wait
+steps, a stop at the first success; the test seeds; evaluation/pipeline.run_expert), the
+experts' ceiling a policy's evaluation on the same states is read against.
 """
 import argparse
 import collections
@@ -19,14 +25,20 @@ import numpy as np
 
 from bench import common
 from freqfm_jax.sim import env as env_lib
-from freqfm_jax.sim import experts, tasks
+from freqfm_jax.sim import experts, libero_states, tasks
 from freqfm_jax.sim import rollout
 
 
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, default=16)
+    p.add_argument("--init_states", choices=libero_states.SOURCES, default="registry")
+    p.add_argument("--eval", action="store_true", help="the evaluation protocol (test seeds)")
+    p.add_argument("--out", default=None, help="--eval: write results.json / results.md here")
     args, options = common.parse_env_args(p)
+    libero_states.check_episodes(args.init_states, args.seeds)
+    if args.eval:
+        return evaluate(args, options)
     rows = []
     for scene in args.scenes:
         runner = rollout.Runner(env_lib.Env(scene, physics_options=options))
@@ -35,8 +47,11 @@ def main():
         task_ids = np.repeat([t.id for t in ts], args.seeds)
         seeds = np.concatenate([tasks.seeds(t.id, "demo", args.seeds) for t in ts])
         max_steps = max(t.max_steps for t in ts)
+        qpos = (libero_states.episode_qpos(env.task_ids, args.seeds)
+                if args.init_states == "libero" else None)
         t0 = time.perf_counter()
-        demos = jax.device_get(experts.rollout_demos(runner, task_ids, seeds, max_steps))
+        demos = jax.device_get(experts.rollout_demos(runner, task_ids, seeds, max_steps,
+                                                     init_qpos=qpos))
         wall = time.perf_counter() - t0
         for t in ts:
             sel = task_ids == t.id
@@ -47,11 +62,33 @@ def main():
                          dict(stalls) or "-"])
         print(f"{scene}: {len(task_ids)} episodes x {max_steps} steps in {wall:.1f} s "
               f"(compile included)", flush=True)
-    common.print_table(f"scripted experts, {args.seeds} demo seeds per task"
+    states = "" if args.init_states == "registry" else ", LIBERO's initial states"
+    common.print_table(f"scripted experts, {args.seeds} demo seeds per task{states}"
                        f"{common.options_label(options)}, "
                        f"{common.device_name()}",
                        ["task", "suite", "instruction", "success", "mean length",
                         "final phase of failures"], rows)
+
+
+def evaluate(args, options):
+    """--eval: pipeline.run_expert on the test split of --scenes' tasks."""
+    from freqfm_jax.evaluation import pipeline
+
+    if options:
+        raise SystemExit("--opt is for the demonstration protocol; --eval runs physics.py's")
+    ids = [t.id for s in args.scenes for t in tasks.tasks_of_scene(s)]
+    t0 = time.perf_counter()
+    result = pipeline.run_expert(ids, args.seeds, "test", out=args.out,
+                                 log=lambda m: print(m, flush=True),
+                                 init_states=args.init_states)
+    rows = [[r["task_id"], r["suite"], r["instruction"][:58],
+             f"{r['successes']}/{r['episodes']}", f"{r['mean_success_length']:.0f}"
+             if r["successes"] else "-"] for r in result["summary"]["tasks"]]
+    for suite, r in result["summary"]["suites"].items():
+        rows.append(["", suite, "(suite)", f"{r['successes']}/{r['episodes']}", ""])
+    common.print_table(f"scripted experts, evaluation protocol, {result['title']}, "
+                       f"{time.perf_counter() - t0:.0f} s, {common.device_name()}",
+                       ["task", "suite", "instruction", "success", "mean success length"], rows)
 
 
 if __name__ == "__main__":

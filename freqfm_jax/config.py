@@ -21,6 +21,7 @@ from freqfm_jax import flow
 from freqfm_jax import sampling
 from freqfm_jax import spectrum
 from freqfm_jax.model import action_expert
+from freqfm_jax.sim import libero_states
 from freqfm_jax.sim import tasks as tasks_lib
 
 # The named variants: each fixes the three FreqFM stages (flow.coords / source / objective) and
@@ -183,6 +184,11 @@ def default_config() -> ml_collections.ConfigDict:
     # After training and export: the test evaluation of the exported bundle on eval.suites /
     # eval.tasks (as eval.py), written to workdir/eval/results.{md,json}. 0: skip.
     c.eval.final_episodes = 50  # test initial states per task (<= 250)
+    # The initial states of the test evaluations (the final one, eval.py's, the paper tables'):
+    # "registry", the test seeds' layouts (sim/layouts.py), or "libero", LIBERO's own 50 fixed
+    # states of each task mapped onto our scenes (sim/libero_states.py; final_episodes <= 50).
+    # Training's evaluations and the validation sweep keep the registry's validation states.
+    c.eval.init_states = "registry"
 
     return c
 
@@ -381,6 +387,10 @@ def _validate_eval(cfg) -> None:
               "train.export=True or eval.final_episodes=0")
     _one_of(cfg, "eval.split", tasks_lib.SPLITS)
     _one_of(cfg, "eval.guidance", ("",) + sampling.GUIDANCES)
+    _one_of(cfg, "eval.init_states", libero_states.SOURCES)
+    if e.init_states == "libero" and e.final_episodes > libero_states.NUM_INIT_STATES:
+        _fail("eval.final_episodes", f"LIBERO ships {libero_states.NUM_INIT_STATES} initial "
+              f"states per task (eval.init_states='libero'), got {e.final_episodes}")
     if int(e.max_steps) < 0:
         _fail("eval.max_steps", f"must be >= 0 (0: the registry's), got {e.max_steps}")
 

@@ -32,7 +32,8 @@ def run(cfg, log=loop.progress_write) -> dict:
                                  split="test", guidance=cfg.eval.guidance or None,
                                  max_steps=int(cfg.eval.max_steps) or None,
                                  out=os.path.join(result["workdir"], "eval"), log=log,
-                                 deterministic=cfg.eval.deterministic)
+                                 deterministic=cfg.eval.deterministic,
+                                 init_states=cfg.eval.init_states)
             result["eval"] = final["summary"]["overall"]
             result["eval_report"] = final["paths"]
     return result

@@ -86,14 +86,18 @@ def _summary(success, jerks, length):
                                     else float("nan"))}
 
 
-def episode_outcomes(rollouts, jerks=None, dt: float = physics.CONTROL_DT) -> dict:
+def episode_outcomes(rollouts, jerks=None, dt: float = physics.CONTROL_DT,
+                     init_states: str = "registry") -> dict:
     """Per-episode columns {"task_id", "seed", "success" (0/1), "length", "jerk_joint",
-    "jerk_action"}, lists in episode order: what pairs two evaluations on identical initial
-    states after the fact (evaluation/paired.py). Columns, not rows, so 1000 episodes stay a few
-    kB of JSON; jerks (episode_jerks; nan -> None when written) kept to 4 significant digits.
-    Results written before the action jerk have one column "jerk", the joints'."""
+    "jerk_action"}, lists in episode order, and "init_states", one string for all of them
+    (where the initial states came from: "registry", the seeds' layouts, or "libero", LIBERO's
+    own, its episode b of a task starting from LIBERO's state b): what pairs two evaluations on
+    identical initial states after the fact (evaluation/paired.py). Columns, not rows, so 1000
+    episodes stay a few kB of JSON; jerks (episode_jerks; nan -> None when written) kept to 4
+    significant digits. Results written before the action jerk have one column "jerk", the
+    joints'; before "init_states", their states are the registry's."""
     jerks = episode_jerks(rollouts, dt) if jerks is None else jerks
-    return {"task_id": [int(t) for t in np.asarray(rollouts.task_id)],
+    return {"init_states": init_states, "task_id": [int(t) for t in np.asarray(rollouts.task_id)],
             "seed": [int(s) for s in np.asarray(rollouts.seed)],
             "success": [int(bool(x)) for x in np.asarray(rollouts.success)],
             "length": [int(x) for x in np.asarray(rollouts.length)],

@@ -67,6 +67,10 @@ def pair(episodes_a: dict, episodes_b: dict):
     """Per-episode columns of two evaluations -> (task_id [N], success_a [N], success_b [N]) in
     a's order, matched on (task id, seed). Refuses (PairingError) evaluations whose initial states
     differ, naming the first episode of either that the other lacks."""
+    source_a, source_b = (e.get("init_states", "registry") for e in (episodes_a, episodes_b))
+    if source_a != source_b:  # the same (task, seed) starts elsewhere under the other source
+        raise PairingError(f"initial states differ: a starts from the {source_a!r} states, b "
+                           f"from the {source_b!r} states")
     keys_a, keys_b = _keys(episodes_a), _keys(episodes_b)
     for keys, name in ((keys_a, "a"), (keys_b, "b")):
         if len(set(keys)) != len(keys):

@@ -15,14 +15,16 @@ from freqfm_jax.evaluation import report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.sim import experts
+from freqfm_jax.sim import libero_states
 from freqfm_jax.sim import tasks as tasks_lib
 
 
 
 def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every,
-                   deterministic=True):
+                   deterministic=True, init_states="registry"):
     """Checks the overrides (None: the bundle's) before the bundle is even read."""
     rollout_lib.check_deterministic(deterministic)
+    libero_states.check_source(init_states)
     sampling_lib.Guidance().replace(kind=guidance, lambda0=lambda0, beta=beta,
                                     num_steps=num_steps)
     if max_steps is not None and int(max_steps) < 1:
@@ -35,12 +37,14 @@ def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan
 
 def check_request(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0=None,
                   beta=None, num_steps=None, split="test", do_sweep=False, videos=0,
-                  max_steps=None, replan_every=rollout_lib.REPLAN_EVERY, deterministic=True):
+                  max_steps=None, replan_every=rollout_lib.REPLAN_EVERY, deterministic=True,
+                  init_states="registry"):
     """run's checks, without JAX: -> (the bundle dir, the task ids); ValueError otherwise."""
     task_ids = tasks_lib.select_tasks(suites, tasks)
     tasks_lib.check_selection(task_ids, episodes, split)
     check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every,
-                   deterministic)
+                   deterministic, init_states)
+    libero_states.check_episodes(init_states, episodes)
     if do_sweep and guidance not in (None, "stb"):
         raise ValueError(f"--sweep selects STB-CFG's lambda0 then beta; guidance must be 'stb', "
                          f"got {guidance!r}")
@@ -50,21 +54,23 @@ def check_request(checkpoint, suites=None, tasks=None, episodes=50, guidance=Non
 def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lambda0=None,
                     beta=None, num_steps=None, max_steps=None, videos=0, model_state=None,
                     replan_every=rollout_lib.REPLAN_EVERY, envs=None, log=None,
-                    deterministic=True):
+                    deterministic=True, init_states="registry"):
     """-> (summary (metrics.summarize), Rollouts). guidance, lambda0, beta, num_steps: None keeps
     the bundle's. model_state: weights other than the bundle's (training's current EMA), traced,
-    so repeated calls reuse the compiled rollout. deterministic: rollout.compiler_options'."""
+    so repeated calls reuse the compiled rollout. deterministic: rollout.compiler_options'.
+    init_states: rollout.evaluate's ("registry" or "libero")."""
     spec = policy.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
     agent = agents_lib.policy_agent(policy, spec, replan_every, model_state=model_state)
     rollouts = rollout_lib.evaluate(lambda env: agent, task_ids, episodes, split, max_steps,
                                     videos=videos, envs=envs, log=log,
-                                    deterministic=deterministic)
+                                    deterministic=deterministic, init_states=init_states)
     return metrics.summarize(rollouts), rollouts
 
 
 def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lambda0, beta,
                         num_steps, max_steps, videos, replan_every, envs, out, log, t0,
-                        result=None, sweep_grids=None, deterministic=True) -> dict:
+                        result=None, sweep_grids=None, deterministic=True,
+                        init_states="registry") -> dict:
     """One test-style evaluation of a loaded policy -> its result dict (summary, settings,
     episodes, title; "sampler" for guided kinds: metrics.sampler_diagnostics), written to `out`
     as JSON + markdown (+ GIFs) when given. result: entries to keep (a sweep)."""
@@ -75,17 +81,19 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
                 "lambda0": spec.lambda0, "beta": spec.beta, "num_steps": spec.num_steps,
                 "max_steps": max_steps, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
                 "replan_every": int(replan_every), "deterministic": bool(deterministic),
+                "init_states": init_states,
                 # the grids the validation sweep chose lambda0 and beta from (None: given)
                 "sweep": sweep_grids}
     summary, rollouts = evaluate_policy(
         policy, task_ids, episodes, split, spec.kind, spec.lambda0, spec.beta, spec.num_steps,
         max_steps, videos, replan_every=replan_every, envs=envs, log=log,
-        deterministic=deterministic)
+        deterministic=deterministic, init_states=init_states)
     settings["wall_s"] = time.perf_counter() - t0
     result.update(summary=summary, settings=settings,
-                  episodes=metrics.episode_outcomes(rollouts),
+                  episodes=metrics.episode_outcomes(rollouts, init_states=init_states),
                   title=f"{policy.config.variant} ({spec.kind}, lambda0={spec.lambda0:g}, "
-                        f"beta={spec.beta:g}), {split}, {episodes} episodes per task")
+                        f"beta={spec.beta:g}), {_states_label(split, init_states)}, {episodes} "
+                        f"episodes per task")
     sampler = metrics.sampler_diagnostics(rollouts, policy.sampler_stats.radius_sq)
     if sampler is not None:
         result["sampler"] = sampler
@@ -100,17 +108,23 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
     return result
 
 
+def _states_label(split, init_states):
+    return split if init_states == "registry" else f"LIBERO's initial states ({split} seeds)"
+
+
 def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0=None, beta=None,
         num_steps=None, split="test", do_sweep=False, videos=0, out=None, max_steps=None,
         replan_every=rollout_lib.REPLAN_EVERY, lambda0s=sweep_lib.DEFAULT_LAMBDA0S,
-        betas=sweep_lib.DEFAULT_BETAS, log=print, deterministic=True) -> dict:
+        betas=sweep_lib.DEFAULT_BETAS, log=print, deterministic=True,
+        init_states="registry") -> dict:
     """Everything is checked before JAX compiles anything. Returns the result dict (summary,
     settings, optional sweep, sampler diagnostics of guided kinds, paths) and writes it to `out`
     as JSON + markdown (+ GIFs). deterministic: compile with XLA's deterministic options
-    (rollout.compiler_options)."""
+    (rollout.compiler_options). init_states: the test evaluation's initial states, "registry"
+    or "libero" (rollout.evaluate); a sweep selects on the validation split's registry states."""
     bundle, task_ids = check_request(checkpoint, suites, tasks, episodes, guidance, lambda0,
                                      beta, num_steps, split, do_sweep, videos, max_steps,
-                                     replan_every, deterministic)
+                                     replan_every, deterministic, init_states)
     t0 = time.perf_counter()
     policy = policy_lib.load(bundle)
     log(f"[eval] loaded {bundle} (variant {policy.config.variant})")
@@ -126,12 +140,12 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
              if do_sweep else None)
     return _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lambda0, beta,
                                num_steps, max_steps, videos, replan_every, envs, out, log, t0,
-                               result, grids, deterministic)
+                               result, grids, deterministic, init_states)
 
 
 def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split="test",
              max_steps=None, replan_every=rollout_lib.REPLAN_EVERY, log=print,
-             deterministic=True) -> list:
+             deterministic=True, init_states="registry") -> list:
     """run() at several guidance settings of one bundle: points [(guidance, lambda0, beta,
     out)], each written to its `out` as run() writes it (a result per point, in order, so a
     killed grid keeps its finished points). All points are checked first; the bundle is loaded
@@ -141,9 +155,11 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
         raise ValueError("run_grid needs at least one (guidance, lambda0, beta, out) point")
     bundle, task_ids = check_request(checkpoint, tasks=tasks, episodes=episodes,
                                      num_steps=num_steps, split=split, max_steps=max_steps,
-                                     replan_every=replan_every, deterministic=deterministic)
+                                     replan_every=replan_every, deterministic=deterministic,
+                                     init_states=init_states)
     for g, lam, beta, out in points:
-        check_settings(g, lam, beta, num_steps, max_steps, 0, replan_every, deterministic)
+        check_settings(g, lam, beta, num_steps, max_steps, 0, replan_every, deterministic,
+                       init_states)
         if not out:
             raise ValueError(f"point ({g}, {lam}, {beta}) has no output directory")
     policy = policy_lib.load(bundle)
@@ -155,30 +171,35 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
         results.append(_evaluate_and_write(policy, bundle, task_ids, episodes, split, g, lam,
                                            beta, num_steps, max_steps, 0, replan_every, envs,
                                            out, log, time.perf_counter(),
-                                           deterministic=deterministic))
+                                           deterministic=deterministic,
+                                           init_states=init_states))
     return results
 
 
 def run_expert(tasks, episodes=50, split="test", max_steps=None, out=None, envs=None,
-               log=print, deterministic=True) -> dict:
+               log=print, deterministic=True, init_states="registry") -> dict:
     """The scripted experts (sim.experts.expert_agent) on the evaluation protocol and initial
     states that policies see: a floor of the jerk (and a ceiling of success). Returns and
-    writes the result dict as run() does (settings name agent "expert")."""
+    writes the result dict as run() does (settings name agent "expert"). init_states:
+    "registry" or "libero" (rollout.evaluate)."""
     task_ids = tasks_lib.select_tasks(None, tasks)
     tasks_lib.check_selection(task_ids, episodes, split)
+    libero_states.check_episodes(init_states, episodes)
     if max_steps is not None and int(max_steps) < 1:
         raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
     deterministic = rollout_lib.check_deterministic(deterministic)
     t0 = time.perf_counter()
     rollouts = rollout_lib.evaluate(experts.expert_agent, task_ids, episodes, split, max_steps,
-                                    envs=envs, log=log, deterministic=deterministic)
+                                    envs=envs, log=log, deterministic=deterministic,
+                                    init_states=init_states)
     settings = {"agent": "expert", "split": split, "episodes_per_task": int(episodes),
                 "task_ids": task_ids, "max_steps": max_steps, "deterministic": deterministic,
-                "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
+                "init_states": init_states, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
                 "wall_s": time.perf_counter() - t0}
     result = {"summary": metrics.summarize(rollouts), "settings": settings,
-              "episodes": metrics.episode_outcomes(rollouts),
-              "title": f"scripted expert, {split}, {episodes} episodes per task"}
+              "episodes": metrics.episode_outcomes(rollouts, init_states=init_states),
+              "title": f"scripted expert, {_states_label(split, init_states)}, {episodes} "
+                       f"episodes per task"}
     if out:
         result["paths"] = report.write(out, result)
     return result

@@ -7,7 +7,9 @@ Protocol (openpi's LIBERO example, examples/libero/main.py), run by the episode 
 demonstrations use too (freqfm_jax.sim.rollout):
   - episode b of task k starts at the fixed evaluation initial state of seed s = tasks.seeds(k,
     split, n)[b], reset with `jax.random.key(s)` exactly as demonstrations are; the agent's keys
-    come from that key too, so a run is reproducible;
+    come from that key too, so a run is reproducible. With init_states="libero" it starts at
+    LIBERO's own initial state b of the task instead (sim/libero_states.py, b < 50; the reset
+    takes the precomputed qpos as a traced array), the agent's keys still from seed s;
   - the first NUM_WAIT_STEPS control steps apply the no-op action with the gripper open
     (NOOP_ACTION) while objects settle; the agent is not consulted and its carry does not advance;
   - the horizon counts the wait steps, as openpi's `while t < max_steps + num_steps_wait`: an
@@ -43,6 +45,7 @@ import numpy as np
 from freqfm_jax import embodiment
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import libero_states
 from freqfm_jax.sim import rollout as sim_rollout
 from freqfm_jax.sim import tasks as tasks_lib
 
@@ -159,10 +162,12 @@ def episode_limits(task_ids, max_steps, num_wait: int) -> np.ndarray:
 
 def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=None,
                   num_wait: int = NUM_WAIT_STEPS, video: tuple = (), log=None,
-                  deterministic: bool = True) -> Rollouts:
+                  deterministic: bool = True, init_qpos=None) -> Rollouts:
     """task_ids, seeds [B] (tasks of runner's scene) -> Rollouts. max_steps: override the
     registry's per-task max steps (short CPU tests); video: indices into B whose qpos is
-    recorded; deterministic: compile the reset and the rollout with DETERMINISTIC_OPTIONS."""
+    recorded; deterministic: compile the reset and the rollout with DETERMINISTIC_OPTIONS;
+    init_qpos: [B, nq] initial states to reset to instead of the seeds' layouts (the seeds
+    still key the agents)."""
     log = log or (lambda *_: None)
     env = runner.env
     task_ids = runner.check_tasks(task_ids)
@@ -174,6 +179,13 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
     horizon = int(limits.max())
     video = tuple(int(v) for v in video)
     ids = jnp.asarray(task_ids)
+    if init_qpos is not None:
+        init_qpos = np.asarray(init_qpos, np.float32)
+        if init_qpos.shape != (len(task_ids), env.model.nq):
+            raise ValueError(f"init_qpos must be [{len(task_ids)}, {env.model.nq}] (episodes, "
+                             f"nq of scene {env.scene!r}), got {init_qpos.shape}")
+        init_qpos = jnp.asarray(init_qpos)
+    reset, first = (runner.reset, None) if init_qpos is None else (runner.reset_to, init_qpos)
     t0 = time.perf_counter()
     log(f"[eval] {env.scene}: reset {len(task_ids)} episodes")
     rngs, limits = sim_rollout.episode_keys(seeds), jnp.asarray(limits)
@@ -182,11 +194,12 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
     # same function are different executables (and persistent-cache entries).
     options_key = tuple(sorted(options.items()))
     compiled_key = (fn, len(task_ids), options_key)
-    reset_key = (runner.reset, len(task_ids), options_key)
+    reset_key = (reset, len(task_ids), options_key)
+    reset_args = (rngs if first is None else first, ids)
 
     def compile_reset():
         if reset_key not in runner.executables:
-            runner.executables[reset_key] = runner.reset.lower(rngs, ids).compile(
+            runner.executables[reset_key] = reset.lower(*reset_args).compile(
                 compiler_options=options or None)
         return runner.executables[reset_key]
     if compiled_key not in runner.executables:
@@ -194,7 +207,7 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
         # The rollout compiles from the reset's output shapes in a thread while the reset compiles
         # and runs here: both compiles are XLA work outside the GIL, and the reset's (seconds)
         # then no longer adds to the scene's critical path.
-        abstract = jax.eval_shape(runner.reset, rngs, ids)
+        abstract = jax.eval_shape(reset, *reset_args)
         split = {}  # where the compile's seconds go: Python tracing + lowering vs XLA
 
         def build():
@@ -209,14 +222,14 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
         with concurrent.futures.ThreadPoolExecutor(1) as pool:
             job = pool.submit(build)
             t = time.perf_counter()
-            states = jax.block_until_ready(compile_reset()(rngs, ids))
+            states = jax.block_until_ready(compile_reset()(*reset_args))
             split["reset"] = time.perf_counter() - t
             runner.executables[compiled_key] = job.result()
         detail = (f": waited {split['wait']:.1f} s to trace, trace + lower {split['lower']:.1f} s, "
                   f"XLA compile {split['compile']:.1f} s "
                   f"(persistent cache hits included), reset {split['reset']:.1f} s alongside")
     else:
-        states, detail = compile_reset()(rngs, ids), ""
+        states, detail = compile_reset()(*reset_args), ""
     compiled = runner.executables[compiled_key]
     args = (agent.params, states, ids, rngs, limits)
     log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s{detail})")
@@ -279,14 +292,17 @@ def default_scene_workers(num_scenes: int) -> int:
 def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps=None,
              num_wait: int = NUM_WAIT_STEPS, videos: int = 0, envs: Optional[EnvCache] = None,
              log=None, scene_workers: Optional[int] = None,
-             deterministic: bool = True) -> Rollouts:
+             deterministic: bool = True, init_states: str = "registry") -> Rollouts:
     """Evaluate `make_agent(env) -> Agent` on `episodes` fixed initial states of each task in
     `task_ids` (split "test" or "validation"), one program per scene, `scene_workers` scenes at
     once in threads (default_scene_workers). videos: record qpos of the first episode of the
     first `videos` tasks. deterministic: compile with DETERMINISTIC_OPTIONS (see
-    compiler_options)."""
+    compiler_options). init_states: "registry" (the split's seeded layouts) or "libero"
+    (LIBERO's own states, sim/libero_states.py; episodes <= 50; the split's seeds key the
+    agents)."""
     ids = tasks_lib.check_selection(task_ids, episodes, split)
     check_deterministic(deterministic)
+    libero_states.check_episodes(init_states, episodes)
     if int(videos) < 0:
         raise ValueError(f"videos must be >= 0, got {videos}")
     envs = envs or EnvCache()
@@ -300,19 +316,21 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         n_video = min(videos_left, len(scene_ids))
         videos_left -= n_video
         video = tuple(i * episodes for i in range(n_video))
-        jobs.append((scene, tids, seeds, video))
+        qpos = (libero_states.episode_qpos(scene_ids, episodes) if init_states == "libero"
+                else None)  # mapped and validated on the host before anything compiles
+        jobs.append((scene, tids, seeds, video, qpos))
     workers = default_scene_workers(len(jobs)) if scene_workers is None else int(scene_workers)
     if workers < 1:
         raise ValueError(f"scene_workers must be >= 1, got {workers}")
 
     def run(job):  # the env is built in the scene's thread too (seconds of model compile)
-        scene, tids, seeds, video = job
+        scene, tids, seeds, video, qpos = job
         t = time.perf_counter()
         runner = envs.runner(scene)
         if log and time.perf_counter() - t > 0.5:
             log(f"[eval] {scene}: env built in {time.perf_counter() - t:.1f} s")
         return rollout_scene(runner, make_agent(runner.env), tids, seeds, max_steps, num_wait,
-                             video, log, deterministic)
+                             video, log, deterministic, qpos)
     if workers == 1 or len(jobs) == 1:
         return concatenate([run(job) for job in jobs])
     with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:

@@ -86,7 +86,9 @@ class Run:
         self.main_guidance = cfg.sampling.guidance
         guidances = [self.main_guidance] + (list(JERK_GUIDANCES) if variant == METHOD else [])
         self.guidances = tuple(dict.fromkeys(guidances))
-        self.selection = selection  # task_ids, episodes, split, max_steps, deterministic
+        # task_ids, episodes, split, max_steps, deterministic (and init_states unless the
+        # registry's)
+        self.selection = selection
         self.trained_by = None  # an earlier Run whose training is identical (make_plan)
         from freqfm_jax.train import checkpoint as ckpt_lib
 
@@ -224,6 +226,7 @@ def make_plan(args):
     sweep, study = _grids(args)
     from freqfm_jax.evaluation import pipeline
     from freqfm_jax.evaluation import rollout as rollout_lib
+    from freqfm_jax.sim import libero_states
     from freqfm_jax.sim import tasks as tasks_lib
 
     out = os.path.abspath(args.out)
@@ -238,6 +241,7 @@ def make_plan(args):
             tasks = _list(args.tasks) if args.tasks is not None else list(cfg.eval.tasks)
             task_ids = tasks_lib.select_tasks(suites or None, tasks or None)
             tasks_lib.check_selection(task_ids, args.episodes, args.split)
+            libero_states.check_episodes(cfg.eval.init_states, args.episodes)
             pipeline.check_settings(cfg.sampling.guidance, cfg.sampling.lambda0,
                                     cfg.sampling.beta, cfg.sampling.num_steps,
                                     cfg.eval.max_steps or None, 0, rollout_lib.REPLAN_EVERY)
@@ -249,6 +253,8 @@ def make_plan(args):
         sel = {"task_ids": task_ids, "episodes_per_task": args.episodes,
                "split": args.split, "max_steps": int(cfg.eval.max_steps) or None,
                "deterministic": bool(cfg.eval.deterministic)}
+        if cfg.eval.init_states != "registry":  # absent: the registry's, as before the option
+            sel["init_states"] = cfg.eval.init_states
         if selection is not None and sel != selection:
             raise UsageError(f"the evaluation selection differs between runs ({sel} vs "
                              f"{selection}); give --tasks / --suites explicitly")
@@ -299,12 +305,14 @@ def _share_training(runs, build):
 
 
 def suite_of(task_id):
+    from freqfm_jax.sim import libero_states
     from freqfm_jax.sim import tasks as tasks_lib
 
     return tasks_lib.get(task_id).suite
 
 
 def suite_order(suite):
+    from freqfm_jax.sim import libero_states
     from freqfm_jax.sim import tasks as tasks_lib
 
     return tasks_lib.SUITES.index(suite)

@@ -93,6 +93,7 @@ def evaluate_run(run, guidance, log):
     pipeline.run(run.dir, tasks=sel["task_ids"], episodes=sel["episodes_per_task"],
                  guidance=guidance, num_steps=int(s.num_steps), split=sel["split"],
                  max_steps=sel["max_steps"], deterministic=sel["deterministic"], out=out,
+                 init_states=sel.get("init_states", "registry"),
                  log=lambda m: log(f"{run.name} [{guidance}] {m}"), **scales)
     return _record(out, wanted, read_json(saved))  # as written (nan -> None), as read back
 
@@ -126,7 +127,8 @@ def evaluate_study(run, log):
                           episodes=sel["episodes_per_task"], num_steps=int(s.num_steps),
                           split=sel["split"], max_steps=sel["max_steps"],
                           log=lambda m: log(f"{run.name} [study] {m}"),
-                          deterministic=sel["deterministic"])
+                          deterministic=sel["deterministic"],
+                          init_states=sel.get("init_states", "registry"))
     records = []
     for p, out in zip(points, outs):
         wanted = run.study_settings(p)
@@ -153,7 +155,8 @@ def expert_floor(selection, out, log, evaluate=True):
         pipeline.run_expert(selection["task_ids"], selection["episodes_per_task"],
                             selection["split"], selection["max_steps"], directory,
                             log=lambda m: log(f"expert {m}"),
-                            deterministic=selection["deterministic"])
+                            deterministic=selection["deterministic"],
+                            init_states=selection.get("init_states", "registry"))
         result = _saved(directory, wanted)
     if result is None:
         return None

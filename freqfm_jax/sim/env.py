@@ -131,6 +131,13 @@ class Env:
         else:
             qpos = jnp.asarray(layouts.initial_qpos(self.model, task_id, rng, self.scene),
                                jnp.float32)
+        return self.reset_to(qpos, task_id)
+
+    def reset_to(self, qpos, task_id) -> State:
+        """qpos [nq] (traced: a precomputed initial state, e.g. sim/libero_states.py's), task_id
+        [] int -> State at rest there, the servos holding its arm and finger joints."""
+        task_id = jnp.asarray(task_id, jnp.int32)
+        qpos = jnp.asarray(qpos, jnp.float32)
         arm_q = qpos[self.indices.arm_qpos]
         ctrl = jnp.asarray(self._home_ctrl).at[self.indices.arm_actuators].set(arm_q)
         ctrl = ctrl.at[self.indices.finger_actuators].set(qpos[self.indices.finger_qpos])

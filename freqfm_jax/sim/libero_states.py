@@ -46,6 +46,7 @@ from freqfm_jax.sim import (controller, goals, layouts, libero_source, predicate
                             tasks, world)
 
 SOURCES = ("registry", "libero")  # eval.init_states: the seeded layouts, or LIBERO's own
+NUM_INIT_STATES = libero_source.NUM_INIT_STATES  # LIBERO's states per task
 # LIBERO's object categories (mesh assets) -> our primitive categories (objects.CATEGORIES).
 CATEGORY = {"akita_black_bowl": "bowl", "plate": "plate", "glazed_rim_porcelain_ramekin": "ramekin",
             "cookies": "cookie_box", "cream_cheese": "cream_cheese", "wine_bottle": "wine_bottle"}
@@ -79,11 +80,9 @@ def check_source(init_states) -> str:
 
 def check_episodes(init_states, episodes: int) -> None:
     """LIBERO ships NUM_INIT_STATES states per task: more episodes cannot start from them."""
-    if check_source(init_states) == "libero" and not 1 <= int(episodes) <= (
-            libero_source.NUM_INIT_STATES):
-        raise ValueError(f"init_states 'libero' holds {libero_source.NUM_INIT_STATES} initial "
-                         f"states per task; episodes per task must be in [1, "
-                         f"{libero_source.NUM_INIT_STATES}], got {episodes}")
+    if check_source(init_states) == "libero" and not 1 <= int(episodes) <= NUM_INIT_STATES:
+        raise ValueError(f"init_states 'libero' holds {NUM_INIT_STATES} initial states per task; "
+                         f"episodes per task must be in [1, {NUM_INIT_STATES}], got {episodes}")
 
 
 def _yaw(quat):

@@ -186,7 +186,7 @@ def _steps_loop(env, agent, horizon, protocol, record):
 
 class Runner:
     """One scene's env with its compiled programs, owned by the caller and kept as long as it is
-    used: the batched reset, the episode programs (one per agent key, horizon, protocol and
+    used: the batched resets (from keys, or to given qpos), the episode programs (one per agent key, horizon, protocol and
     record; `record` must hash by value, e.g. a function or a frozen dataclass, for reuse) and
     `executables`, programs compiled ahead of time ({(program, batch, compile options):
     compiled}; the caller's keys)."""
@@ -194,6 +194,8 @@ class Runner:
     def __init__(self, env):
         self.env = env
         self.reset = jax.jit(batching.map_envs(env.reset))  # (keys [B], task_ids [B]) -> State [B]
+        # (qpos [B, nq], task_ids [B]) -> State [B]: precomputed initial states (traced)
+        self.reset_to = jax.jit(batching.map_envs(env.reset_to))
         self.executables = {}
         self._programs = {}
 

@@ -35,11 +35,13 @@ def record(step: rollout.Step) -> tuple:
 
 
 def rollout_demos(runner: rollout.Runner, task_ids, seeds, max_steps: int,
-                  expert: Expert = None) -> Demos:
+                  expert: Expert = None, init_qpos=None) -> Demos:
     """Run the scripted experts of runner's scene: task_ids [B], seeds [B] (from tasks.seeds(...,
     "demo", ...)). Episode b starts at layouts.initial_qpos(model, task_ids[b], key(seeds[b])) -
     the same initial state an evaluation with that seed sees - and the expert's noise comes from
-    that key too. `expert`: an Expert of runner.env to reuse across calls (built if None)."""
+    that key too. `expert`: an Expert of runner.env to reuse across calls (built if None).
+    init_qpos: [B, nq] initial states to start from instead (e.g. sim/libero_states.py's); the
+    seeds still key the expert."""
     task_ids = runner.check_tasks(task_ids)
     seeds = np.asarray(seeds)
     if task_ids.shape != seeds.shape or task_ids.ndim != 1:
@@ -49,7 +51,14 @@ def rollout_demos(runner: rollout.Runner, task_ids, seeds, max_steps: int,
         raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
     agent = (expert or Expert(runner.env)).agent()
     keys, ids = rollout.episode_keys(seeds), jnp.asarray(task_ids)
-    states = runner.reset(keys, ids)
+    if init_qpos is None:
+        states = runner.reset(keys, ids)
+    else:
+        init_qpos = np.asarray(init_qpos, np.float32)
+        if init_qpos.shape != (len(task_ids), runner.env.model.nq):
+            raise ValueError(f"init_qpos must be [{len(task_ids)}, {runner.env.model.nq}], got "
+                             f"{init_qpos.shape}")
+        states = runner.reset_to(jnp.asarray(init_qpos), ids)
     fn = runner.program(agent, max_steps, PROTOCOL, record)
     _, (obs, action, success, done, phase, qpos, joint_target) = fn(agent.params, states, ids,
                                                                      keys)
