@@ -20,6 +20,7 @@ from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.observation import Observation
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import experts
+from freqfm_jax.sim import libero_states
 from freqfm_jax.sim import rollout as sim_rollout
 from freqfm_jax.sim import tasks
 from freqfm_jax.sim.agent import Agent
@@ -398,6 +399,27 @@ def test_expert_succeeds_through_the_same_path(envs, tmp_path):
     assert "sampler" not in res and res["settings"]["agent"] == "expert"
     with open(tmp_path / "results.json") as f:
         assert json.load(f)["episodes"] == eps
+
+
+@pytest.mark.slow
+def test_expert_on_libero_initial_states(envs, tmp_path):
+    # The program of the test above (same agent, batch and horizon: only the reset to the
+    # precomputed qpos compiles), started from LIBERO's states 0 and 1 of tasks 0 and 4.
+    res = pipeline.run_expert(["0", "4"], episodes=2, max_steps=SHORT, out=str(tmp_path),
+                              envs=envs, log=lambda m: None, init_states="libero")
+    eps = res["episodes"]
+    assert res["settings"]["init_states"] == eps["init_states"] == "libero"
+    assert "LIBERO's initial states" in res["title"]
+    assert eps["task_id"] == [0, 0, 4, 4]
+    assert np.mean(eps["success"]) >= 0.5, eps["success"]
+    runner = envs.runner("kitchen_table")
+    qpos = libero_states.episode_qpos([0, 4], 2)
+    reset = [v for k, v in runner.executables.items() if k[0] is runner.reset_to]
+    assert len(reset) == 1  # the traced qpos table: one reset program, whatever the rows
+    states = reset[0](jnp.asarray(qpos), jnp.asarray([0, 0, 4, 4], jnp.int32))
+    np.testing.assert_array_equal(np.asarray(states.data.qpos), qpos)
+    with open(tmp_path / "results.json") as f:
+        assert json.load(f)["settings"]["init_states"] == "libero"
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,243 @@
+"""LIBERO's own initial states mapped onto our scenes (sim/libero_states.py): names, supports,
+joint signs, validation and its failure modes, and the option's checks before anything compiles.
+
+Needs hf-libero (tests/test_libero_source.py says how). Host-side mujoco only, besides the one
+small jitted goal check of libero_states.
+"""
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from freqfm_jax import config as config_lib
+from freqfm_jax.evaluation import paired, pipeline
+from freqfm_jax.evaluation import rollout as rollout_lib
+from freqfm_jax.sim import libero_source as ls
+from freqfm_jax.sim import libero_states as lst
+from freqfm_jax.sim import objects, physics, predicates, scenes, tasks, world
+
+CLEAR = 1e-3  # m, a resting contact's give after the settle steps
+
+
+def _adr(model, name):
+    return int(model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)])
+
+
+def _settled(task_id, row):
+    """MjData after the validation's settle steps from `row`, the robot held."""
+    t = tasks.get(task_id)
+    model = world.build_model(t.scene)
+    data = mujoco.MjData(model)
+    ri = world.robot_indices(t.scene)
+    data.qpos[:] = row
+    data.ctrl[:] = world.home_ctrl(model)
+    data.ctrl[ri.arm_actuators] = row[ri.arm_qpos]
+    for _ in range(lst.SETTLE_STEPS):
+        mujoco.mj_step(model, data)
+    return model, data
+
+
+def _body(model, data, name):
+    return data.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)]
+
+
+def test_every_registered_task_maps_into_validated_rows():
+    for t in tasks.TASKS:
+        table = lst.qpos_table(t.id)
+        model = world.build_model(t.scene)
+        assert table.shape == (ls.NUM_INIT_STATES, model.nq) and np.all(np.isfinite(table))
+        assert not table.flags.writeable
+        # the robot starts at our home pose, exactly as the registry's states
+        others = np.setdiff1d(np.arange(model.nq), _object_columns(model, t.scene))
+        np.testing.assert_array_equal(table[:, others], np.broadcast_to(
+            world.home_qpos(model)[others], (len(table), len(others))))
+        for _, name in scenes.FREE_OBJECTS[t.scene]:  # LIBERO's objects start unturned
+            a = _adr(model, f"{name}_free")
+            np.testing.assert_allclose(table[:, a + 3:a + 7], [[1.0, 0, 0, 0]] * len(table),
+                                       atol=1e-12, err_msg=f"{t.id} {name}")
+
+
+def _object_columns(model, scene):
+    cols = [a + k for _, n in scenes.FREE_OBJECTS[scene] for a in [_adr(model, f"{n}_free")]
+            for k in range(7)]
+    return cols + [_adr(model, j) for j in ("wooden_cabinet_1_top_level",
+                                            "wooden_cabinet_1_middle_level",
+                                            "wooden_cabinet_1_bottom_level", "flat_stove_1_knob")]
+
+
+@pytest.mark.parametrize("task_id", [0, 10])
+def test_objects_are_matched_by_name_not_by_position(task_id):
+    """Both suites order their objects otherwise than LIBERO's files: each of our free joints
+    gets the LIBERO object of its own name, at LIBERO's offset from its region's centre."""
+    t = tasks.get(task_id)
+    bddl, rows, lay = lst.libero_rows(task_id)
+    ours = [n for _, n in scenes.FREE_OBJECTS[t.scene]]
+    assert ours != list(bddl.objects) and set(ours) == set(bddl.objects)
+    model = world.build_model(t.scene)
+    table = lst.qpos_table(task_id)
+    layout = dict(t.layout)
+    for name in ours:
+        region = bddl.regions[lst._placements(bddl)[name][1]]
+        a = _adr(model, f"{name}_free")
+        np.testing.assert_allclose(
+            table[:, a:a + 2] - scenes.world_xy(layout[name][1:3]),
+            rows[:, lay.objects[name]][:, :2] - region.centre, atol=1e-9, err_msg=name)
+
+
+def test_table_objects_stand_where_libero_puts_them_up_to_our_moved_points():
+    """Task 0: LIBERO's xy in our world frame, the bowl between plate and ramekin 3 cm further
+    from the plate (REGION_DEVIATIONS), the others on LIBERO's centres."""
+    model = world.build_model("kitchen_table")
+    bddl, rows, lay = lst.libero_rows(0)
+    table = lst.qpos_table(0)
+    shift = {"akita_black_bowl_1": (-0.03, 0.0), "akita_black_bowl_2": (-0.02, -0.01),
+             "plate_1": (0.0, 0.0), "glazed_rim_porcelain_ramekin_1": (-0.01, 0.0),
+             "cookies_1": (0.0, 0.0)}
+    for name, d in shift.items():
+        a = _adr(model, f"{name}_free")
+        np.testing.assert_allclose(table[:, a:a + 2] - rows[:, lay.objects[name]][:, :2],
+                                   np.broadcast_to(d, (50, 2)), atol=1e-9, err_msg=name)
+        # z from our support, never LIBERO's mesh origin (0.97 m)
+        np.testing.assert_allclose(table[:, a + 2], physics.TABLE_HEIGHT + 0.002)
+
+
+# (task, object, support, the support's top above the table or None for an object support)
+STACKS = [
+    (3, "akita_black_bowl_1", "cookies_1", None),
+    (5, "akita_black_bowl_1", "glazed_rim_porcelain_ramekin_1", None),
+    (9, "akita_black_bowl_1", "wooden_cabinet_1", objects.CABINET_HEIGHT),
+    (7, "akita_black_bowl_1", "flat_stove_1", 2 * objects.BURNER_HALF[2]),
+    (4, "akita_black_bowl_1", "wooden_cabinet_1_top",
+     objects.DRAWER_LEVELS["top"] + 2 * objects.DRAWER_FLOOR_HALF_Z),
+    (4, "akita_black_bowl_2", "wooden_cabinet_1", objects.CABINET_HEIGHT),
+]
+
+
+@pytest.mark.parametrize("task_id,name,support,top", STACKS, ids=lambda x: str(x))
+def test_stacked_objects_rest_on_their_supports(task_id, name, support, top):
+    """After settling, the object's bottom face lies on its support's top and its centre over
+    the support (an object, the cabinet top, the burner, the opened top drawer's floor)."""
+    t = tasks.get(task_id)
+    cats = {n: c for c, n in scenes.FREE_OBJECTS[t.scene]}
+    for row in lst.qpos_table(task_id)[::7]:
+        model, data = _settled(task_id, row)
+        p, s = _body(model, data, name), _body(model, data, support)
+        if top is None:  # a free object: its top face
+            (hx, hy), height = objects.FOOTPRINT[cats[support]]
+            top_z = s[2] + height
+        else:
+            hx, hy = (objects.DRAWER_INNER if support.endswith("_top") else
+                      objects.CABINET_HALF if support == scenes.CABINET else
+                      objects.BURNER_HALF[:2])
+            top_z = physics.TABLE_HEIGHT + top
+            if support == scenes.STOVE:
+                s = s + [objects.BURNER_OFFSET_X, 0, 0]
+        assert abs(p[2] - top_z) < CLEAR, (name, p[2], top_z)
+        assert abs(p[0] - s[0]) < hx and abs(p[1] - s[1]) < hy, (name, p, s)
+        if support.endswith("_top"):  # wholly inside the drawer
+            bowl = objects.BOWL_HALF
+            assert abs(p[0] - s[0]) + bowl < hx and abs(p[1] - s[1]) + bowl < hy
+
+
+def test_drawer_and_knob_signs():
+    """LIBERO's slides open negatively, ours positively; the knob turns on positively in both
+    (LIBERO's FlatStove: on from 0.5, off below 0, range [-0.005, 2.1] as ours)."""
+    assert lst.FIXTURE_JOINTS["wooden_cabinet"][1] == -1.0
+    assert lst.FIXTURE_JOINTS["flat_stove"][1] == 1.0
+    assert objects.KNOB_RANGE == (-0.005, 2.1) and predicates.KNOB_ON_Q == 0.5
+    model = world.build_model("kitchen_table")
+    bddl, rows, lay = lst.libero_rows(4)  # (Open wooden_cabinet_1_top_region)
+    table = lst.qpos_table(4)
+    top = table[:, _adr(model, "wooden_cabinet_1_top_level")]
+    np.testing.assert_allclose(top, -rows[:, lay.fixture_joints][:, 0])
+    assert np.all((top >= predicates.DRAWER_OPEN_Q) & (top <= objects.DRAWER_RANGE[1]))
+    for j in ("wooden_cabinet_1_middle_level", "wooden_cabinet_1_bottom_level",
+              "flat_stove_1_knob"):
+        np.testing.assert_array_equal(table[:, _adr(model, j)], 0.0)
+    for t in tasks.TASKS:  # no other task starts a drawer open or the stove on
+        if t.id != 4:
+            _, rows, lay = lst.libero_rows(t.id)
+            np.testing.assert_array_equal(rows[:, lay.fixture_joints], 0.0)
+
+
+def test_libero_spreads_are_wider_than_ours_and_unturned():
+    """The figures docs/decisions.md reads: LIBERO's table objects spread about 3 cm (4 cm the
+    cream cheese) over the 50 states, against our 2 cm noise box; no yaw at all."""
+    for t in (tasks.get(0), tasks.get(10)):
+        s = lst.summary(t.id)
+        for _, name in scenes.FREE_OBJECTS[t.scene]:
+            spread = max(s[name]["spread_xy"])
+            assert s[name]["yaw_spread"] == 0.0
+            assert 2 * tasks.NOISE < spread <= 0.04 + 1e-9, (name, spread)
+        assert s["arm_spread"] < 0.1
+
+
+# --- failure modes -----------------------------------------------------------------------------
+
+def _with_extra_object(monkeypatch, task_id):
+    bddl, rows, lay = lst.libero_rows(task_id)
+    extra = dataclasses.replace(bddl, objects={**bddl.objects, "ketchup_1": "ketchup"})
+    monkeypatch.setattr(lst, "libero_rows", lambda i: (extra, rows, lay))
+
+
+def test_an_object_we_lack_is_named(monkeypatch):
+    _with_extra_object(monkeypatch, 10)
+    with pytest.raises(ValueError, match=r"task 10 \(open_the_middle_drawer_of_the_cabinet\): "
+                       r"LIBERO's object 'ketchup_1' \(ketchup\) has no counterpart"):
+        lst.map_rows(10)
+
+
+def test_validation_names_the_row_and_what_is_wrong():
+    model = world.build_model("kitchen_goal")
+    table = np.array(lst.qpos_table(18)[:2])  # put the bowl on the plate
+    bowl, plate = _adr(model, "akita_black_bowl_1_free"), _adr(model, "plate_1_free")
+    overlap = table.copy()
+    overlap[1, bowl:bowl + 2] = overlap[1, plate:plate + 2]
+    with pytest.raises(ValueError, match=r"initial state 1 starts with .*mm into"):
+        lst.check_rows(18, overlap)
+    solved = overlap.copy()  # the same bowl resting on the plate: the goal holds already
+    solved[1, bowl + 2] = physics.TABLE_HEIGHT + 2 * objects.PLATE_HALF_Z + 0.002
+    with pytest.raises(ValueError, match="the goal (already holds in|holds after) initial "
+                       "state 1"):
+        lst.check_rows(18, solved)
+    dropped = table.copy()
+    dropped[0, bowl + 2] += 0.05
+    with pytest.raises(ValueError, match=r"'akita_black_bowl_1' moves .* mm in the 50 settling "
+                       r"steps of initial state 0"):
+        lst.check_rows(18, dropped)
+
+
+def test_bad_init_states_fail_before_anything_compiles():
+    with pytest.raises(ValueError, match=r"init_states must be one of \('registry', 'libero'\)"):
+        rollout_lib.evaluate(None, [0], 1, init_states="libero_90")
+    with pytest.raises(ValueError, match=r"episodes per task must be in \[1, 50\], got 51"):
+        rollout_lib.evaluate(None, [0], 51, init_states="libero")
+    with pytest.raises(ValueError, match="init_states must be one of"):
+        pipeline.check_settings(None, None, None, None, None, 0, 5, True, "LIBERO")
+    with pytest.raises(ValueError, match="got 60"):
+        pipeline.run_expert([0], episodes=60, init_states="libero")
+    with pytest.raises(ValueError, match="eval.init_states"):
+        config_lib.load("configs/libero.py", overrides=["eval.init_states=seeded"])
+    cfg = config_lib.load("configs/libero.py", overrides=["eval.init_states=libero",
+                                                          "eval.final_episodes=50"])
+    assert cfg.eval.init_states == "libero"
+    assert config_lib.load("configs/libero.py").eval.init_states == "registry"
+
+
+def test_pairing_refuses_evaluations_from_other_initial_states():
+    a = {"task_id": [0], "seed": [20000], "success": [1]}
+    b = dict(a, init_states="libero")
+    assert paired.pair(a, dict(a, init_states="registry"))[0].tolist() == [0]
+    with pytest.raises(paired.PairingError, match="'registry' states, b from the 'libero'"):
+        paired.pair(a, b)
+
+
+def test_episode_qpos_is_each_tasks_first_rows_in_order():
+    rows = lst.episode_qpos([0, 4], 3)
+    np.testing.assert_array_equal(rows, np.concatenate(
+        [lst.qpos_table(0)[:3], lst.qpos_table(4)[:3]]).astype(np.float32))
+    with pytest.raises(ValueError, match="span scenes"):
+        lst.episode_qpos([0, 10], 1)
+    assert math.isclose(lst.MESH_YAW["cream_cheese"], math.pi)
