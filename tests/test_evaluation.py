@@ -243,7 +243,7 @@ def test_summary_rows(counter_rollouts):
 
 def test_report_writes_per_episode_outcomes(counter_rollouts, tmp_path):
     eps = metrics.episode_outcomes(counter_rollouts)
-    assert eps == {"task_id": [0, 1], "seed": [1, 2], "success": [1, 0],
+    assert eps == {"init_states": "registry", "task_id": [0, 1], "seed": [1, 2], "success": [1, 0],
                    "length": [15, 20 + rollout_lib.NUM_WAIT_STEPS], "jerk_joint": [0.0, 0.0],
                    "jerk_action": [0.0, 0.0]}
     np.testing.assert_array_equal(counter_rollouts.action[0, :10], [rollout_lib.NOOP_ACTION] * 10)

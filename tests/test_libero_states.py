@@ -241,3 +241,19 @@ def test_episode_qpos_is_each_tasks_first_rows_in_order():
     with pytest.raises(ValueError, match="span scenes"):
         lst.episode_qpos([0, 10], 1)
     assert math.isclose(lst.MESH_YAW["cream_cheese"], math.pi)
+
+
+def test_the_paper_tables_take_the_option_from_set(tmp_path):
+    from freqfm_jax.paper import cli, plan
+
+    args = ["--config", "configs/debug.py", "--variants", "temporal", "--backbones", "pi0",
+            "--seeds", "0", "--episodes", "2", "--tasks", "0", "--out", str(tmp_path)]
+    runs, _ = plan.make_plan(cli.parse_args(args))
+    assert "init_states" not in runs[0].selection  # the registry's, as the plans before it
+    runs, _ = plan.make_plan(cli.parse_args(args + ["--set", "eval.init_states=libero"]))
+    assert runs[0].selection["init_states"] == "libero"
+    assert runs[0].eval_settings("none")["init_states"] == "libero"
+    assert plan.expert_settings(runs[0].selection)["init_states"] == "libero"
+    bad = args[:args.index("--episodes") + 1] + ["51"] + args[args.index("--episodes") + 2:]
+    with pytest.raises(plan.UsageError, match=r"episodes per task must be in \[1, 50\]"):
+        plan.make_plan(cli.parse_args(bad + ["--set", "eval.init_states=libero"]))

@@ -180,6 +180,9 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
     video = tuple(int(v) for v in video)
     ids = jnp.asarray(task_ids)
     if init_qpos is not None:
+        if runner.reset_to is None:
+            raise ValueError(f"env of scene {env.scene!r} has no reset_to: it cannot start "
+                             "from given initial states")
         init_qpos = np.asarray(init_qpos, np.float32)
         if init_qpos.shape != (len(task_ids), env.model.nq):
             raise ValueError(f"init_qpos must be [{len(task_ids)}, {env.model.nq}] (episodes, "

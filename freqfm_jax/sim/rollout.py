@@ -194,8 +194,10 @@ class Runner:
     def __init__(self, env):
         self.env = env
         self.reset = jax.jit(batching.map_envs(env.reset))  # (keys [B], task_ids [B]) -> State [B]
-        # (qpos [B, nq], task_ids [B]) -> State [B]: precomputed initial states (traced)
-        self.reset_to = jax.jit(batching.map_envs(env.reset_to))
+        # (qpos [B, nq], task_ids [B]) -> State [B]: precomputed initial states (traced); None
+        # for an env that has no reset_to (the tests' fakes)
+        self.reset_to = (jax.jit(batching.map_envs(env.reset_to)) if hasattr(env, "reset_to")
+                         else None)
         self.executables = {}
         self._programs = {}
 
