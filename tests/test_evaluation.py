@@ -534,6 +534,8 @@ def test_eval_py_bad_flags_are_one_line(tmp_path):
                           (["--lambda0=nan"], "lambda0 must be a finite number >= 0, got nan"),
                           (["--beta=-1"], "beta must be >= 0"),
                           (["--tasks=999"], "999"),
+                          (["--init_states=libero", "--episodes=51"],
+                           "episodes per task must be in [1, 50], got 51"),
                           ([], "neither an export bundle nor a train workdir")):
         proc = subprocess.run([sys.executable, "eval.py", "--checkpoint", str(tmp_path), *flags],
                               capture_output=True, text=True, timeout=300, cwd=root)
