@@ -20,6 +20,7 @@ from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.observation import Observation
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import experts
+from freqfm_jax.sim import libero_states
 from freqfm_jax.sim import rollout as sim_rollout
 from freqfm_jax.sim import tasks
 from freqfm_jax.sim.agent import Agent
@@ -242,7 +243,7 @@ def test_summary_rows(counter_rollouts):
 
 def test_report_writes_per_episode_outcomes(counter_rollouts, tmp_path):
     eps = metrics.episode_outcomes(counter_rollouts)
-    assert eps == {"task_id": [0, 1], "seed": [1, 2], "success": [1, 0],
+    assert eps == {"init_states": "registry", "task_id": [0, 1], "seed": [1, 2], "success": [1, 0],
                    "length": [15, 20 + rollout_lib.NUM_WAIT_STEPS], "jerk_joint": [0.0, 0.0],
                    "jerk_action": [0.0, 0.0]}
     np.testing.assert_array_equal(counter_rollouts.action[0, :10], [rollout_lib.NOOP_ACTION] * 10)
@@ -400,6 +401,27 @@ def test_expert_succeeds_through_the_same_path(envs, tmp_path):
         assert json.load(f)["episodes"] == eps
 
 
+@pytest.mark.slow
+def test_expert_on_libero_initial_states(envs, tmp_path):
+    # The program of the test above (same agent, batch and horizon: only the reset to the
+    # precomputed qpos compiles), started from LIBERO's states 0 and 1 of tasks 0 and 4.
+    res = pipeline.run_expert(["0", "4"], episodes=2, max_steps=SHORT, out=str(tmp_path),
+                              envs=envs, log=lambda m: None, init_states="libero")
+    eps = res["episodes"]
+    assert res["settings"]["init_states"] == eps["init_states"] == "libero"
+    assert "LIBERO's initial states" in res["title"]
+    assert eps["task_id"] == [0, 0, 4, 4]
+    assert np.mean(eps["success"]) >= 0.5, eps["success"]
+    runner = envs.runner("kitchen_table")
+    qpos = libero_states.episode_qpos([0, 4], 2)
+    reset = [v for k, v in runner.executables.items() if k[0] is runner.reset_to]
+    assert len(reset) == 1  # the traced qpos table: one reset program, whatever the rows
+    states = reset[0](jnp.asarray(qpos), jnp.asarray([0, 0, 4, 4], jnp.int32))
+    np.testing.assert_array_equal(np.asarray(states.data.qpos), qpos)
+    with open(tmp_path / "results.json") as f:
+        assert json.load(f)["settings"]["init_states"] == "libero"
+
+
 @pytest.fixture(scope="module")
 def trained_with_eval(tmp_path_factory):
     tmp = str(tmp_path_factory.mktemp("eval_train"))
@@ -512,6 +534,8 @@ def test_eval_py_bad_flags_are_one_line(tmp_path):
                           (["--lambda0=nan"], "lambda0 must be a finite number >= 0, got nan"),
                           (["--beta=-1"], "beta must be >= 0"),
                           (["--tasks=999"], "999"),
+                          (["--init_states=libero", "--episodes=51"],
+                           "episodes per task must be in [1, 50], got 51"),
                           ([], "neither an export bundle nor a train workdir")):
         proc = subprocess.run([sys.executable, "eval.py", "--checkpoint", str(tmp_path), *flags],
                               capture_output=True, text=True, timeout=300, cwd=root)
