@@ -7,6 +7,7 @@ small jitted goal check of libero_states.
 import dataclasses
 import math
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -16,7 +17,8 @@ from freqfm_jax.evaluation import paired, pipeline
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.sim import libero_source as ls
 from freqfm_jax.sim import libero_states as lst
-from freqfm_jax.sim import objects, physics, predicates, scenes, tasks, world
+from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import layouts, objects, physics, predicates, scenes, tasks, world
 
 CLEAR = 1e-3  # m, a resting contact's give after the settle steps
 
@@ -67,17 +69,18 @@ def _object_columns(model, scene):
                                             "wooden_cabinet_1_bottom_level", "flat_stove_1_knob")]
 
 
-@pytest.mark.parametrize("task_id", [0, 10])
+@pytest.mark.parametrize("task_id", [0, 10, 20])
 def test_objects_are_matched_by_name_not_by_position(task_id):
-    """Both suites order their objects otherwise than LIBERO's files: each of our free joints
-    gets the LIBERO object of its own name, at LIBERO's offset from its region's centre."""
+    """Every suite orders its objects otherwise than LIBERO's files: each of our free joints a
+    task places gets the LIBERO object of its own name, at LIBERO's offset from its region's
+    centre (LIBERO-Object's floor regions: offsets on our table top)."""
     t = tasks.get(task_id)
     bddl, rows, lay = lst.libero_rows(task_id)
-    ours = [n for _, n in scenes.FREE_OBJECTS[t.scene]]
+    layout = dict(t.layout)
+    ours = [n for _, n in scenes.FREE_OBJECTS[t.scene] if layout[n] != ("park",)]
     assert ours != list(bddl.objects) and set(ours) == set(bddl.objects)
     model = world.build_model(t.scene)
     table = lst.qpos_table(task_id)
-    layout = dict(t.layout)
     for name in ours:
         region = bddl.regions[lst._placements(bddl)[name][1]]
         a = _adr(model, f"{name}_free")
@@ -174,6 +177,48 @@ def test_libero_spreads_are_wider_than_ours_and_unturned():
         assert s["arm_spread"] < 0.1
 
 
+def test_parked_objects_keep_the_registry_pose_and_read_as_padding():
+    """LIBERO-Object: the four items a task leaves out sit where the registry parks them, in every
+    LIBERO row, and an env reset to such a row zeroes their object-state rows."""
+    env = env_lib.Env("living_room_floor")
+    registry_qpos = jax.jit(lambda i: layouts.initial_qpos(env.model, i, jax.random.key(i)))
+    reset_to = jax.jit(env.reset_to)
+    for t in tasks.tasks_of_suite("object")[::3]:
+        table = lst.qpos_table(t.id)
+        registry = np.asarray(registry_qpos(t.id))
+        parked = [n for n, p in t.layout if p == ("park",)]
+        assert len(parked) == 4
+        for name in parked:
+            a = _adr(env.model, f"{name}_free")
+            np.testing.assert_allclose(table[:, a:a + 7], np.broadcast_to(
+                registry[a:a + 7], (len(table), 7)), atol=1e-6, err_msg=f"{t.id} {name}")
+        obs = reset_to(table[0], t.id).obs["object_state"]
+        rows = {b: np.asarray(obs[i]) for i, (b, _, _) in enumerate(scenes.object_slots(env.scene))}
+        for name, row in rows.items():
+            assert (name in parked) == (not row.any()), (t.id, name)
+
+
+def test_groceries_stand_as_ours_in_every_state():
+    """LIBERO-Object's quaternions are not pure yaws: each category holds one orientation in every
+    state (MESH_QUAT), which stands LIBERO's y-up HOPE cans, bottles and cartons upright and turns
+    its z-up boxes and bbq sauce about z only; the mapped objects start at our yaw 0."""
+    up = {}
+    for t in tasks.tasks_of_suite("object"):
+        bddl, rows, lay = lst.libero_rows(t.id)
+        for name, cat in bddl.objects.items():
+            kind = lst.CATEGORY[cat]
+            np.testing.assert_allclose(lst.mesh_yaw(rows[:, lay.objects[name]][:, 3:], kind), 0.0,
+                                       atol=1e-12, err_msg=f"{t.id} {name}")
+            m = np.zeros(9)
+            mujoco.mju_quat2Mat(m, np.asarray(lst.MESH_QUAT[kind]))
+            up[kind] = int(np.argmax(np.abs(m.reshape(3, 3)[2])))  # the mesh axis along world z
+    y_up = {"alphabet_soup", "tomato_sauce", "salad_dressing", "ketchup", "milk", "orange_juice"}
+    assert len(up) == 11 and up == {k: 1 if k in y_up else 2 for k in up}
+    unturned = np.array([[1.0, 0.0, 0.0, 0.0]])  # a y-up bottle lying, a z-up bowl turned
+    assert lst.mesh_yaw(unturned, "ketchup") is None
+    np.testing.assert_allclose(lst.mesh_yaw(unturned, "bowl"), [-math.pi / 2])
+
+
 # --- failure modes -----------------------------------------------------------------------------
 
 def _with_extra_object(monkeypatch, task_id):
@@ -187,6 +232,21 @@ def test_an_object_we_lack_is_named(monkeypatch):
     with pytest.raises(ValueError, match=r"task 10 \(open_the_middle_drawer_of_the_cabinet\): "
                        r"LIBERO's object 'ketchup_1' \(ketchup\) has no counterpart"):
         lst.map_rows(10)
+
+
+def test_an_object_one_side_lacks_is_named_unless_the_task_parks_it(monkeypatch):
+    bddl, rows, lay = lst.libero_rows(20)
+    lst.map_rows(20)  # four of our objects are parked, none in LIBERO's file: maps
+    for objects_, message in (
+            ({n: c for n, c in bddl.objects.items() if n != "milk_1"},
+             r"task 20 \(pick_up_the_alphabet_soup_and_place_it_in_the_basket\): our object "
+             r"'milk_1' is not in LIBERO's states"),
+            ({**bddl.objects, "ketchup_1": "ketchup"},
+             r"task 20 .*: LIBERO places 'ketchup_1', which our task parks")):
+        changed = dataclasses.replace(bddl, objects=objects_)
+        monkeypatch.setattr(lst, "libero_rows", lambda i, b=changed: (b, rows, lay))
+        with pytest.raises(ValueError, match=message):
+            lst.map_rows(20)
 
 
 def test_validation_names_the_row_and_what_is_wrong():
@@ -240,7 +300,7 @@ def test_episode_qpos_is_each_tasks_first_rows_in_order():
         [lst.qpos_table(0)[:3], lst.qpos_table(4)[:3]]).astype(np.float32))
     with pytest.raises(ValueError, match="span scenes"):
         lst.episode_qpos([0, 10], 1)
-    assert math.isclose(lst.MESH_YAW["cream_cheese"], math.pi)
+    np.testing.assert_allclose(lst.MESH_QUAT["cream_cheese"], objects.yaw_quat(math.pi))
 
 
 def test_the_paper_tables_take_the_option_from_set(tmp_path):

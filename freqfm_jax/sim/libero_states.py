@@ -6,24 +6,29 @@
 LIBERO's rows (sim/libero_source.py: robosuite's [time, qpos, qvel] of LIBERO's model) hold the
 robot's joints, each BDDL object's free joint in the :objects order and the fixtures'
 articulated joints in the :fixtures order; our model orders its objects otherwise
-(scenes.FREE_OBJECTS), so everything is matched by NAME, never by position. Per row:
+(scenes.FREE_OBJECTS), so everything is matched by NAME, never by position. An object the task
+parks (LIBERO-Object: the scene holds the suite's eleven, LIBERO's file the task's seven) keeps
+the registry's parked pose (layouts.LAYOUTS; layouts.presence zeroes its object-state rows).
+Per row, for LIBERO's objects:
 
   robot      our home pose (world.home_qpos: HOME_QPOS, LIBERO's home, gripper open), as in the
              registry's states, not LIBERO's joints: those add LIBERO's initialisation noise to
              the same home pose, which in our Goal scene starts a finger pad inside the wine
              bottle's neck (the home pose's pads hover just above it; docs/decisions.md);
   xy         the object's offset from where LIBERO aims it, added to where ours aims it: a
-             table region's centre (BDDL ranges) -> our layout point of that object (six
-             Spatial points are moved, tests/test_libero_source.py REGION_DEVIATIONS; at
-             LIBERO's centres our square footprints would touch); a fixture's region (cabinet
+             workspace region's centre (BDDL ranges; LIBERO-Object's floor is our table top,
+             docs/decisions.md) -> our layout point of that object (six Spatial points are
+             moved, tests/test_libero_source.py REGION_DEVIATIONS; at LIBERO's centres our
+             square footprints would touch); a fixture's region (cabinet
              top, drawer, stove) -> our nominal point there, LIBERO's aim being the centre of
              its 50 draws (the region's site pose inside LIBERO's mesh is not in the files); a
              stacked object keeps its support's xy (LIBERO's are equal);
   z          never LIBERO's (its mesh origins are not our primitives' bottom faces): our rest
              height on the object's support (layouts.LAYOUTS: table, object, cabinet top,
              drawer floor, burner, + layouts.PLACE_CLEARANCE);
-  yaw        LIBERO's yaw minus its mesh's yaw (MESH_YAW); LIBERO's quaternions must be pure
-             rotations about z;
+  yaw        the turn about z from its category's MESH_QUAT (LIBERO's orientation of the mesh
+             standing as ours at yaw 0; the HOPE cans, bottles and cartons are y-up meshes
+             stood up) to LIBERO's quaternion, which must be such a turn (mesh_yaw);
   fixtures   the drawers' slides negated (LIBERO's open negatively, WoodenCabinet
              default_open_ranges [-0.16, -0.14]; ours positively), the knob as it is (LIBERO's
              FlatStove turns on at q >= 0.5, as ours: predicates.KNOB_ON_Q).
@@ -31,8 +36,9 @@ articulated joints in the :fixtures order; our model orders its objects otherwis
 `qpos_table` validates every row on the host (mujoco, not MJX): no contact deeper than
 PENETRATION_TOL, each free object moves less than SETTLE_TOL in SETTLE_STEPS physics steps with
 the robot held (the zero action), and the task's goal is false before and after. A mapping that
-cannot be made (an object, fixture or joint one side lacks) is a ValueError naming the task and
-what is missing. docs/design.md §5; how LIBERO's states differ from ours: docs/decisions.md.
+cannot be made (an object one side lacks that the task does not park, a fixture or joint one
+side lacks) is a ValueError naming the task and what is missing. docs/design.md §5; how
+LIBERO's states differ from ours: docs/decisions.md.
 """
 import functools
 import math
@@ -42,19 +48,34 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from freqfm_jax.sim import (controller, goals, layouts, libero_source, predicates, robot, scenes,
-                            tasks, world)
+from freqfm_jax.sim import (controller, goals, layouts, libero_source, objects, predicates, robot,
+                            scenes, tasks, world)
 
 SOURCES = ("registry", "libero")  # eval.init_states: the seeded layouts, or LIBERO's own
 NUM_INIT_STATES = libero_source.NUM_INIT_STATES  # LIBERO's states per task
-# LIBERO's object categories (mesh assets) -> our primitive categories (objects.CATEGORIES).
+# LIBERO's object categories (mesh assets) -> our object kinds (scenes.FREE_OBJECTS); the basket
+# and the groceries of LIBERO-Object carry LIBERO's names.
 CATEGORY = {"akita_black_bowl": "bowl", "plate": "plate", "glazed_rim_porcelain_ramekin": "ramekin",
-            "cookies": "cookie_box", "cream_cheese": "cream_cheese", "wine_bottle": "wine_bottle"}
-# rad, the yaw of each category in LIBERO's states when it stands as our yaw 0 does: every one of
-# the 50 states of all 20 tasks holds exactly this (LIBERO's samplers' rotation ranges are single
-# values: its objects never start turned).
-MESH_YAW = {"bowl": math.pi / 2, "plate": math.pi / 2, "ramekin": math.pi / 2,
-            "cookie_box": math.pi / 2, "cream_cheese": math.pi, "wine_bottle": math.pi}
+            "cookies": "cookie_box", "cream_cheese": "cream_cheese", "wine_bottle": "wine_bottle",
+            "basket": "basket", **{k: k for k in objects.GROCERIES}}
+# LIBERO's samplers build (x, y, z, w) quaternions that robosuite writes into MuJoCo's (w, x, y, z)
+# qpos: a turn of pi/2 "about x" lands as a yaw of pi/2, one "about z" as a half turn about
+# (0, 1, 1), and the groceries' x-then-z turn as a third of a turn about (1, 1, 1); the last two
+# take a y-up HOPE mesh's y axis to world z (LIBERO's asset XMLs: docs/decisions.md).
+_S = math.sqrt(0.5)
+_CAN_UP, _Y_UP = (0.0, 0.0, _S, _S), (0.5, 0.5, 0.5, 0.5)
+# (w, x, y, z), LIBERO's orientation of each category when it stands as our yaw 0 does: every one
+# of the 50 states of all 30 tasks holds exactly this (LIBERO's samplers' rotation ranges are single
+# values: its objects never start turned); cans, bottles and cartons upright, boxes flat with
+# their long side along x, as our primitives.
+MESH_QUAT = {
+    **{c: tuple(objects.yaw_quat(math.pi / 2)) for c in ("bowl", "plate", "ramekin", "cookie_box",
+                                                         "basket", "bbq_sauce")},
+    **{c: tuple(objects.yaw_quat(math.pi)) for c in ("cream_cheese", "wine_bottle", "butter",
+                                                     "chocolate_pudding")},
+    "alphabet_soup": _CAN_UP, "tomato_sauce": _CAN_UP,
+    **{c: _Y_UP for c in ("salad_dressing", "ketchup", "milk", "orange_juice")},
+}
 # The articulated joints of LIBERO's fixtures, in its state's order, as ours: (joint name
 # suffixes, sign from LIBERO's value to ours). The cabinet's are top, middle, bottom
 # (tests/test_libero_source.py checks it on every file that opens one).
@@ -68,7 +89,7 @@ SETTLE_STEPS = 50  # physics steps (0.5 s) of the settle check
 # m, the most a free object may move in the settle check: the drop of PLACE_CLEARANCE and the
 # contacts' give, nothing that tips or slides (docs/decisions.md gives the measured figures).
 SETTLE_TOL = 5e-3
-_TILT_TOL = 1e-6  # |qx|, |qy| of a LIBERO quaternion that is a pure yaw
+_TILT_TOL = 1e-6  # |x|, |y| of a pure yaw: LIBERO's quaternion over its MESH_QUAT
 
 
 def check_source(init_states) -> str:
@@ -85,9 +106,22 @@ def check_episodes(init_states, episodes: int) -> None:
                          f"episodes per task must be in [1, {NUM_INIT_STATES}], got {episodes}")
 
 
-def _yaw(quat):
-    w, x, y, z = quat
-    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+def _quat_mul(a, b):
+    """Hamilton product of (w, x, y, z) quaternions, broadcast over leading axes."""
+    (aw, ax, ay, az), (bw, bx, by, bz) = np.moveaxis(a, -1, 0), np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw],
+                    axis=-1)
+
+
+def mesh_yaw(quat, category):
+    """[N] rad in [-pi, pi): the turns about world z that take `category`'s MESH_QUAT to LIBERO's
+    quaternions `quat` [N, 4], or None if some is not such a turn (a tilted start)."""
+    w, x, y, z = np.moveaxis(_quat_mul(quat, np.multiply(MESH_QUAT[category], (1, -1, -1, -1))),
+                             -1, 0)
+    if max(np.abs(x).max(), np.abs(y).max()) > _TILT_TOL:
+        return None
+    return np.remainder(2 * np.arctan2(z, w) + math.pi, 2 * math.pi) - math.pi
 
 
 def _placements(bddl):
@@ -116,23 +150,28 @@ def map_rows(task_id: int) -> np.ndarray:
     bddl, rows, lay = libero_rows(t.id)
     model = world.build_model(t.scene)
     ours = {n: c for c, n in scenes.FREE_OBJECTS[t.scene]}
+    layout = dict(t.layout)
+    parked = {n for n, p in layout.items() if p == ("park",)}  # absent from LIBERO's task
     theirs = {n: CATEGORY.get(c) for n, c in bddl.objects.items()}
     for name in theirs.keys() - ours.keys():
         raise ValueError(f"{where}: LIBERO's object {name!r} ({bddl.objects[name]}) has no "
                          f"counterpart in scene {t.scene!r}")
-    for name in ours.keys() - theirs.keys():
+    for name in theirs.keys() & parked:
+        raise ValueError(f"{where}: LIBERO places {name!r}, which our task parks")
+    for name in ours.keys() - theirs.keys() - parked:
         raise ValueError(f"{where}: our object {name!r} is not in LIBERO's states")
     for name, cat in theirs.items():
         if cat != ours[name]:
             raise ValueError(f"{where}: LIBERO's {name!r} is a {bddl.objects[name]!r}, ours a "
                              f"{ours[name]!r}")
 
-    layout, placements = dict(t.layout), _placements(bddl)
+    placements = _placements(bddl)
     ws_name, (wx, wy, _) = libero_source.workspace(bddl)
-    nominal = layouts.LAYOUTS[t.scene]["pos"][tasks.scene_rows(t.scene)[t.id]]  # [n, 3]
+    compiled, row = layouts.LAYOUTS[t.scene], tasks.scene_rows(t.scene)[t.id]
+    nominal = compiled["pos"][row]  # [n, 3]
     index = {n: j for j, (_, n) in enumerate(scenes.FREE_OBJECTS[t.scene])}
     xy = {}
-    pending = list(ours)
+    pending = list(theirs)
     while pending:  # stacked objects after their supports
         for name in list(pending):
             pred, target = placements.get(name, (None, None))
@@ -148,8 +187,8 @@ def map_rows(task_id: int) -> np.ndarray:
                 support = rows[:, lay.objects[target]][:, :2]
                 xy[name] = xy[target] + (libero_xy - support)
             elif region is not None and region.ranges and region.target == ws_name:
-                if mine[0] != "table":
-                    raise ValueError(f"{where}: LIBERO places {name!r} on the table region "
+                if mine[0] != "table":  # LIBERO-Object's floor is our table top
+                    raise ValueError(f"{where}: LIBERO places {name!r} on the {ws_name} region "
                                      f"{target!r}, our layout {mine!r}")
                 aim = np.add(region.centre, (wx, wy))
                 xy[name] = np.asarray(scenes.world_xy(mine[1:3])) + (libero_xy - aim)
@@ -166,12 +205,16 @@ def map_rows(task_id: int) -> np.ndarray:
 
     qpos = np.tile(world.home_qpos(model), (rows.shape[0], 1))
     for name in ours:
-        quat = rows[:, lay.objects[name]][:, 3:]
-        if np.abs(quat[:, 1:3]).max() > _TILT_TOL:
-            raise ValueError(f"{where}: LIBERO's {name!r} starts tilted (quaternion {quat[0]}), "
-                             "not only turned about z")
-        yaw = np.array([math.remainder(_yaw(q) - MESH_YAW[ours[name]], 2 * math.pi)
-                        for q in quat])
+        if name in parked:  # the registry's parked pose (it adds no noise there)
+            xy[name] = nominal[index[name], :2]
+            yaw = np.full(rows.shape[0], compiled["yaw"][row, index[name]])
+        else:
+            quat = rows[:, lay.objects[name]][:, 3:]
+            yaw = mesh_yaw(quat, ours[name])
+            if yaw is None:
+                raise ValueError(f"{where}: LIBERO's {name!r} starts tilted (quaternion "
+                                 f"{quat[0]}), not only turned about z from "
+                                 f"{MESH_QUAT[ours[name]]}")
         adr = _qadr(model, f"{name}_free")
         qpos[:, adr:adr + 2] = xy[name]
         qpos[:, adr + 2] = nominal[index[name], 2]
@@ -302,21 +345,24 @@ def episode_qpos(task_ids, episodes: int) -> np.ndarray:
 
 
 def summary(task_id: int) -> dict:
-    """Per object of `task_id`, LIBERO's states against ours (docs/decisions.md): {name: {"mean_xy"
-    (LIBERO's, world), "nominal_xy" (our layout's), "residual" (m, |mean - nominal|), "spread_xy"
-    (m, max - min over the 50 rows), "yaw_spread" (rad)}}, plus "arm_spread" (rad, the largest
-    |joint - HOME_QPOS|) and "tcp_shift" (m, the largest TCP move from home's, our kinematics)."""
+    """Per object of `task_id` in LIBERO's file, LIBERO's states against ours (docs/decisions.md):
+    {name: {"mean_xy" (LIBERO's, world), "nominal_xy" (our layout's), "residual" (m, |mean -
+    nominal|), "spread_xy" (m, max - min over the 50 rows), "yaw_spread" (rad, of mesh_yaw)}}, plus
+    "arm_spread" (rad, the largest |joint - HOME_QPOS|) and "tcp_shift" (m, the largest TCP move
+    from home's, our kinematics)."""
     t = tasks.get(task_id)
-    _, rows, lay = libero_rows(t.id)
+    bddl, rows, lay = libero_rows(t.id)
     nominal = layouts.LAYOUTS[t.scene]["pos"][tasks.scene_rows(t.scene)[t.id]]
     out = {}
-    for j, (_, name) in enumerate(scenes.FREE_OBJECTS[t.scene]):
+    for j, (kind, name) in enumerate(scenes.FREE_OBJECTS[t.scene]):
+        if name not in bddl.objects:
+            continue
         xy = rows[:, lay.objects[name]][:, :2]
-        yaw = np.array([_yaw(q) for q in rows[:, lay.objects[name]][:, 3:]])
+        yaw = mesh_yaw(rows[:, lay.objects[name]][:, 3:], kind)
         out[name] = {"mean_xy": xy.mean(axis=0).tolist(), "nominal_xy": nominal[j, :2].tolist(),
                      "residual": float(np.linalg.norm(xy.mean(axis=0) - nominal[j, :2])),
                      "spread_xy": (xy.max(axis=0) - xy.min(axis=0)).tolist(),
-                     "yaw_spread": float(yaw.max() - yaw.min())}
+                     "yaw_spread": float("nan") if yaw is None else float(np.ptp(yaw))}
     arm = rows[:, lay.arm]
     home = np.asarray(controller.forward_kinematics(jnp.asarray(robot.HOME_QPOS))[0])
     tcp = np.stack([np.asarray(controller.forward_kinematics(jnp.asarray(q))[0]) for q in arm])
