@@ -295,8 +295,8 @@ def test_jerk_study_evaluates_the_grid_and_the_expert_floor(produced, tmp_path, 
     # to compile): here one with known jerks, written where and as run_expert writes it.
     calls = []
 
-    def fake_expert(task_ids, episodes, split, max_steps, out, log, deterministic):
-        calls.append((task_ids, episodes, split, max_steps, deterministic))
+    def fake_expert(task_ids, episodes, split, max_steps, out, log, deterministic, init_states):
+        calls.append((task_ids, episodes, split, max_steps, deterministic, init_states))
         wait, steps = rollout_lib.NUM_WAIT_STEPS, max_steps
         t = np.arange(wait + steps, dtype=np.float64)[None, :, None]
         action = np.repeat(0.001 * t ** 3 * np.ones(7), 2, axis=0)  # action jerk 6e-3 sqrt(6)
@@ -314,7 +314,7 @@ def test_jerk_study_evaluates_the_grid_and_the_expert_floor(produced, tmp_path, 
     study_argv = argv(copy, data, extra=("--jerk_study", "--lambda0s", "0,1",
                                          "--betas", "0.5,inf"))
     record = paper.main(study_argv)
-    assert calls == [([0], 2, "test", 10, True)]
+    assert calls == [([0], 2, "test", 10, True, "registry")]
     run = record["runs"]["freqfm_pi0_s0"]
     # lambda0 = 0 once, then CFG and STB-CFG at the finite beta (beta = inf is the CFG row).
     assert [(p["guidance"], p["lambda0"], p["beta"]) for p in run["study"]] == [
