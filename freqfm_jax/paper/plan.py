@@ -305,14 +305,12 @@ def _share_training(runs, build):
 
 
 def suite_of(task_id):
-    from freqfm_jax.sim import libero_states
     from freqfm_jax.sim import tasks as tasks_lib
 
     return tasks_lib.get(task_id).suite
 
 
 def suite_order(suite):
-    from freqfm_jax.sim import libero_states
     from freqfm_jax.sim import tasks as tasks_lib
 
     return tasks_lib.SUITES.index(suite)
