@@ -141,7 +141,7 @@ def test_every_expert_succeeds(expert_rollouts, scene):
     assert d.qpos.shape[:2] == d.action.shape[:2]
 
 
-# LIBERO-Object: one seed per task, one compiled rollout; its experts succeed by step ~70.
+# LIBERO-Object: one seed per task, one compiled rollout; its experts succeed by step ~70-85.
 OBJECT_ROLLOUT_STEPS = 100
 
 

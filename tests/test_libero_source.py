@@ -493,6 +493,45 @@ def test_object_goal_region_is_the_basket_contain_region():
     np.testing.assert_allclose(m.site_size[sid], objects.BASKET_REGION_HALF)
 
 
+# LIBERO-Object's assets (hf-libero ships none; LIBERO's GitHub repository at commit 8f1084e,
+# libero/libero/assets/stable_hope_objects/<item>/<item>.xml and
+# stable_scanned_objects/basket/basket.xml): the extents (m) of the union of each asset's
+# collision boxes, in the world frame of LIBERO's initial states (libero_states.MESH_QUAT), and
+# the basket's contain_region site (half extents; centre above the boxes' bottom).
+LIBERO_EXTENTS = {
+    "alphabet_soup": (0.0624, 0.0624, 0.0762), "tomato_sauce": (0.0622, 0.0616, 0.0762),
+    "salad_dressing": (0.0355, 0.0527, 0.1456), "ketchup": (0.0368, 0.0562, 0.1456),
+    "bbq_sauce": (0.0291, 0.0470, 0.1071), "milk": (0.0525, 0.0531, 0.1312),
+    "orange_juice": (0.0525, 0.0531, 0.1312), "butter": (0.0762, 0.0395, 0.0174),
+    "chocolate_pudding": (0.0802, 0.0463, 0.0274), "cream_cheese": (0.0812, 0.0427, 0.0179),
+    "basket": (0.1573, 0.1695, 0.1415),
+}
+LIBERO_BASKET_REGION = ((0.0611, 0.0611, 0.0695), 0.0676)
+# Ours that differ, with why (docs/decisions.md, "LIBERO-Object").
+SIZE_DEVIATIONS = {
+    "cream_cheese": ((0.06, 0.04, 0.032), "shared with LIBERO-Goal, whose plate push passes the "
+                     "cheese on its +x side: at LIBERO's 8.1 cm it drops 13/16 -> 11/16"),
+}
+
+
+def _extents(kind):
+    if kind == "basket":
+        return (*(2 * h for h in objects.BASKET_HALF), objects.BASKET_HEIGHT)
+    (hx, hy), h = objects.FOOTPRINT[kind]
+    return 2 * hx, 2 * hy, h
+
+
+@pytest.mark.parametrize("kind", sorted(LIBERO_EXTENTS))
+def test_object_sizes_are_liberos(kind):
+    """Our LIBERO-Object items and basket have the extents of LIBERO's collision boxes (to 0.5
+    mm), except the listed deviations; the basket's contain region is LIBERO's site."""
+    want = SIZE_DEVIATIONS.get(kind, (LIBERO_EXTENTS[kind],))[0]
+    np.testing.assert_allclose(_extents(kind), want, atol=5e-4)
+    if kind == "basket":
+        np.testing.assert_allclose(objects.BASKET_REGION_HALF, LIBERO_BASKET_REGION[0], atol=5e-4)
+        assert objects.BASKET_REGION_Z == pytest.approx(LIBERO_BASKET_REGION[1], abs=5e-4)
+
+
 def test_object_workspace_is_the_floor_at_the_robot_base():
     """LIBERO-Object's problem is LIBERO's floor workspace (offset z -0.035 m, the robot on the
     ground without a mount), every task's seven objects on floor regions, the basket first among

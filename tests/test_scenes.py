@@ -155,14 +155,14 @@ def _check_pinched_item_in_basket(m, d, world, robot, task):
     mujoco.mj_forward(m, d)
     basket = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "basket_1")].copy()
     floor_top = basket[2] + 2 * objects.BASKET_BASE_HALF_Z - 0.0005
-    grasp_z = 0.07  # plans.CARTON_GRASP_Z
+    half = objects.GROCERIES["orange_juice"][0]
+    grasp_z = half[2]  # plans._object_phases: a carton at its mid-height
     home = np.asarray(robot.HOME_QPOS, np.float32)
     _, rot, _, _ = controller.forward_kinematics(home)
     tcp = np.array([basket[0], basket[1], floor_top + grasp_z], np.float32)
     idx = world.robot_indices("living_room_floor")
     d.qpos[idx.arm_qpos] = np.asarray(controller.solve_ik(home, tcp, rot))
-    half = objects.GROCERIES["orange_juice"][1][1]
-    d.qpos[idx.finger_qpos] = (half - 0.002, -half + 0.002)  # pads 2 mm into the carton
+    d.qpos[idx.finger_qpos] = (half[1] - 0.002, -half[1] + 0.002)  # pads 2 mm into the carton
     mujoco.mj_forward(m, d)
     pl, pr = (d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g)]
               for g in scenes.PAD_GEOMS)

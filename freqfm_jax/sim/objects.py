@@ -3,8 +3,8 @@
 Every builder returns an `ObjectFragment`: the MJCF <body> text (placed at a pose), and the names
 of the geoms that other parts of a scene pair with (`roles`). Sizes follow LIBERO's assets where
 they are published (the wooden cabinet's three drawers, the flat stove's 19 cm burner and its knob
-range come from LIBERO's articulated_objects XML) and are otherwise scaled so that LIBERO's
-placement regions do not overlap.
+range come from LIBERO's articulated_objects XML; LIBERO-Object's groceries and basket from their
+collision boxes) and are otherwise scaled so that LIBERO's placement regions do not overlap.
 
 Frames: every free object's body origin is the centre of its BOTTOM face (so `xpos[2]` is the
 height it rests at, which is what LIBERO's On / under tests compare); fixtures' origins are on the
@@ -74,6 +74,8 @@ PLATE_HALF_Z = 0.008  # a 16 mm thick plate body (pushable), rims are visual
 RAMEKIN_HALF = 0.035
 RAMEKIN_HEIGHT = 0.045
 COOKIE_HALF = (0.06, 0.04, 0.02)
+# LIBERO's is 8.12 x 4.27 x 1.79 cm; ours stays 6 x 4 x 3.2 cm: at LIBERO's size the Goal plate
+# push, which passes the cheese on its +x side, fails more often (docs/decisions.md).
 CREAM_CHEESE_HALF = (0.03, 0.02, 0.016)
 BOTTLE_RADIUS = 0.03
 BOTTLE_BASE_HALF = (0.026, 0.026, 0.01)
@@ -85,24 +87,24 @@ RACK_WALL = 0.005
 RACK_HEIGHT = 0.06
 RACK_INNER = RACK_HALF - 2 * RACK_WALL  # 0.05: slot half width
 
-# LIBERO-Object's grocery items (LIBERO's HOPE meshes are not shipped): cans and bottles stand
-# upright as a square base box (the support) under a vertical capsule (what the pads pinch:
-# round, so no grasp yaw), boxes and cartons are solid boxes (pinched across their y side, the
-# grasp turning with them). Sizes are the HOPE toy groceries' (cm: soup can 6.6 x 8.3, bottles
-# 4-5 wide and 14-17 tall, butter 10 x 5 x 3, cartons 7 x 7 x 19), the cartons narrowed to 6 cm
-# and the cans to 5.6 cm, so that the 8 cm finger opening clears them by 1 cm a side and a can's
-# capsule keeps a 2.4 cm straight side to pinch (docs/decisions.md, "LIBERO-Object").
-# kind -> ("upright", radius, height, mass) or ("box", half extents, mass).
+# LIBERO-Object's grocery items at LIBERO's sizes: the extents of each asset's collision boxes
+# (libero/libero/assets/stable_hope_objects/<item>/<item>.xml, LIBERO commit 8f1084e), turned as
+# LIBERO's initial states stand the mesh (libero_states.MESH_QUAT: the y-up meshes upright), so x
+# and y are the extents at our yaw 0 (docs/decisions.md, "LIBERO-Object"). Every item is one
+# solid box, pinched across its y side, the grasp turning with it: the bottles' footprints are
+# rectangles, and a can as a capsule on a base (MJX collides no cylinder with a box) keeps only
+# a 1.1 cm straight side at LIBERO's 6.2 x 7.6 cm, too short a pinch to carry it.
+# kind -> (half extents, mass).
 GROCERIES = {
-    "alphabet_soup": ("upright", 0.028, 0.083, 0.15),
-    "tomato_sauce": ("upright", 0.028, 0.080, 0.15),
-    "salad_dressing": ("upright", 0.024, 0.170, 0.15),
-    "bbq_sauce": ("upright", 0.024, 0.160, 0.15),
-    "ketchup": ("upright", 0.022, 0.140, 0.12),
-    "butter": ("box", (0.05, 0.026, 0.014), 0.08),
-    "chocolate_pudding": ("box", (0.043, 0.025, 0.015), 0.08),
-    "milk": ("box", (0.03, 0.03, 0.085), 0.12),
-    "orange_juice": ("box", (0.03, 0.03, 0.085), 0.12),
+    "alphabet_soup": ((0.0312, 0.0312, 0.0381), 0.15),
+    "tomato_sauce": ((0.0311, 0.0308, 0.0381), 0.15),
+    "salad_dressing": ((0.01775, 0.02635, 0.0728), 0.15),
+    "bbq_sauce": ((0.01455, 0.0235, 0.05355), 0.15),
+    "ketchup": ((0.0184, 0.0281, 0.0728), 0.12),
+    "butter": ((0.0381, 0.01975, 0.0087), 0.08),
+    "chocolate_pudding": ((0.0401, 0.02315, 0.0137), 0.08),
+    "milk": ((0.02625, 0.02655, 0.0656), 0.12),
+    "orange_juice": ((0.02625, 0.02655, 0.0656), 0.12),
 }
 GROCERY_RGBA = {
     "alphabet_soup": "0.8 0.15 0.1 1", "tomato_sauce": "0.85 0.3 0.15 1",
@@ -111,17 +113,16 @@ GROCERY_RGBA = {
     "chocolate_pudding": "0.4 0.25 0.15 1", "milk": "0.95 0.95 0.95 1",
     "orange_juice": "1 0.6 0.1 1",
 }
-UPRIGHT_BASE_HALF_Z = 0.005  # the base box under a can's or bottle's capsule
-UPRIGHT_BASE_SCALE = 0.85  # base half width / radius: inside the round outline
-# The basket (LIBERO's contain_region site: half extents 6.1 x 6.1 x 6.9 cm, its centre 7.2 cm
-# above the basket's origin; the scanned basket mesh is not shipped): thin walls around a square
-# floor, low enough for a carried item's bottom to clear them at the experts' carry height.
-BASKET_HALF = 0.07
-BASKET_HEIGHT = 0.07
-BASKET_WALL = 0.004
-BASKET_BASE_HALF_Z = 0.005
-BASKET_REGION_HALF = (0.061, 0.061, 0.069)
-BASKET_REGION_Z = 0.072
+# LIBERO's basket (stable_scanned_objects/basket/basket.xml, commit 8f1084e; five collision
+# boxes, turned by MESH_QUAT's quarter turn): 15.7 x 17.0 cm outside, 14.15 cm tall, ~2 cm walls
+# and a 1.8 cm floor; its contain_region site has half extents 6.1 x 6.1 x 6.9 cm, its centre
+# 6.76 cm above the boxes' bottom (7.185 cm above the mesh origin, the bottom 0.42 cm).
+BASKET_HALF = (0.0787, 0.0848)  # x, y
+BASKET_HEIGHT = 0.1415
+BASKET_WALL = 0.01
+BASKET_BASE_HALF_Z = 0.0089
+BASKET_REGION_HALF = (0.0611, 0.0611, 0.0695)
+BASKET_REGION_Z = 0.0676
 
 # Wooden cabinet (LIBERO: 25 cm wide, 19 cm deep, 22 cm tall; drawers travel 16 cm).
 CABINET_HALF = (0.095, 0.125)  # x depth, y width
@@ -202,19 +203,20 @@ def _open_body(name, pos, yaw, free, mass=0.0, reach=0.0):
 
 
 def _square_container(name, half, height, wall, base_half_z, rgba, mass, walls=True):
-    """Geoms of a square container (base + 4 walls) whose body origin is its bottom centre."""
-    geoms = [_box(f"{name}_base", (0, 0, base_half_z), (half - 0.001, half - 0.001, base_half_z),
+    """Geoms of a square container (base + 4 walls) whose body origin is its bottom centre;
+    `half`: the outer half width, or (x, y) half extents of a rectangular one."""
+    hx, hy = (half, half) if np.isscalar(half) else half
+    geoms = [_box(f"{name}_base", (0, 0, base_half_z), (hx - 0.001, hy - 0.001, base_half_z),
                   rgba, mass=0.4 * mass, condim=4)]
     if walls:
         wz = base_half_z * 2
         wh = (height - wz) / 2
-        c = half - wall
         wm = 0.15 * mass
         for tag, pos, hs in (
-            ("px", (c, 0, wz + wh), (wall, half, wh)),
-            ("nx", (-c, 0, wz + wh), (wall, half, wh)),
-            ("py", (0, c, wz + wh), (half - 2 * wall, wall, wh)),
-            ("ny", (0, -c, wz + wh), (half - 2 * wall, wall, wh)),
+            ("px", (hx - wall, 0, wz + wh), (wall, hy, wh)),
+            ("nx", (wall - hx, 0, wz + wh), (wall, hy, wh)),
+            ("py", (0, hy - wall, wz + wh), (hx - 2 * wall, wall, wh)),
+            ("ny", (0, wall - hy, wz + wh), (hx - 2 * wall, wall, wh)),
         ):
             geoms.append(_box(f"{name}_wall_{tag}", pos, hs, rgba, mass=wm,
                               condim=4))
@@ -289,48 +291,27 @@ def cream_cheese(name, pos, yaw=0.0):
     return _solid_box(name, "cream_cheese", pos, yaw, CREAM_CHEESE_HALF, "0.35 0.55 0.9 1", 0.06)
 
 
-def upright_item(name, pos, yaw=0.0, kind="alphabet_soup"):
-    """A can or bottle standing upright: a base box (support) and a vertical capsule (the side
-    the pads pinch; its lowest point 3 mm above the bottom, so only the base meets a support)."""
-    _, r, h, mass = GROCERIES[kind]
-    rgba = GROCERY_RGBA[kind]
-    bh = UPRIGHT_BASE_SCALE * r
-    base = _box(f"{name}_base", (0, 0, UPRIGHT_BASE_HALF_Z), (bh, bh, UPRIGHT_BASE_HALF_Z), rgba,
-                mass=0.2 * mass, condim=4)
-    body = (f'<geom name="{name}_body" type="capsule" fromto="0 0 {r + 0.003:g} 0 0 {h - r:g}" '
-            f'size="{r:g}" rgba="{rgba}" contype="0" conaffinity="0" condim="4" '
-            f'friction="{OBJECT_FRICTION}" solref="{SOLREF}" solimp="{SOLIMP}" '
-            f'mass="{0.8 * mass:g}"/>')
-    xml = (_open_body(name, pos, yaw, True, mass, h / 2) + "\n  " + base + "\n  " + body
-           + "\n</body>")
-    return ObjectFragment(name, CATEGORY_OF[kind], xml,
-                          dict(support=f"{name}_base", body=f"{name}_body", catch=f"{name}_catch",
-                               touch=(f"{name}_body",)))
-
-
 def box_item(name, pos, yaw=0.0, kind="butter"):
-    """A boxed grocery item or a carton: one solid box (support, sides and robot contact)."""
-    _, half, mass = GROCERIES[kind]
+    """A grocery item: one solid box (support, sides and robot contact)."""
+    half, mass = GROCERIES[kind]
     f = _solid_box(name, CATEGORY_OF[kind], pos, yaw, half, GROCERY_RGBA[kind], mass)
     return dataclasses.replace(f, roles={**f.roles, "body": f"{name}_box"})
 
 
 def grocery(kind):
     """The builder of grocery item `kind` (GROCERIES)."""
-    shape = GROCERIES[kind][0]
-    build = upright_item if shape == "upright" else box_item
-    return lambda name, pos, yaw=0.0: build(name, pos, yaw, kind)
+    return lambda name, pos, yaw=0.0: box_item(name, pos, yaw, kind)
 
 
 def basket(name, pos, yaw=0.0):
-    """LIBERO's basket: a floor and four thin walls; the site `{name}_contain_region` is the box
+    """LIBERO's basket: a floor and four walls; the site `{name}_contain_region` is the box
     LIBERO's In(obj, basket_1_contain_region) tests the object's origin against."""
     geoms = _square_container(name, BASKET_HALF, BASKET_HEIGHT, BASKET_WALL, BASKET_BASE_HALF_Z,
                               "0.6 0.45 0.25 1", mass=0.3)
     walls = tuple(f"{name}_wall_{t}" for t in ("px", "nx", "py", "ny"))
     site = (f'<site name="{name}_contain_region" type="box" pos="0 0 {BASKET_REGION_Z:g}" '
             f'size="{_v(BASKET_REGION_HALF)}" rgba="0 1 0 0"/>')
-    body = (_open_body(name, pos, yaw, True, 0.3, BASKET_HALF) + "\n  " + "\n  ".join(geoms)
+    body = (_open_body(name, pos, yaw, True, 0.3, max(BASKET_HALF)) + "\n  " + "\n  ".join(geoms)
             + "\n  " + site + "\n</body>")
     return ObjectFragment(name, "basket", body,
                           dict(support=f"{name}_base", floor=f"{name}_base", walls=walls,
@@ -512,9 +493,8 @@ FOOTPRINT = {
     "cookie_box": (COOKIE_HALF[:2], 2 * COOKIE_HALF[2]),
     "cream_cheese": (CREAM_CHEESE_HALF[:2], 2 * CREAM_CHEESE_HALF[2]),
     "wine_bottle": ((BOTTLE_RADIUS, BOTTLE_RADIUS), BOTTLE_HEIGHT),
-    "basket": ((BASKET_HALF, BASKET_HALF), BASKET_HEIGHT),
-    **{k: ((g[1], g[1]), g[2]) if g[0] == "upright" else (g[1][:2], 2 * g[1][2])
-       for k, g in GROCERIES.items()},
+    "basket": (BASKET_HALF, BASKET_HEIGHT),
+    **{k: (half[:2], 2 * half[2]) for k, (half, _) in GROCERIES.items()},
 }
 BUILDERS = {
     "bowl": bowl, "plate": plate, "ramekin": ramekin, "cookie_box": cookie_box,

@@ -170,10 +170,7 @@ def _pairs(scene):
         bk = f["basket_1"].roles
         for _, n in FREE_OBJECTS[scene][1:]:
             r = f[n].roles
-            side = r.get("body", r["support"])
-            pairs += [(r["support"], bk["floor"])] + [(side, w) for w in bk["walls"]]
-            if side != r["support"]:  # a can or bottle knocked over lies on its capsule
-                pairs += [(side, table_top), (side, bk["floor"])]
+            pairs += [(r["support"], bk["floor"])] + [(r["support"], w) for w in bk["walls"]]
         return tuple(pairs)
     cab = f[CABINET].roles
     top_drawer = cab["drawers"]["top"]

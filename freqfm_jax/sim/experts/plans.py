@@ -139,20 +139,18 @@ def _goal_phases(task):
 
 
 # LIBERO-Object: the item's origin (its bottom centre) is carried at OBJECT_CARRY_Z, its bottom
-# then 13 cm over the table, clear of the basket's 7 cm walls, and lowered to
-# OBJECT_RELEASE_DZ above the basket's floor. The pads pinch a can's or bottle's capsule at
-# UPRIGHT_GRASP_Z (at most 45% of its height: below its centre of mass, on the straight part),
-# a carton at CARTON_GRASP_Z, a flat box at its mid-height but no lower than PAD_LOW_Z, where the
-# pads' lower edge meets the table.
-OBJECT_CARRY_Z = physics.TABLE_HEIGHT + 0.13
+# then 17 cm over the table, clear of the basket's 14.15 cm walls, and lowered to
+# OBJECT_RELEASE_DZ above the basket's floor. The pads pinch an item at its mid-height, but no
+# higher than CARTON_GRASP_Z (the tall bottles) and no lower than PAD_LOW_Z, where the pads'
+# lower edge meets the table (the flat boxes).
+OBJECT_CARRY_Z = physics.TABLE_HEIGHT + 0.17
 OBJECT_RELEASE_DZ = 2 * objects.BASKET_BASE_HALF_Z + 0.008
-UPRIGHT_GRASP_Z = 0.07
 CARTON_GRASP_Z = 0.07
 PAD_LOW_Z = 0.016
 # The open pads come down onto the item from this far above its top (tall items: they would
 # otherwise sweep into the top on the way in), once the hand is within OBJECT_APPROACH_TOL of
-# that point: the open pads clear a 6 cm carton by 1 cm a side, and a reach that ends at the
-# default 1.5 cm still carries that much speed into the descent, landing a pad on the top.
+# that point: a reach that ends at the default 1.5 cm still carries that much speed into the
+# descent, landing a pad on the top.
 OBJECT_APPROACH_CLEARANCE = 0.04
 OBJECT_APPROACH_TOL = 0.005
 # The descent's speed (action units: 0.25 = 12.5 mm per step): at the default 0.35 the arm
@@ -163,21 +161,13 @@ OBJECT_DESCENT_SPEED = 0.25
 def _object_phases(task):
     (_, item, _), = task.goal
     kind = item[:-len("_1")]
-    if kind in objects.GROCERIES:
-        shape, size = objects.GROCERIES[kind][:2]
-    else:  # the cream cheese, LIBERO-Goal's box
-        shape, size = "box", objects.CREAM_CHEESE_HALF
-    if shape == "upright":
-        height = objects.GROCERIES[kind][2]
-        grasp_z = min(UPRIGHT_GRASP_Z, 0.45 * height)
-    else:
-        height = 2 * size[2]
-        grasp_z = CARTON_GRASP_Z if height > 2 * CARTON_GRASP_Z else max(size[2], PAD_LOW_Z)
-    approach = max(0.08, height - grasp_z + OBJECT_APPROACH_CLEARANCE)
-    # Boxes are pinched across their y side, the hand turned with them; cans and bottles are
-    # round, so the hand keeps its yaw.
+    # the cream cheese is LIBERO-Goal's box
+    size = objects.GROCERIES[kind][0] if kind in objects.GROCERIES else objects.CREAM_CHEESE_HALF
+    grasp_z = max(min(size[2], CARTON_GRASP_Z), PAD_LOW_Z)
+    approach = max(0.08, 2 * size[2] - grasp_z + OBJECT_APPROACH_CLEARANCE)
+    # Every item is a box, pinched across its y side, the hand turned with it.
     return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1",
-                      (0.0, 0.0, OBJECT_RELEASE_DZ), OBJECT_CARRY_Z, align=shape == "box",
+                      (0.0, 0.0, OBJECT_RELEASE_DZ), OBJECT_CARRY_Z, align=True,
                       approach=approach, approach_tol=OBJECT_APPROACH_TOL,
                       descent_speed=OBJECT_DESCENT_SPEED)
 
