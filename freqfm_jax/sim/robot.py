@@ -8,9 +8,10 @@ HAND_TCP_OFFSET along the hand z axis, between the finger pads.
 MJCF naming (all prefixed "robot/"): bodies  robot/link0..link7, robot/hand, robot/finger_left,
 robot/finger_right; joints  robot/joint1..7, robot/finger_left, robot/finger_right (slides along the
 hand's y axis, LIBERO's sign convention: left in [0, 0.04], right in [-0.04, 0]); position
-actuators of the same names; site  robot/eef; colliding geoms  robot/hand_palm, robot/pad_left,
-robot/pad_right (boxes, contype = conaffinity = 1); every other robot geom has contype =
-conaffinity = 0 (arm links never collide, as in MuJoCo Playground's Panda scenes).
+actuators of the same names; site  robot/eef; camera  robot/eye_in_hand (LIBERO's wrist camera,
+on the hand); colliding geoms  robot/hand_palm, robot/pad_left, robot/pad_right (boxes,
+contype = conaffinity = 1); every other robot geom has contype = conaffinity = 0 (arm links never
+collide, as in MuJoCo Playground's Panda scenes).
 
 The arm bodies use gravity compensation (gravcomp = 1) so the position actuators track targets
 without a steady-state sag; the fingers do not (they carry objects).
@@ -56,6 +57,14 @@ EEF_SITE = f"{PREFIX}eef"
 BASE_BODY = f"{PREFIX}link0"
 HAND_BODY = f"{PREFIX}hand"
 COLLISION_GEOMS = (f"{PREFIX}hand_palm", f"{PREFIX}pad_left", f"{PREFIX}pad_right")
+# LIBERO's wrist camera (robosuite's Panda "eye_in_hand", robot0_eye_in_hand in LIBERO): on
+# robosuite's right_hand body (0.1065 m beyond link 7, turned -pi/4 like our hand) at pos 0.05 0 0,
+# quat 0 0.707108 0.707108 0 (looking along the hand's z axis, image up = hand +x), fovy 75. Our
+# hand sits 0.107 m beyond link 7, hence the -0.5 mm in z. A camera has no mass and no contacts.
+WRIST_CAMERA = f"{PREFIX}eye_in_hand"
+WRIST_CAMERA_POS = (0.05, 0.0, 0.1065 - FLANGE_D)
+WRIST_CAMERA_QUAT = (0.0, 0.707108, 0.707108, 0.0)
+WRIST_CAMERA_FOVY = 75.0  # degrees
 
 # --- Actuation (why these values, with the figures: docs/decisions.md, Robot) ----------------
 # Stiff, near-critically damped position servos: with the armature below and gravity compensation
@@ -201,6 +210,8 @@ def robot_mjcf_parts() -> dict:
   <geom name="{PREFIX}hand_palm" type="box" pos="0 0 {PALM_HALF[2] + 0.008:g}"
         size="{_vec(PALM_HALF)}" class="robot_collision" mass="{HAND_MASS:g}" rgba="0.92 0.92 0.95 1"/>
   <site name="{EEF_SITE}" pos="0 0 {HAND_TCP_OFFSET:g}" size="0.005" rgba="1 0 0 1" group="2"/>
+  <camera name="{WRIST_CAMERA}" mode="fixed" pos="{_vec(WRIST_CAMERA_POS)}"
+          quat="{_vec(WRIST_CAMERA_QUAT)}" fovy="{WRIST_CAMERA_FOVY:g}"/>
 {_finger_xml(0)}
 {_finger_xml(1)}
 </body>"""

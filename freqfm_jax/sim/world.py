@@ -25,6 +25,7 @@ from freqfm_jax.sim import physics, robot
 BUILTIN_SCENES = ("empty",)
 AGENTVIEW_CAMERA = "agentview"
 FRONTVIEW_CAMERA = "frontview"
+WRIST_CAMERA = robot.WRIST_CAMERA  # on the hand: LIBERO's "eye in hand" view
 
 
 def _table_parts() -> dict:
