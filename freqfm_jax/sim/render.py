@@ -67,8 +67,8 @@ class RenderScene:
         if height % rows_per_chunk:
             raise ValueError(f"height {height} must be a multiple of rows_per_chunk "
                              f"{rows_per_chunk}")
-        if not 0 <= shadow_lights <= model.nlight:
-            raise ValueError(f"shadow_lights must be in [0, {model.nlight}], got {shadow_lights}")
+        if shadow_lights < 0:
+            raise ValueError(f"shadow_lights must be >= 0, got {shadow_lights}")
         camera_ids = []
         for name in cameras:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
@@ -107,7 +107,8 @@ class RenderScene:
             znear=jnp.float32(model.vis.map.znear * extent),
             zfar=jnp.float32(model.vis.map.zfar * extent),
             camera_ids=tuple(camera_ids), width=int(width), height=int(height),
-            rows_per_chunk=int(rows_per_chunk), shadow_lights=int(shadow_lights))
+            rows_per_chunk=int(rows_per_chunk),
+            shadow_lights=min(int(shadow_lights), model.nlight))
 
 
 @struct.dataclass

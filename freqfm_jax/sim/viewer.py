@@ -52,6 +52,35 @@ def render_frames(model: mujoco.MjModel, qpos_seq, camera=None, size=(256, 256))
     return np.stack(frames)
 
 
+def render_reference(model: mujoco.MjModel, qpos_seq, cameras, size=(128, 128)):
+    """mujoco.Renderer's images of each qpos from each camera, for comparison with
+    sim/render.py: (rgb [T, C, H, W, 3] uint8, geom ids [T, C, H, W] int32, -1 where no geom).
+    Sites are hidden: they are markers, not part of the world a camera sees."""
+    qpos_seq = np.asarray(qpos_seq, dtype=np.float64)
+    renderer = make_renderer(model, size)
+    data = mujoco.MjData(model)
+    option = mujoco.MjvOption()
+    option.sitegroup[:] = 0
+    rgb, seg = [], []
+    try:
+        for qpos in qpos_seq:
+            data.qpos[:] = qpos
+            mujoco.mj_forward(model, data)
+            for camera in cameras:
+                renderer.disable_segmentation_rendering()
+                renderer.update_scene(data, camera=camera, scene_option=option)
+                rgb.append(renderer.render().copy())
+                renderer.enable_segmentation_rendering()
+                renderer.update_scene(data, camera=camera, scene_option=option)
+                ids = renderer.render().copy()
+                seg.append(np.where(ids[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), ids[..., 0], -1))
+    finally:
+        renderer.close()
+    shape = (len(qpos_seq), len(cameras))
+    return (np.stack(rgb).reshape(shape + rgb[0].shape),
+            np.stack(seg).astype(np.int32).reshape(shape + seg[0].shape))
+
+
 def write_video(frames, path: str, fps: int = 20) -> str:
     """frames [T, H, W, 3] uint8 -> GIF (Pillow) or MP4 (imageio, if installed) at `path`."""
     path = str(path)
