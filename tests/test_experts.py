@@ -141,27 +141,32 @@ def test_every_expert_succeeds(expert_rollouts, scene):
     assert d.qpos.shape[:2] == d.action.shape[:2]
 
 
-# LIBERO-Object: one seed per task, one compiled rollout; its experts succeed by step ~70.
-OBJECT_ROLLOUT_STEPS = 100
+# The living_room_floor scene's tasks, one seed each, one compiled rollout: LIBERO-Object's
+# experts succeed by step ~70, LIBERO-10's two-item ones by ~210 (their slow can carries; the
+# first demo seeds of tasks 30-32: 207, 148 and 150 steps).
+BASKET_ROLLOUT_STEPS = 230
 
 
 @pytest.mark.slow
-def test_every_object_expert_succeeds():
+def test_every_basket_expert_succeeds():
     env = env_lib.Env("living_room_floor")
     ids = np.array(env.task_ids)
     seeds = np.array([tasks.seeds(int(t), "demo", 1)[0] for t in ids])
     d = jax.device_get(experts.rollout_demos(sim_rollout.Runner(env), ids, seeds,
-                                             OBJECT_ROLLOUT_STEPS))
+                                             BASKET_ROLLOUT_STEPS))
     ok = np.asarray(d.success).any(axis=1)
     assert np.all(np.abs(np.asarray(d.action)) <= 1.0)
-    # one failure in ten is allowed: the experts' success before filtering is >= 75% a task
-    assert ok.sum() >= len(ids) - 1, [tasks.get(int(t)).name for t in ids[~ok]]
+    # one LIBERO-Object failure in ten is allowed (the experts' success before filtering is >=
+    # 75% a task); every LIBERO-10 expert succeeds on its seed
+    long = np.array([tasks.get(int(t)).suite == "long" for t in ids])
+    assert ok[~long].sum() >= (~long).sum() - 1, [tasks.get(int(t)).name for t in ids[~ok]]
+    assert ok[long].all(), [tasks.get(int(t)).name for t in ids[long & ~ok]]
     # the parked objects never move, and their object-state rows stay padding
     lay = layouts.LAYOUTS["living_room_floor"]
     for b, t in enumerate(ids):
         row = list(env.task_ids).index(t)
         parked = np.flatnonzero(lay["present"][row] == 0)
-        assert len(parked) == 4
+        assert len(parked) == sum(p == ("park",) for _, p in tasks.get(int(t)).layout) >= 3
         assert not np.asarray(d.obs["object_state"][b, :, parked]).any()
 
 

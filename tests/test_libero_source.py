@@ -81,8 +81,23 @@ CATEGORY = {"akita_black_bowl": "bowl", "plate": "plate", "glazed_rim_porcelain_
             "cookies": "cookie_box", "cream_cheese": "cream_cheese", "wine_bottle": "wine_bottle",
             "basket": "basket", **{k: k for k in objects.GROCERIES}}
 # LIBERO's workspace fixture -> ours: LIBERO-Object's floor is our table top, at the robot base's
-# height as LIBERO's floor is at its ground-mounted Panda's (docs/decisions.md, "LIBERO-Object").
-WORKSPACE_FIXTURE = {"main_table": ("main_table", "table"), "floor": ("main_table", "floor")}
+# height as LIBERO's floor is at its ground-mounted Panda's (docs/decisions.md, "LIBERO-Object"),
+# and so is LIBERO-10's living-room table (docs/decisions.md, "LIBERO-10").
+WORKSPACE_FIXTURE = {"main_table": ("main_table", "table"), "floor": ("main_table", "floor"),
+                     "living_room_table": ("main_table", "living_room_table")}
+# LIBERO-10's tasks not built yet: their objects (moka pots, mugs, the book and caddy) and the
+# microwave have no builder here.
+NOT_BUILT = {
+    "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
+    "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it",
+    "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_"
+    "the_right_plate",
+    "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy",
+    "LIVING_ROOM_SCENE6_put_the_white_mug_on_the_plate_and_put_the_chocolate_pudding_to_the_"
+    "right_of_the_plate",
+    "KITCHEN_SCENE8_put_both_moka_pots_on_the_stove",
+    "KITCHEN_SCENE6_put_the_yellow_and_white_mug_in_the_microwave_and_close_it",
+}
 
 DRAWER_OPEN_MAX = 0.16  # m, WoodenCabinet default_open_ranges [-0.16, -0.14]
 ROBOT_HOME_SPREAD = 0.15  # rad, LIBERO's initial arm joints stay this close to the home pose
@@ -357,18 +372,23 @@ def test_the_state_layout_refuses_a_row_that_does_not_fit():
 # --- The registry against LIBERO -------------------------------------------------------------
 
 def test_the_registry_follows_libero_benchmark_order():
+    """The complete suites in LIBERO's order; LIBERO-10, built in parts, in build order (its
+    ids never move), a subset of its files."""
     for suite in tasks.SUITES:
-        assert tuple(t.name for t in tasks.tasks_of_suite(suite)) == ls.task_names(
+        ours, theirs = tuple(t.name for t in tasks.tasks_of_suite(suite)), ls.task_names(
             ls.LIBERO_SUITE[suite])
+        if suite == "long":
+            assert set(ours) <= set(theirs) and len(set(ours)) == len(ours)
+        else:
+            assert ours == theirs
 
 
-def test_the_missing_tasks_are_exactly_libero_long():
+def test_the_missing_tasks_are_libero_10s_unbuilt_ones():
     registered = {t.name for t in tasks.TASKS}
     wanted = {n for s in ls.LIBERO_SUITE.values() for n in ls.task_names(s)}
     assert registered <= wanted
-    missing = wanted - registered
-    assert missing == set(ls.task_names("libero_10"))
-    assert len(missing) == 10 and len(wanted) == 40
+    assert wanted - registered == NOT_BUILT
+    assert NOT_BUILT < set(ls.task_names("libero_10")) and len(wanted) == 40
 
 
 @pytest.mark.parametrize("task", tasks.TASKS, ids=lambda t: f"{t.id}")
@@ -478,14 +498,17 @@ def test_goal_regions_match_libero_exactly():
 
 
 def test_object_goal_region_is_the_basket_contain_region():
-    """LIBERO-Object's goal region, basket_1_contain_region, is a region of the basket's own (it
-    moves with the basket; In needs no contact), our site of LIBERO's size."""
+    """LIBERO-Object's and LIBERO-10's basket goals' region, basket_1_contain_region, is a region
+    of the basket's own (it moves with the basket; In needs no contact), our site of LIBERO's
+    size."""
     m = scenes.standalone_model("living_room_floor")
-    for t in tasks.tasks_of_suite("object"):
-        (term,) = _bddl(t).goal
-        assert term[0] == "in" and term[2] == "basket_1_contain_region"
-        region = _bddl(t).regions[term[2]]
-        assert (region.target, region.ranges) == ("basket_1", ())
+    for t in tasks.tasks_of_scene("living_room_floor"):
+        goal = _bddl(t).goal
+        assert len(goal) == (1 if t.suite == "object" else 2)
+        for term in goal:
+            assert term[0] == "in" and term[2] == "basket_1_contain_region"
+            region = _bddl(t).regions[term[2]]
+            assert (region.target, region.ranges) == ("basket_1", ())
     r = scenes.regions("living_room_floor")["basket_1_contain_region"]
     assert r.parent is None and r.joint is None
     sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, r.site)
@@ -506,6 +529,19 @@ def test_object_workspace_is_the_floor_at_the_robot_base():
         for obj, (pred, region) in _placements(b).items():
             assert pred == "on" and b.regions[region].target == "floor"
     assert union == {n for _, n in scenes.FREE_OBJECTS["living_room_floor"]}
+
+
+def test_libero_10_basket_tasks_are_living_room_tables_of_the_object_scene():
+    """LIBERO-10's basket problems are LIBERO's living-room table workspace, with no fixture but
+    the table, and their objects a subset of the Object scene's (the rest parked)."""
+    scene = {n for _, n in scenes.FREE_OBJECTS["living_room_floor"]}
+    for t in tasks.tasks_of_suite("long"):
+        b = _bddl(t)
+        assert b.problem == "libero_living_room_tabletop_manipulation"
+        assert ls.workspace(b)[0] == "living_room_table" and list(b.fixtures) == [
+            "living_room_table"]
+        assert "basket_1" in b.objects and set(b.objects) < scene
+        assert all(b.regions[r].target == "living_room_table" for _, r in _placements(b).values())
 
 
 @pytest.mark.parametrize("task", tasks.TASKS, ids=lambda t: f"{t.id}")
@@ -536,8 +572,10 @@ def test_libero_initial_states_of_registered_tasks(task):
         elif b.regions[target].ranges:
             d = xy - b.regions[target].centre
             # LIBERO's sampler, given a box smaller than the object, spreads it +-1.5 cm (2 cm
-            # for the cream cheese) about the centre: wider than our +-NOISE.
-            assert np.abs(d).max() <= 0.02 + 1e-6, (task.name, obj)
+            # for the cream cheese) about the centre, and over LIBERO-10's 5 cm boxes +-2.5 cm:
+            # wider than our +-NOISE.
+            spread = max(0.02, *b.regions[target].half_size)
+            assert np.abs(d).max() <= spread + 1e-6, (task.name, obj)
             assert np.abs(d.mean(axis=0)).max() < 0.007, (task.name, obj)
     # LIBERO's objects start unturned, one orientation per object over the 50 states; ours turn by
     # +-tasks.YAW_NOISE (the demonstrations' rotation dims, docs/design.md §4).

@@ -147,8 +147,9 @@ def test_contact_budget(scene):
 
 
 def _check_pinched_item_in_basket(m, d, world, robot, task):
-    """living_room_floor's busiest state: the last task's item (the orange-juice carton) pinched
-    by the pads as it stands on the basket's floor, the other objects where the task put them."""
+    """living_room_floor's busiest state: the last Object task's item (the orange-juice carton)
+    pinched by the pads as it stands on the basket's floor, the other objects where the task put
+    them."""
     from freqfm_jax.sim import controller
 
     d.qpos[:] = np.asarray(layouts.initial_qpos(m, task.id, jax.random.key(0)))
@@ -176,6 +177,42 @@ def _check_pinched_item_in_basket(m, d, world, robot, task):
     floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "basket_1_base")
     assert sum(box in t for t in touching) >= 3  # both pads and the basket's floor
     assert tuple(sorted((box, floor))) in touching
+    assert not _culled_touching_pairs(m, d)
+
+
+def _check_stack_in_basket(m, d, world):
+    """LIBERO-10's stack (scenes.ITEM_STACKS): the butter on the basket's floor, the cream cheese
+    on it pinched by the pads, the other seven objects where task 31 puts them: the stack's pair
+    touches and the broad phase keeps every touching pair."""
+    from freqfm_jax.sim import controller, robot
+
+    (upper, lower), = scenes.ITEM_STACKS["living_room_floor"]
+    task = next(t for t in tasks.tasks_of_suite("long") if {g[1] for g in t.goal} == {upper, lower})
+    d.qpos[:] = np.asarray(layouts.initial_qpos(m, task.id, jax.random.key(0)))
+    mujoco.mj_forward(m, d)
+    basket = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "basket_1")].copy()
+    floor_top = basket[2] + 2 * objects.BASKET_BASE_HALF_Z - 0.0005
+    lower_top = floor_top + 2 * objects.GROCERIES["butter"][1][2] - 0.0005
+    home = np.asarray(robot.HOME_QPOS, np.float32)
+    _, rot, _, _ = controller.forward_kinematics(home)
+    tcp = np.array([basket[0], basket[1], lower_top + objects.CREAM_CHEESE_HALF[2]], np.float32)
+    idx = world.robot_indices("living_room_floor")
+    d.qpos[idx.arm_qpos] = np.asarray(controller.solve_ik(home, tcp, rot))
+    half = objects.CREAM_CHEESE_HALF[1]
+    d.qpos[idx.finger_qpos] = (half - 0.002, -half + 0.002)  # pads 2 mm into the box
+    mujoco.mj_forward(m, d)
+    mid = sum(d.geom_xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g)]
+              for g in scenes.PAD_GEOMS) / 2
+    for name, xy, z in ((lower, basket[:2], floor_top), (upper, mid[:2], lower_top)):
+        a = m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{name}_free")]
+        d.qpos[a:a + 7] = (*xy, z, 1, 0, 0, 0)
+    mujoco.mj_forward(m, d)
+    touching = {tuple(sorted(g)) for g, dist in zip(d.contact.geom[:d.ncon],
+                                                     d.contact.dist[:d.ncon]) if dist < 0}
+    gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)  # noqa: E731
+    f = scenes.fragments("living_room_floor")
+    assert tuple(sorted((gid(f[upper].roles["support"]), gid(f[lower].roles["top"])))) in touching
+    assert sum(gid(f[upper].roles["support"]) in t for t in touching) >= 3  # + both pads
     assert not _culled_touching_pairs(m, d)
 
 
@@ -214,7 +251,8 @@ def test_pair_budget_keeps_touching_pairs(scene):
         assert d.ncon > 0
         assert not _culled_touching_pairs(m, d), task.name
     if "akita_black_bowl_1" not in scenes.fragments(scene):
-        _check_pinched_item_in_basket(m, d, world, robot, task)
+        _check_pinched_item_in_basket(m, d, world, robot, tasks.tasks_of_suite("object")[-1])
+        _check_stack_in_basket(m, d, world)
         return
     # the pads pinching the +y wall of bowl_1 (what the scripted expert grasps), mocked by moving
     # the bowl onto the closed pads: its wall centred between them

@@ -36,23 +36,32 @@ GOAL = [
     "put the wine bottle on the rack",
 ]
 
+LONG = [  # LIBERO-10's tasks built so far, in build order (tasks.py)
+    "put both the alphabet soup and the tomato sauce in the basket",
+    "put both the cream cheese box and the butter in the basket",
+    "put both the alphabet soup and the cream cheese box in the basket",
+]
+
 
 def test_instructions_exact_and_registry():
     assert [t.instruction for t in tasks.tasks_of_suite("spatial")] == SPATIAL
     assert [t.instruction for t in tasks.tasks_of_suite("goal")] == GOAL
     assert [t.instruction for t in tasks.tasks_of_suite("object")] == OBJECT
-    # ids never move: Object was added after Spatial and Goal
-    assert [tasks.instruction(i) for i in range(30)] == SPATIAL + GOAL + OBJECT
-    assert [t.id for t in tasks.TASKS] == list(range(30))
-    assert tasks.SUITES == ("spatial", "object", "goal")  # LIBERO's order
+    assert [t.instruction for t in tasks.tasks_of_suite("long")] == LONG
+    # ids never move: Object was added after Spatial and Goal, LIBERO-10 after them
+    assert [tasks.instruction(i) for i in range(33)] == SPATIAL + GOAL + OBJECT + LONG
+    assert [t.id for t in tasks.TASKS] == list(range(33))
+    assert tasks.SUITES == ("spatial", "object", "goal", "long")  # LIBERO's order
     assert {t.max_steps for t in tasks.tasks_of_suite("spatial")} == {220}
     assert {t.max_steps for t in tasks.tasks_of_suite("object")} == {280}
     assert {t.max_steps for t in tasks.tasks_of_suite("goal")} == {300}
+    assert {t.max_steps for t in tasks.tasks_of_suite("long")} == {520}
+    assert all(len(t.goal) == 2 for t in tasks.tasks_of_suite("long"))
     assert all(t.goal == (("on", "akita_black_bowl_1", "plate_1"),)
                for t in tasks.tasks_of_suite("spatial"))
     assert {t.scene for t in tasks.tasks_of_suite("object")} == {"living_room_floor"}
     with pytest.raises(ValueError, match="task_id"):
-        tasks.get(30)
+        tasks.get(33)
     with pytest.raises(ValueError, match="suite"):
         tasks.tasks_of_suite("libero_99")
 
@@ -166,14 +175,19 @@ def test_stacked_and_fixture_placements():
 
 def test_object_tasks_park_what_libero_leaves_out():
     """Each Object task places the basket and six items (unturned basket, turned items) and parks
-    the scene's four others at their spots, whose object-state rows read as padding."""
+    the scene's four others at their spots, whose object-state rows read as padding; LIBERO-10's
+    basket tasks on the same scene place four or seven items and park the rest."""
     scene = "living_room_floor"
     m = scenes.standalone_model(scene)
     names = [n for _, n in scenes.FREE_OBJECTS[scene]]
-    for t in tasks.tasks_of_suite("object"):
+    for t in tasks.tasks_of_scene(scene):
         layout = dict(t.layout)
         parked = [n for n in names if layout[n] == ("park",)]
-        assert len(parked) == 4 and layout["basket_1"] == ("table",) + tasks.OBJECT_BIN
+        # LIBERO's objects per file: 7 in LIBERO-Object's, 5 and 8 in LIBERO-10's two scenes
+        placed = 7 if t.suite == "object" else {"LIVING_ROOM_SCENE1": 5, "LIVING_ROOM_SCENE2": 8}[
+            t.name[:len("LIVING_ROOM_SCENE1")]]
+        assert len(parked) == len(names) - placed
+        assert layout["basket_1"] == ("table",) + tasks.OBJECT_BIN
         q = np.asarray(layouts.initial_qpos(m, t.id, jax.random.key(t.id)))
         p = _free_positions(m, q, scene)
         for n in parked:
@@ -198,18 +212,20 @@ def test_goal_table_shapes():
 
 
 def test_select_tasks_by_suite_id_and_bddl_name():
-    assert tasks.select_tasks() == list(range(10)) + list(range(20, 30)) + list(range(10, 20))
+    assert tasks.select_tasks() == (list(range(10)) + list(range(20, 30)) + list(range(10, 20))
+                                    + list(range(30, 33)))
+    assert tasks.select_tasks(["long"]) == [30, 31, 32]
     assert tasks.select_tasks(["goal"]) == list(range(10, 20))
     assert tasks.select_tasks(["object"]) == list(range(20, 30))
     name = tasks.get(12).name
     assert tasks.select_tasks(tasks=[name, "3", 7]) == [12, 3, 7]
     assert tasks.select_tasks(["goal"], tasks=[name, "3"]) == [12]  # suites filter the tasks
-    with pytest.raises(ValueError, match="unknown suite 'long'"):
-        tasks.select_tasks(["long"])
+    with pytest.raises(ValueError, match="unknown suite 'libero_10'"):  # ours is "long"
+        tasks.select_tasks(["libero_10"])
     with pytest.raises(ValueError, match="unknown task 'pick_up_the_moon'"):
         tasks.select_tasks(tasks=["pick_up_the_moon"])
-    with pytest.raises(ValueError, match=r"task_id must be in \[0, 30\), got 30"):
-        tasks.select_tasks(tasks=["30"])
+    with pytest.raises(ValueError, match=r"task_id must be in \[0, 33\), got 33"):
+        tasks.select_tasks(tasks=["33"])
 
 
 @pytest.mark.parametrize("ids, episodes, split, error", [

@@ -8,6 +8,7 @@ robot's joints, each BDDL object's free joint in the :objects order and the fixt
 articulated joints in the :fixtures order; our model orders its objects otherwise
 (scenes.FREE_OBJECTS), so everything is matched by NAME, never by position. Per row:
 
+  parked     the objects a task parks (tasks.py) at their parking spots, as in the registry's;
   robot      our home pose (world.home_qpos: HOME_QPOS, LIBERO's home, gripper open), as in the
              registry's states, not LIBERO's joints: those add LIBERO's initialisation noise to
              the same home pose, which in our Goal scene starts a finger pad inside the wine
@@ -115,7 +116,9 @@ def map_rows(task_id: int) -> np.ndarray:
     where = f"task {t.id} ({t.name})"
     bddl, rows, lay = libero_rows(t.id)
     model = world.build_model(t.scene)
-    ours = {n: c for c, n in scenes.FREE_OBJECTS[t.scene]}
+    layout, placements = dict(t.layout), _placements(bddl)
+    # The objects a task parks (LIBERO lacks them) stay at their parking spots (qpos0).
+    ours = {n: c for c, n in scenes.FREE_OBJECTS[t.scene] if layout[n] != ("park",)}
     theirs = {n: CATEGORY.get(c) for n, c in bddl.objects.items()}
     for name in theirs.keys() - ours.keys():
         raise ValueError(f"{where}: LIBERO's object {name!r} ({bddl.objects[name]}) has no "
@@ -127,7 +130,6 @@ def map_rows(task_id: int) -> np.ndarray:
             raise ValueError(f"{where}: LIBERO's {name!r} is a {bddl.objects[name]!r}, ours a "
                              f"{ours[name]!r}")
 
-    layout, placements = dict(t.layout), _placements(bddl)
     ws_name, (wx, wy, _) = libero_source.workspace(bddl)
     nominal = layouts.LAYOUTS[t.scene]["pos"][tasks.scene_rows(t.scene)[t.id]]  # [n, 3]
     index = {n: j for j, (_, n) in enumerate(scenes.FREE_OBJECTS[t.scene])}

@@ -6,10 +6,11 @@ Scenes (LIBERO names kept for every object, fixture and region):
       cookies_1; fixtures wooden_cabinet_1 (3 drawers), flat_stove_1.
   "kitchen_goal" (LIBERO-Goal): akita_black_bowl_1, plate_1, cream_cheese_1, wine_bottle_1;
       fixtures wooden_cabinet_1, flat_stove_1, wine_rack_1.
-  "living_room_floor" (LIBERO-Object): basket_1 and the ten grocery items; no fixtures. LIBERO's
-      floor workspace is our table top (docs/decisions.md, "LIBERO-Object"). Each task places
-      the basket and six items (LIBERO's seven objects of that task) and parks the other four at
-      PARKING, out of the robot's reach, their object-state rows zeroed (layouts.presence).
+  "living_room_floor" (LIBERO-Object, LIBERO-10's basket tasks): basket_1 and the ten grocery
+      items; no fixtures. LIBERO's floor workspace, and LIBERO-10's living-room table, is our
+      table top (docs/decisions.md, "LIBERO-Object", "LIBERO-10"). Each task places the basket
+      and LIBERO's items of that task and parks the others at PARKING, out of the robot's reach,
+      their object-state rows zeroed (layouts.presence).
 
 World frame (physics.py): table top at TABLE_HEIGHT, LIBERO's table-region coordinates are offsets
 from TABLE_CENTER; +x away from the robot. Fixtures are fixed in the model (LIBERO samples them in
@@ -66,6 +67,9 @@ FREE_OBJECTS = {
                                 "ketchup", "tomato_sauce", "butter", "milk", "chocolate_pudding",
                                 "orange_juice")),
 }
+# Items that LIBERO-10's experts stack in the basket, (upper, lower): the only item-item pairs
+# (experts/plans.BASKET_SPOTS; the others go in side by side, apart).
+ITEM_STACKS = {"living_room_floor": (("cream_cheese_1", "butter_1"),)}
 # Where a scene's objects absent from a task wait (offsets from TABLE_CENTER, unturned, no noise):
 # a row along the table's far edge, over 1 m from the robot's base (the arm reaches 0.86 m), 10 cm
 # apart. Also the objects' default pose (qpos0).
@@ -118,9 +122,11 @@ PALM_PAIR_FRICTION = "1 1 0.01 0.001 0.001"
 # The box-box group holds the robot's pairs and the supports (5 always taken by objects x table, 3
 # by pads / palm x table). It must hold every contact that touches at once in the experts'
 # episodes: a smaller budget drops the ones the drawer and cabinet grasps need.
-# living_room_floor: eleven objects always rest on the table (11 + 3 pairs, 4 points each).
+# living_room_floor: eleven objects always rest on the table (11 + 3 pairs, 4 points each); with
+# two boxes in the basket (LIBERO-10) its box-box group needs 27 pairs and at most 52 points touch
+# (CPU, 4 demo seeds of each LIBERO-10 task; docs/decisions.md, "LIBERO-10").
 CONTACT_BUDGET = {"kitchen_table": (20, 36), "kitchen_goal": (20, 36),
-                  "living_room_floor": (24, 64)}
+                  "living_room_floor": (32, 64)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,8 +171,8 @@ def _pairs(scene):
     pairs = [(f[n].roles["support"], table_top) for _, n in FREE_OBJECTS[scene]]
     if scene == "living_room_floor":
         # Every item into the basket: its support on the basket's floor, its side against the
-        # walls. Items never meet each other (their paths to the basket pass 10 cm or more apart;
-        # docs/decisions.md, "LIBERO-Object").
+        # walls. Items meet each other only where ITEM_STACKS says (their paths to the basket pass
+        # 10 cm or more apart; docs/decisions.md, "LIBERO-Object", "LIBERO-10").
         bk = f["basket_1"].roles
         for _, n in FREE_OBJECTS[scene][1:]:
             r = f[n].roles
@@ -174,6 +180,7 @@ def _pairs(scene):
             pairs += [(r["support"], bk["floor"])] + [(side, w) for w in bk["walls"]]
             if side != r["support"]:  # a can or bottle knocked over lies on its capsule
                 pairs += [(side, table_top), (side, bk["floor"])]
+        pairs += [(f[a].roles["support"], f[b].roles["top"]) for a, b in ITEM_STACKS[scene]]
         return tuple(pairs)
     cab = f[CABINET].roles
     top_drawer = cab["drawers"]["top"]

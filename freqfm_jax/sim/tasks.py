@@ -1,4 +1,4 @@
-"""The task registry: LIBERO-Spatial, LIBERO-Object and LIBERO-Goal, as data.
+"""The task registry: LIBERO-Spatial, LIBERO-Object, LIBERO-Goal and part of LIBERO-10, as data.
 
 A task is a frozen `Task`: LIBERO's bddl name and exact instruction, its scene, max steps, goal
 (a tuple of predicate specs, AND-ed) and initial layout (a placement per free object + initial
@@ -20,8 +20,9 @@ free object (inherits its noise); ("fixture", region) on the cabinet top / the s
 ("park",) an object of the scene the task leaves out (scenes.PARKING; layouts.presence).
 
 Ids: a task's id is its index in TASKS; the suites were added in the order Spatial (0-9), Goal
-(10-19), Object (20-29), and ids never move (the seeds follow from them). SUITES lists the suites
-in LIBERO's order, the order reports show them in.
+(10-19), Object (20-29), LIBERO-10 ("long", from 30 on), and ids never move (the seeds follow
+from them). SUITES lists the suites in LIBERO's order, the order reports show them in. LIBERO-10
+is built in parts, so its ids follow the order its tasks were built in, not LIBERO's.
 
 Seeds: DEMO_SEEDS, VALIDATION_SEEDS, TEST_SEEDS are disjoint ranges; task k of the registry owns
 the block [start + k * SEEDS_PER_TASK, start + (k + 1) * SEEDS_PER_TASK) of each split, so no two
@@ -34,8 +35,8 @@ import numpy as np
 
 from freqfm_jax.sim import scenes
 
-SUITES = ("spatial", "object", "goal")
-MAX_STEPS = {"spatial": 220, "object": 280, "goal": 300}  # LIBERO's (openpi's LIBERO example)
+SUITES = ("spatial", "object", "goal", "long")  # "long": LIBERO-10 (libero_source.LIBERO_SUITE)
+MAX_STEPS = {"spatial": 220, "object": 280, "goal": 300, "long": 520}  # openpi's LIBERO example
 MAX_GOAL_TERMS = 2
 SPLITS = ("validation", "test")  # the evaluation initial states; demonstrations use "demo"
 DEMO_SEEDS = range(0, 10_000)
@@ -162,11 +163,38 @@ _OBJECT = (
 
 def _object_layout(target, at, others):
     points = [OBJECT_POINTS[at], OBJECT_POINTS[1 - at]] + list(OBJECT_POINTS[2:])
-    placed = {"basket_1": ("table",) + OBJECT_BIN}
-    for item, xy in zip((target,) + others, points):
-        placed[f"{item}_1"] = ("table",) + xy
-    return tuple((n, placed.get(n, ("park",)))
-                 for _, n in scenes.FREE_OBJECTS["living_room_floor"])
+    return _table_layout("living_room_floor", dict(zip((target,) + others, points)))
+
+
+# --- LIBERO-10 (LIBERO-Long) on the LIBERO-Object scene ----------------------------------------
+# LIBERO's living-room table problems hold the basket and some of the same grocery items; their
+# table top is our table top, as LIBERO-Object's floor is (docs/decisions.md, "LIBERO-10"). The
+# regions (centres, each file's own; tests/test_libero_source.py checks them):
+LONG_POINTS = {
+    "LIVING_ROOM_SCENE1": {"alphabet_soup": (0.05, -0.10), "cream_cheese": (-0.15, 0.06),
+                           "tomato_sauce": (0.10, -0.20), "ketchup": (-0.20, -0.15)},
+    "LIVING_ROOM_SCENE2": {"milk": (0.05, -0.10), "cream_cheese": (0.10, -0.20),
+                           "orange_juice": (0.0, -0.25), "tomato_sauce": (-0.10, 0.05),
+                           "alphabet_soup": (-0.10, -0.15), "butter": (0.05, 0.05),
+                           "ketchup": (-0.25, -0.15)},
+}
+# (LIBERO's scene, the instruction, the two items its goal puts in the basket), in build order.
+_LONG_BASKET = (
+    ("LIVING_ROOM_SCENE2", "put both the alphabet soup and the tomato sauce in the basket",
+     ("alphabet_soup", "tomato_sauce")),
+    ("LIVING_ROOM_SCENE2", "put both the cream cheese box and the butter in the basket",
+     ("cream_cheese", "butter")),
+    ("LIVING_ROOM_SCENE1", "put both the alphabet soup and the cream cheese box in the basket",
+     ("alphabet_soup", "cream_cheese")),
+)
+
+
+def _table_layout(scene, points):
+    """A placement for every free object of `scene`: the basket at OBJECT_BIN, the items at their
+    points, the rest parked."""
+    placed = {"basket_1": ("table",) + OBJECT_BIN,
+              **{f"{item}_1": ("table",) + xy for item, xy in points.items()}}
+    return tuple((n, placed.get(n, ("park",))) for _, n in scenes.FREE_OBJECTS[scene])
 
 
 def _build_tasks():
@@ -192,6 +220,12 @@ def _build_tasks():
                           "living_room_floor", MAX_STEPS["object"],
                           (("in", f"{target}_1", "basket_1_contain_region"),),
                           _object_layout(target, at, others)))
+    for libero_scene, instr, items in _LONG_BASKET:
+        # LIBERO's bddl stem: its scene, then the instruction (libero_source.benchmark_instruction)
+        name = f"{libero_scene}_{instr.replace(' ', '_')}"
+        tasks.append(Task(len(tasks), "long", name, instr, "living_room_floor", MAX_STEPS["long"],
+                          tuple(("in", f"{i}_1", "basket_1_contain_region") for i in items),
+                          _table_layout("living_room_floor", LONG_POINTS[libero_scene])))
     return tuple(tasks)
 
 

@@ -1,4 +1,4 @@
-"""Per-task plans: the phase list (skills.py) of every LIBERO-Spatial, -Object and -Goal task.
+"""Per-task plans: the phase list (skills.py) of every LIBERO-Spatial, -Object, -Goal and -10 task.
 
 The constants below are where the plans' geometry and speeds are chosen; docs/decisions.md
 ("Simulation and rollouts") records the demo-seed success rates they were chosen on.
@@ -160,8 +160,42 @@ OBJECT_APPROACH_TOL = 0.005
 OBJECT_DESCENT_SPEED = 0.25
 
 
-def _object_phases(task):
-    (_, item, _), = task.goal
+# LIBERO-10's two items in the basket: where the expert releases each, in the order it puts them
+# in, as (dx, dy) from the basket's centre and the item origin's height above the basket's
+# origin. Items collide with each other only where one is stacked (scenes._pairs), so they go
+# side by side along x, where the pads (pinching along y) stay clear of the other item and the
+# open pads clear the walls as in LIBERO-Object: cans 6.4 cm apart, the can and the cream
+# cheese's 6 cm box 6.4 cm apart, each 4 mm or more inside the walls at +-0.3 rad of yaw. The
+# 10 cm butter leaves no room beside it, so it goes first to the centre and the cream cheese onto
+# it, released OBJECT_RELEASE_DZ above its top (docs/decisions.md, "LIBERO-10").
+BASKET_CENTRE = (0.0, 0.0, OBJECT_RELEASE_DZ)
+# LIBERO-10's cans are lifted and carried at these speeds (action units; LIBERO-Object's at
+# pick's 0.5 and place's 0.6): a can pinched on its capsule turns about the pads' axis (no
+# torsional friction at condim 3) and slid out of the pinch in the lift or mid-carry: the alphabet
+# soup and tomato sauce task (30) 10/16 at 0.5 / 0.6 and 0.5 / 0.35, 14/16 at 0.5 / 0.2, 15/16 at
+# 0.25 / 0.2 (CPU, demo seeds). LIBERO-Object's experts, and so its demonstrations, are kept as
+# measured.
+LONG_UPRIGHT_LIFT_SPEED = 0.25
+LONG_UPRIGHT_CARRY_SPEED = 0.2
+# Items beyond this table x (m) are grasped with the hand pitched, as the far Spatial bowl
+# (FAR_BOWL_X): LIBERO-10's cream cheese at x = 0.10 is near the vertical hand's reach limit.
+FAR_ITEM_X = 0.08
+FAR_ITEM_PITCH = FAR_BOWL_PITCH
+BASKET_SPOTS = {
+    ("alphabet_soup_1", "tomato_sauce_1"): (("alphabet_soup_1", (0.032, 0.0, OBJECT_RELEASE_DZ)),
+                                           ("tomato_sauce_1", (-0.032, 0.0, OBJECT_RELEASE_DZ))),
+    ("cream_cheese_1", "butter_1"): (
+        ("butter_1", BASKET_CENTRE),
+        ("cream_cheese_1", (0.0, 0.0, OBJECT_RELEASE_DZ + 2 * objects.GROCERIES["butter"][1][2]))),
+    ("alphabet_soup_1", "cream_cheese_1"): (
+        ("alphabet_soup_1", (0.034, 0.0, OBJECT_RELEASE_DZ)),
+        ("cream_cheese_1", (-0.030, 0.0, OBJECT_RELEASE_DZ))),
+}
+
+
+def _basket_item(item, release, start_x, upright_speeds=(0.5, 0.6)):
+    """Pick grocery `item` from the table point x = `start_x` and release it at `release` (dx,
+    dy, dz) from the basket's origin; a can or bottle is lifted and carried at `upright_speeds`."""
     kind = item[:-len("_1")]
     if kind in objects.GROCERIES:
         shape, size = objects.GROCERIES[kind][:2]
@@ -176,16 +210,36 @@ def _object_phases(task):
     approach = max(0.08, height - grasp_z + OBJECT_APPROACH_CLEARANCE)
     # Boxes are pinched across their y side, the hand turned with them; cans and bottles are
     # round, so the hand keeps its yaw.
-    return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1",
-                      (0.0, 0.0, OBJECT_RELEASE_DZ), OBJECT_CARRY_Z, align=shape == "box",
-                      approach=approach, approach_tol=OBJECT_APPROACH_TOL,
-                      descent_speed=OBJECT_DESCENT_SPEED)
+    lift_speed, carry_speed = upright_speeds if shape == "upright" else (0.5, 0.6)
+    return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1", release,
+                      OBJECT_CARRY_Z, carry_speed, lift_speed,
+                      pitch=FAR_ITEM_PITCH if start_x > FAR_ITEM_X else 0.0,
+                      align=shape == "box", approach=approach,
+                      approach_tol=OBJECT_APPROACH_TOL, descent_speed=OBJECT_DESCENT_SPEED)
+
+
+def _basket_phases(task):
+    """LIBERO-Object's one item, or LIBERO-10's two one after the other (BASKET_SPOTS)."""
+    items = tuple(term[1] for term in task.goal)
+    spots = BASKET_SPOTS[items] if len(items) > 1 else ((items[0], BASKET_CENTRE),)
+    layout = dict(task.layout)
+    speeds = ((LONG_UPRIGHT_LIFT_SPEED, LONG_UPRIGHT_CARRY_SPEED) if task.suite == "long"
+              else (0.5, 0.6))
+    return [ph for item, release in spots
+            for ph in _basket_item(item, release, layout[item][1], speeds)]
+
+
+def _long_phases(task):
+    if all(term[0] == "in" and term[2] == "basket_1_contain_region" for term in task.goal):
+        return _basket_phases(task)
+    raise ValueError(f"no scripted expert for task {task.name!r}")
 
 
 def task_phases(task_id: int) -> list:
     """The phase list of registry task `task_id`."""
     task = tasks.get(task_id)
-    plan = {"spatial": _spatial_phases, "goal": _goal_phases, "object": _object_phases}
+    plan = {"spatial": _spatial_phases, "goal": _goal_phases, "object": _basket_phases,
+            "long": _long_phases}
     phases = plan[task.suite](task)
     if len(phases) >= MAX_PHASES:
         raise ValueError(f"task {task.name!r}: {len(phases)} phases > {MAX_PHASES - 1}")
