@@ -170,6 +170,22 @@ def test_every_basket_expert_succeeds():
         assert not np.asarray(d.obs["object_state"][b, :, parked]).any()
 
 
+# LIBERO-10's bottom-drawer task (kitchen_scene4): two seeds, the bowl in by step ~80 and the
+# drawer shut by ~130 (its first demo seeds: 130 and 116 steps).
+DRAWER_ROLLOUT_STEPS = 150
+
+
+@pytest.mark.slow
+def test_drawer_expert_puts_the_bowl_in_and_closes_the_drawer():
+    env = env_lib.Env("kitchen_scene4")
+    (task,) = env.task_ids
+    ids = np.full(2, task)
+    d = jax.device_get(experts.rollout_demos(sim_rollout.Runner(env), ids,
+                                             tasks.seeds(task, "demo", 2), DRAWER_ROLLOUT_STEPS))
+    assert np.all(np.abs(np.asarray(d.action)) <= 1.0)
+    assert np.asarray(d.success).any(axis=1).all()
+
+
 @pytest.mark.slow
 def test_demonstrations_pass_the_spectrum_gates(expert_rollouts):
     """The successful rollouts, trimmed and no-op filtered as the generator writes them, meet

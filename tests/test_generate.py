@@ -81,6 +81,6 @@ def test_fails_naming_the_task(tmp_path, monkeypatch):
 
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="suite"):
-        generate.generate_dataset(str(tmp_path), "x", suites=("long",))
+        generate.generate_dataset(str(tmp_path), "x", suites=("libero_10",))  # ours: "long"
     with pytest.raises(ValueError, match="task_ids"):
         generate.generate_dataset(str(tmp_path), "x", suites=("spatial",), task_ids=[15])

@@ -67,8 +67,11 @@ FIXTURE_DEVIATIONS = {
 }
 # LIBERO's yaw of a fixture = ours + this: LIBERO's cabinet and rack meshes face +x at yaw 0 and
 # are placed at yaw pi to face the robot, our builders face it (-x) at yaw 0; the stove's frames
-# agree (LIBERO places it at yaw 0).
-FIXTURE_YAW_OFFSET = {"wooden_cabinet": math.pi, "wine_rack": math.pi, "flat_stove": 0.0}
+# agree (LIBERO places it at yaw 0), and so, we assume, do the white cabinet's: LIBERO places it
+# at yaw 0 and its drawers are opened and closed from the robot's side (its meshes are not
+# shipped, so this is not read from them).
+FIXTURE_YAW_OFFSET = {"wooden_cabinet": math.pi, "wine_rack": math.pi, "flat_stove": 0.0,
+                      "white_cabinet": 0.0}
 
 # Goal terms ours changes: task name -> (LIBERO's goal mapped to our words, ours, why). None: the
 # instruction "put the cream cheese in the bowl" has LIBERO's goal On(cream_cheese_1,
@@ -84,12 +87,12 @@ CATEGORY = {"akita_black_bowl": "bowl", "plate": "plate", "glazed_rim_porcelain_
 # height as LIBERO's floor is at its ground-mounted Panda's (docs/decisions.md, "LIBERO-Object"),
 # and so is LIBERO-10's living-room table (docs/decisions.md, "LIBERO-10").
 WORKSPACE_FIXTURE = {"main_table": ("main_table", "table"), "floor": ("main_table", "floor"),
-                     "living_room_table": ("main_table", "living_room_table")}
+                     "living_room_table": ("main_table", "living_room_table"),
+                     "kitchen_table": ("main_table", "kitchen_table")}
 # LIBERO-10's tasks not built yet: their objects (moka pots, mugs, the book and caddy) and the
 # microwave have no builder here.
 NOT_BUILT = {
     "KITCHEN_SCENE3_turn_on_the_stove_and_put_the_moka_pot_on_it",
-    "KITCHEN_SCENE4_put_the_black_bowl_in_the_bottom_drawer_of_the_cabinet_and_close_it",
     "LIVING_ROOM_SCENE5_put_the_white_mug_on_the_left_plate_and_put_the_yellow_and_white_mug_on_"
     "the_right_plate",
     "STUDY_SCENE1_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy",
@@ -535,7 +538,9 @@ def test_libero_10_basket_tasks_are_living_room_tables_of_the_object_scene():
     """LIBERO-10's basket problems are LIBERO's living-room table workspace, with no fixture but
     the table, and their objects a subset of the Object scene's (the rest parked)."""
     scene = {n for _, n in scenes.FREE_OBJECTS["living_room_floor"]}
-    for t in tasks.tasks_of_suite("long"):
+    for t in tasks.tasks_of_scene("living_room_floor"):
+        if t.suite != "long":
+            continue
         b = _bddl(t)
         assert b.problem == "libero_living_room_tabletop_manipulation"
         assert ls.workspace(b)[0] == "living_room_table" and list(b.fixtures) == [
@@ -584,16 +589,17 @@ def test_libero_initial_states_of_registered_tasks(task):
         np.testing.assert_allclose(quat, np.broadcast_to(quat[0], quat.shape), atol=1e-9,
                                    err_msg=obj)
     opened = {p[1] for p in b.init if p[0] == "open"}
-    if scenes.CABINET not in b.fixtures:  # LIBERO-Object: the floor and free objects only
+    cab = scenes.cabinet(task.scene)
+    if cab is None:  # LIBERO-Object, LIBERO-10's basket tasks: free objects only
         assert lay.fixture_joints.stop == lay.fixture_joints.start and not opened
         assert np.abs(s[:, lay.arm] - robot.HOME_QPOS).max() < ROBOT_HOME_SPREAD
         return
     # The cabinet's joints come first among the fixtures' (it is the first fixture after the
     # table), top, middle, bottom; LIBERO's slides open negatively.
-    assert list(b.fixtures)[1] == scenes.CABINET
+    assert list(b.fixtures)[1] == cab
     drawers = -s[:, lay.fixture_joints][:, :len(scenes.DRAWERS)]
     for i, level in enumerate(scenes.DRAWERS):
-        is_open = f"{scenes.CABINET}_{level}_region" in opened
+        is_open = f"{cab}_{level}_region" in opened
         assert np.all((drawers[:, i] >= predicates.DRAWER_OPEN_Q) == is_open), (task.name, level)
         assert np.all((drawers[:, i] <= DRAWER_OPEN_MAX) if is_open else drawers[:, i] == 0.0)
     assert np.abs(s[:, lay.arm] - robot.HOME_QPOS).max() < ROBOT_HOME_SPREAD

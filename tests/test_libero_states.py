@@ -156,8 +156,16 @@ def test_drawer_and_knob_signs():
     for j in ("wooden_cabinet_1_middle_level", "wooden_cabinet_1_bottom_level",
               "flat_stove_1_knob"):
         np.testing.assert_array_equal(table[:, _adr(model, j)], 0.0)
+    # LIBERO-10's bottom-drawer task: the white cabinet's bottom drawer (its third joint) open
+    (drawer,) = [t.id for t in tasks.TASKS if t.joint_init and t.scene == "kitchen_scene4"]
+    _, rows, lay = lst.libero_rows(drawer)
+    bottom = lst.qpos_table(drawer)[:, _adr(world.build_model("kitchen_scene4"),
+                                             "white_cabinet_1_bottom_level")]
+    np.testing.assert_allclose(bottom, -rows[:, lay.fixture_joints][:, 2])
+    assert np.all((bottom >= predicates.DRAWER_OPEN_Q) & (bottom <= objects.DRAWER_RANGE[1]))
+    np.testing.assert_array_equal(rows[:, lay.fixture_joints][:, :2], 0.0)
     for t in tasks.TASKS:  # no other task starts a drawer open or the stove on
-        if t.id != 4:
+        if t.id not in (4, drawer):
             _, rows, lay = lst.libero_rows(t.id)
             np.testing.assert_array_equal(rows[:, lay.fixture_joints], 0.0)
 

@@ -140,9 +140,11 @@ def test_contact_budget(scene):
             for g in scenes.fragments(scene)[obj].roles["touch"]:
                 assert tuple(sorted((pad, g))) in names
         assert tuple(sorted((pad, f"{scenes.TABLE}_top"))) in names
-    if scene == "kitchen_goal":  # the pads operate the drawers and the knob
+    if scene in ("kitchen_goal", "kitchen_scene4"):  # the pads operate the drawers (and knob)
         for level in scenes.DRAWERS:
-            assert tuple(sorted((scenes.PAD_GEOMS[0], f"{scenes.CABINET}_{level}_handle"))) in names
+            handle = f"{scenes.cabinet(scene)}_{level}_handle"
+            assert tuple(sorted((scenes.PAD_GEOMS[0], handle))) in names
+    if scene == "kitchen_goal":
         assert tuple(sorted((scenes.PAD_GEOMS[1], f"{scenes.STOVE}_knob_fin"))) in names
 
 

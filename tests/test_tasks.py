@@ -40,6 +40,7 @@ LONG = [  # LIBERO-10's tasks built so far, in build order (tasks.py)
     "put both the alphabet soup and the tomato sauce in the basket",
     "put both the cream cheese box and the butter in the basket",
     "put both the alphabet soup and the cream cheese box in the basket",
+    "put the black bowl in the bottom drawer of the cabinet and close it",
 ]
 
 
@@ -49,8 +50,8 @@ def test_instructions_exact_and_registry():
     assert [t.instruction for t in tasks.tasks_of_suite("object")] == OBJECT
     assert [t.instruction for t in tasks.tasks_of_suite("long")] == LONG
     # ids never move: Object was added after Spatial and Goal, LIBERO-10 after them
-    assert [tasks.instruction(i) for i in range(33)] == SPATIAL + GOAL + OBJECT + LONG
-    assert [t.id for t in tasks.TASKS] == list(range(33))
+    assert [tasks.instruction(i) for i in range(34)] == SPATIAL + GOAL + OBJECT + LONG
+    assert [t.id for t in tasks.TASKS] == list(range(34))
     assert tasks.SUITES == ("spatial", "object", "goal", "long")  # LIBERO's order
     assert {t.max_steps for t in tasks.tasks_of_suite("spatial")} == {220}
     assert {t.max_steps for t in tasks.tasks_of_suite("object")} == {280}
@@ -61,7 +62,7 @@ def test_instructions_exact_and_registry():
                for t in tasks.tasks_of_suite("spatial"))
     assert {t.scene for t in tasks.tasks_of_suite("object")} == {"living_room_floor"}
     with pytest.raises(ValueError, match="task_id"):
-        tasks.get(33)
+        tasks.get(34)
     with pytest.raises(ValueError, match="suite"):
         tasks.tasks_of_suite("libero_99")
 
@@ -127,7 +128,7 @@ def _footprints(scene, m, qpos, task):
     for cat, n, off, _ in scenes.FIXTURES[scene]:
         x, y = scenes.world_xy(off)
         z = physics.TABLE_HEIGHT
-        if cat == "wooden_cabinet":
+        if cat in ("wooden_cabinet", "white_cabinet"):
             hx, hy = objects.CABINET_HALF
             boxes[n] = (x - hx, x + hx, y - hy, y + hy, z, z + objects.CABINET_HEIGHT)
         elif cat == "flat_stove":
@@ -213,8 +214,8 @@ def test_goal_table_shapes():
 
 def test_select_tasks_by_suite_id_and_bddl_name():
     assert tasks.select_tasks() == (list(range(10)) + list(range(20, 30)) + list(range(10, 20))
-                                    + list(range(30, 33)))
-    assert tasks.select_tasks(["long"]) == [30, 31, 32]
+                                    + list(range(30, 34)))
+    assert tasks.select_tasks(["long"]) == [30, 31, 32, 33]
     assert tasks.select_tasks(["goal"]) == list(range(10, 20))
     assert tasks.select_tasks(["object"]) == list(range(20, 30))
     name = tasks.get(12).name
@@ -224,8 +225,8 @@ def test_select_tasks_by_suite_id_and_bddl_name():
         tasks.select_tasks(["libero_10"])
     with pytest.raises(ValueError, match="unknown task 'pick_up_the_moon'"):
         tasks.select_tasks(tasks=["pick_up_the_moon"])
-    with pytest.raises(ValueError, match=r"task_id must be in \[0, 33\), got 33"):
-        tasks.select_tasks(tasks=["33"])
+    with pytest.raises(ValueError, match=r"task_id must be in \[0, 34\), got 34"):
+        tasks.select_tasks(tasks=["34"])
 
 
 @pytest.mark.parametrize("ids, episodes, split, error", [

@@ -20,9 +20,9 @@ from freqfm_jax.sim import objects, physics, robot, scenes, tasks, world
 PLACE_CLEARANCE = 0.002  # m, objects start this far above their support
 
 
-def _drawer_level(region):
+def _drawer_level(scene, region):
     for level in scenes.DRAWERS:
-        if region == f"{scenes.CABINET}_{level}_region":
+        if region == f"{scenes.cabinet(scene)}_{level}_region":
             return level
     return None
 
@@ -54,18 +54,19 @@ def _place(scene, task, placement, resolved):
         return p, sup
     if kind == "fixture":
         region = placement[1]
-        if region == f"{scenes.CABINET}_top_side":
-            p, _ = _fixture_pose(scene, scenes.CABINET)
+        cab = scenes.cabinet(scene)
+        if region == f"{cab}_top_side":
+            p, _ = _fixture_pose(scene, cab)
             return p + [0, 0, objects.CABINET_HEIGHT], None
         if region == f"{scenes.STOVE}_cook_region":
             p, yaw = _fixture_pose(scene, scenes.STOVE)
             c, s = np.cos(yaw), np.sin(yaw)
             bx = objects.BURNER_OFFSET_X
             return p + [c * bx, s * bx, 2 * objects.BURNER_HALF[2]], None
-        level = _drawer_level(region)
+        level = _drawer_level(scene, region)
         if level is not None:
-            p, yaw = _fixture_pose(scene, scenes.CABINET)
-            q = dict(task.joint_init).get(f"{scenes.CABINET}_{level}_level", 0.0)
+            p, yaw = _fixture_pose(scene, cab)
+            q = dict(task.joint_init).get(f"{cab}_{level}_level", 0.0)
             z = objects.DRAWER_LEVELS[level] + 2 * objects.DRAWER_FLOOR_HALF_Z
             return p + [-np.cos(yaw) * q, -np.sin(yaw) * q, z], None
     raise ValueError(f"task {task.name!r}: unknown placement {placement!r}")
@@ -74,8 +75,8 @@ def _place(scene, task, placement, resolved):
 def articulated_joints(scene: str) -> tuple:
     """Names of the scene's drawer and knob joints, in the order of the joint_init arrays."""
     fixtures = {name for _, name, _, _ in scenes.FIXTURES[scene]}
-    drawers = tuple(f"{scenes.CABINET}_{lv}_level" for lv in scenes.DRAWERS
-                    if scenes.CABINET in fixtures)
+    cab = scenes.cabinet(scene)
+    drawers = tuple(f"{cab}_{lv}_level" for lv in scenes.DRAWERS if cab)
     return drawers + ((f"{scenes.STOVE}_knob",) if scenes.STOVE in fixtures else ())
 
 

@@ -59,7 +59,8 @@ MESH_YAW = {"bowl": math.pi / 2, "plate": math.pi / 2, "ramekin": math.pi / 2,
 # The articulated joints of LIBERO's fixtures, in its state's order, as ours: (joint name
 # suffixes, sign from LIBERO's value to ours). The cabinet's are top, middle, bottom
 # (tests/test_libero_source.py checks it on every file that opens one).
-FIXTURE_JOINTS = {"wooden_cabinet": (tuple(f"_{lv}_level" for lv in scenes.DRAWERS), -1.0),
+_DRAWERS = (tuple(f"_{lv}_level" for lv in scenes.DRAWERS), -1.0)
+FIXTURE_JOINTS = {"wooden_cabinet": _DRAWERS, "white_cabinet": _DRAWERS,
                   "flat_stove": (("_knob",), 1.0), "wine_rack": ((), 1.0)}
 # m, the deepest contact a mapped row may start with: the home pose's open pad hovers just over
 # the wine bottle's neck and a bottle off its centre starts a little into it, as in the

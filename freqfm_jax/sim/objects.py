@@ -383,7 +383,7 @@ def wine_rack(name, pos, yaw=0.0):
                                top_region=f"{name}_top_region"))
 
 
-def wooden_cabinet(name, pos, yaw=0.0):
+def wooden_cabinet(name, pos, yaw=0.0, rgba="0.42 0.26 0.14 1"):
     """LIBERO's wooden cabinet: a fixed carcass with a top surface and 3 sliding drawers.
 
     Drawer `level` in (top, middle, bottom): body `{name}_{level}`, slide joint
@@ -391,7 +391,6 @@ def wooden_cabinet(name, pos, yaw=0.0):
     geom `{name}_{level}_handle`,
     interior site `{name}_{level}_region`. The top surface site is `{name}_top_side`.
     """
-    rgba = "0.42 0.26 0.14 1"
     hx, hy = CABINET_HALF
     t = 0.005
     geoms = [
@@ -445,6 +444,12 @@ def wooden_cabinet(name, pos, yaw=0.0):
     body = (_open_body(name, pos, yaw, False) + "\n  " + "\n  ".join(geoms) + "\n  " + top_site
             + "\n  " + "\n  ".join(drawers) + "\n</body>")
     return ObjectFragment(name, "wooden_cabinet", body, roles)
+
+
+def white_cabinet(name, pos, yaw=0.0):
+    """LIBERO's white cabinet (LIBERO-10's KITCHEN_SCENE4): its meshes are not shipped, so the
+    wooden cabinet's carcass and drawers in white."""
+    return wooden_cabinet(name, pos, yaw, rgba="0.9 0.9 0.88 1")
 
 
 def flat_stove(name, pos, yaw=0.0):
@@ -519,6 +524,7 @@ FOOTPRINT = {
 BUILDERS = {
     "bowl": bowl, "plate": plate, "ramekin": ramekin, "cookie_box": cookie_box,
     "cream_cheese": cream_cheese, "wine_bottle": wine_bottle, "wine_rack": wine_rack,
-    "wooden_cabinet": wooden_cabinet, "flat_stove": flat_stove, "basket": basket,
+    "wooden_cabinet": wooden_cabinet, "white_cabinet": white_cabinet, "flat_stove": flat_stove,
+    "basket": basket,
     **{k: grocery(k) for k in GROCERIES},
 }

@@ -6,6 +6,8 @@ Scenes (LIBERO names kept for every object, fixture and region):
       cookies_1; fixtures wooden_cabinet_1 (3 drawers), flat_stove_1.
   "kitchen_goal" (LIBERO-Goal): akita_black_bowl_1, plate_1, cream_cheese_1, wine_bottle_1;
       fixtures wooden_cabinet_1, flat_stove_1, wine_rack_1.
+  "kitchen_scene4" (LIBERO-10's KITCHEN_SCENE4): akita_black_bowl_1, wine_bottle_1; fixtures
+      white_cabinet_1 (3 drawers, on the robot's left), wine_rack_1.
   "living_room_floor" (LIBERO-Object, LIBERO-10's basket tasks): basket_1 and the ten grocery
       items; no fixtures. LIBERO's floor workspace, and LIBERO-10's living-room table, is our
       table top (docs/decisions.md, "LIBERO-Object", "LIBERO-10"). Each task places the basket
@@ -45,9 +47,10 @@ import numpy as np
 from freqfm_jax import embodiment
 from freqfm_jax.sim import objects, physics, robot
 
-SCENES = ("kitchen_table", "kitchen_goal", "living_room_floor")
+SCENES = ("kitchen_table", "kitchen_goal", "living_room_floor", "kitchen_scene4")
 TABLE = "main_table"
-CABINET = "wooden_cabinet_1"
+CABINET = "wooden_cabinet_1"  # LIBERO-Spatial's and -Goal's; cabinet(scene) names a scene's
+WHITE_CABINET = "white_cabinet_1"
 STOVE = "flat_stove_1"
 RACK = "wine_rack_1"
 DRAWERS = ("top", "middle", "bottom")
@@ -66,6 +69,7 @@ FREE_OBJECTS = {
         (k, f"{k}_1") for k in ("alphabet_soup", "cream_cheese", "salad_dressing", "bbq_sauce",
                                 "ketchup", "tomato_sauce", "butter", "milk", "chocolate_pudding",
                                 "orange_juice")),
+    "kitchen_scene4": (("bowl", "akita_black_bowl_1"), ("wine_bottle", "wine_bottle_1")),
 }
 # Items that LIBERO-10's experts stack in the basket, (upper, lower): the only item-item pairs
 # (experts/plans.BASKET_SPOTS; the others go in side by side, apart).
@@ -85,12 +89,16 @@ FIXTURES = {
                      ("flat_stove", STOVE, (-0.41, 0.21), 0.0),
                      ("wine_rack", RACK, (-0.26, -0.26), 0.0)),
     "living_room_floor": (),
+    # LIBERO places the white cabinet at yaw 0 and the rack at pi; both face the robot.
+    "kitchen_scene4": (("white_cabinet", WHITE_CABINET, (0.0, 0.30), 0.0),
+                       ("wine_rack", RACK, (-0.10, -0.30), 0.0)),
 }
 # Table regions that goals refer to: name -> (cx, cy, half x, half y) from LIBERO's bddl ranges.
 TABLE_REGIONS = {
     "kitchen_table": {},
     "kitchen_goal": {"stove_front_region": (-0.05, 0.21, 0.04, 0.04)},
     "living_room_floor": {},
+    "kitchen_scene4": {},
 }
 TABLE_REGION_HALF_Z = 0.001
 # Fragments whose touch geoms the finger pads collide with (objects.py: roles["touch"]). LIBERO-
@@ -100,6 +108,7 @@ ROBOT_TOUCH = {
     "kitchen_table": (TABLE,) + tuple(n for _, n in FREE_OBJECTS["kitchen_table"]),
     "kitchen_goal": (TABLE, CABINET, STOVE) + tuple(n for _, n in FREE_OBJECTS["kitchen_goal"]),
     "living_room_floor": (TABLE,) + tuple(n for _, n in FREE_OBJECTS["living_room_floor"]),
+    "kitchen_scene4": (TABLE, WHITE_CABINET) + tuple(n for _, n in FREE_OBJECTS["kitchen_scene4"]),
 }
 PAD_GEOMS = (f"{robot.PREFIX}pad_left", f"{robot.PREFIX}pad_right")
 PALM_GEOM = f"{robot.PREFIX}hand_palm"
@@ -126,7 +135,7 @@ PALM_PAIR_FRICTION = "1 1 0.01 0.001 0.001"
 # two boxes in the basket (LIBERO-10) its box-box group needs 27 pairs and at most 52 points touch
 # (CPU, 4 demo seeds of each LIBERO-10 task; docs/decisions.md, "LIBERO-10").
 CONTACT_BUDGET = {"kitchen_table": (20, 36), "kitchen_goal": (20, 36),
-                  "living_room_floor": (32, 64)}
+                  "living_room_floor": (32, 64), "kitchen_scene4": (20, 36)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +149,11 @@ class Region:
 def _check_scene(scene):
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; known scenes: {SCENES}")
+
+
+def cabinet(scene: str):
+    """The name of `scene`'s cabinet fixture (wooden or white), or None."""
+    return next((n for c, n, _, _ in FIXTURES[scene] if c.endswith("_cabinet")), None)
 
 
 def world_xy(offset):
@@ -182,7 +196,11 @@ def _pairs(scene):
                 pairs += [(side, table_top), (side, bk["floor"])]
         pairs += [(f[a].roles["support"], f[b].roles["top"]) for a, b in ITEM_STACKS[scene]]
         return tuple(pairs)
-    cab = f[CABINET].roles
+    cab = f[cabinet(scene)].roles
+    if scene == "kitchen_scene4":  # the bowl into the opened bottom drawer (the goal)
+        base = f["akita_black_bowl_1"].roles["support"]
+        bottom = cab["drawers"]["bottom"]
+        return tuple(pairs + [(base, bottom["floor"])] + [(base, w) for w in bottom["walls"]])
     top_drawer = cab["drawers"]["top"]
     burner = f[STOVE].roles["burner"]
     if scene == "kitchen_table":
@@ -263,12 +281,13 @@ def regions(scene: str) -> dict:
     """LIBERO region name -> Region for `scene`."""
     f = fragments(scene)
     out = {}
-    if CABINET in f:
-        out[f"{CABINET}_top_side"] = Region(f[CABINET].roles["top_side"], CABINET)
-        for level, d in f[CABINET].roles["drawers"].items():
+    cab = cabinet(scene)
+    if cab:
+        out[f"{cab}_top_side"] = Region(f[cab].roles["top_side"], cab)
+        for level, d in f[cab].roles["drawers"].items():
             # LIBERO's In() treats site regions as always "in contact"
             # (SiteObjectState.check_contact).
-            out[f"{CABINET}_{level}_region"] = Region(d["region"], None, d["joint"])
+            out[f"{cab}_{level}_region"] = Region(d["region"], None, d["joint"])
     if STOVE in f:
         out[f"{STOVE}_cook_region"] = Region(f[STOVE].roles["cook_region"], STOVE)
     for _, name in FREE_OBJECTS[scene]:
@@ -288,9 +307,9 @@ def object_slots(scene: str) -> list:
              FREE_OBJECTS[scene]]
     if RACK in f:
         slots.append((RACK, None, "wine_rack"))
-    if CABINET in f:
+    if cabinet(scene):
         for level in DRAWERS:
-            d = f[CABINET].roles["drawers"][level]
+            d = f[cabinet(scene)].roles["drawers"][level]
             slots.append((d["body"], d["joint"], "drawer"))
     if STOVE in f:
         slots.append((f[STOVE].roles["knob_body"], f[STOVE].roles["knob_joint"], "stove_knob"))

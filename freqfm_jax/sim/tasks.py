@@ -85,7 +85,7 @@ SPATIAL_POINTS = {
     "next_to_ramekin_region": (-0.20, 0.31),
     "table_center": (-0.09, 0.0),
 }
-_TOP_DRAWER_OPEN = 0.15  # LIBERO: Open(top_region) samples the open range [0.14, 0.16]
+_DRAWER_OPEN = 0.15  # LIBERO: Open(drawer region) samples the open range [0.14, 0.16]
 
 
 def _t(region):
@@ -189,6 +189,17 @@ _LONG_BASKET = (
 )
 
 
+# LIBERO-10's KITCHEN_SCENE4 (scenes.py "kitchen_scene4"): the bowl and the bottle on their
+# regions, the white cabinet's bottom drawer open.
+_LONG_DRAWER = (
+    ("KITCHEN_SCENE4", "put the black bowl in the bottom drawer of the cabinet and close it",
+     (("close", "white_cabinet_1_bottom_region"),
+      ("in", "akita_black_bowl_1", "white_cabinet_1_bottom_region")),
+     (("akita_black_bowl_1", ("table", 0.03, -0.05)), ("wine_bottle_1", ("table", -0.15, 0.05))),
+     (("white_cabinet_1_bottom_level", _DRAWER_OPEN),)),
+)
+
+
 def _table_layout(scene, points):
     """A placement for every free object of `scene`: the basket at OBJECT_BIN, the items at their
     points, the rest parked."""
@@ -205,7 +216,7 @@ def _build_tasks():
                   ("plate_1", _t("plate_region")),
                   ("glazed_rim_porcelain_ramekin_1", _t("ramekin_region")),
                   ("cookies_1", _t("box_region")))
-        joint_init = ((("wooden_cabinet_1_top_level", _TOP_DRAWER_OPEN),)
+        joint_init = ((("wooden_cabinet_1_top_level", _DRAWER_OPEN),)
                       if "drawer" in what else ())
         tasks.append(Task(len(tasks), "spatial", name, name.replace("_", " "), "kitchen_table",
                           MAX_STEPS["spatial"], (("on", "akita_black_bowl_1", "plate_1"),),
@@ -226,6 +237,9 @@ def _build_tasks():
         tasks.append(Task(len(tasks), "long", name, instr, "living_room_floor", MAX_STEPS["long"],
                           tuple(("in", f"{i}_1", "basket_1_contain_region") for i in items),
                           _table_layout("living_room_floor", LONG_POINTS[libero_scene])))
+    for libero_scene, instr, goal, layout, joint_init in _LONG_DRAWER:
+        tasks.append(Task(len(tasks), "long", f"{libero_scene}_{instr.replace(' ', '_')}", instr,
+                          "kitchen_scene4", MAX_STEPS["long"], goal, layout, joint_init))
     return tuple(tasks)
 
 

@@ -1,4 +1,4 @@
-"""Per-task plans: the phase list (skills.py) of every LIBERO-Spatial, -Object, -Goal and -10 task.
+"""Per-task plans: the phase list (skills.py) of every registered task (Spatial, Object, Goal, 10).
 
 The constants below are where the plans' geometry and speeds are chosen; docs/decisions.md
 ("Simulation and rollouts") records the demo-seed success rates they were chosen on.
@@ -229,9 +229,35 @@ def _basket_phases(task):
             for ph in _basket_item(item, release, layout[item][1], speeds)]
 
 
+# Put the bowl in an open drawer and close it (LIBERO-10's bottom drawer): the bowl's origin is
+# released DRAWER_BOWL_OFFSET from the drawer's region site (its floor 8 mm under the bowl, as in
+# the Goal top-drawer task), 2.5 cm toward the robot so that the pads, pinching the bowl's +y
+# wall, come down 2.5 cm clear of the closed middle drawer's handle; carried at DRAWER_CARRY_Z
+# (the origin 12 cm over the table, over the open drawer's 6 cm walls). Then the closed pads
+# on the handle's -x side push the drawer shut, CLOSE_OVERSHOOT past its closed position (the
+# slide stops at 0; Close: q < DRAWER_CLOSE_Q).
+DRAWER_BOWL_OFFSET = (-0.025, 0.0, -0.022)
+DRAWER_CARRY_Z = physics.TABLE_HEIGHT + 0.12
+CLOSE_DX = -(objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.003)
+CLOSE_OVERSHOOT = 0.008
+
+
+def _drawer_phases(task):
+    (_, obj, region), = [term for term in task.goal if term[0] == "in"]
+    cab = scenes.cabinet(task.scene)
+    level = region[len(cab) + 1:-len("_region")]
+    return (pick_place(f"body:{obj}", BOWL_GRASP, f"site:{region}", DRAWER_BOWL_OFFSET,
+                       DRAWER_CARRY_Z, align=True)
+            + hook_pull(f"geom:{cab}_{level}_handle", f"body:{cab}",
+                        HANDLE_X + CLOSE_DX + CLOSE_OVERSHOOT, CLOSE_DX))
+
+
 def _long_phases(task):
+    kinds = sorted(term[0] for term in task.goal)
     if all(term[0] == "in" and term[2] == "basket_1_contain_region" for term in task.goal):
         return _basket_phases(task)
+    if kinds == ["close", "in"]:
+        return _drawer_phases(task)
     raise ValueError(f"no scripted expert for task {task.name!r}")
 
 
