@@ -1,4 +1,4 @@
-"""Scripted experts for the LIBERO-Spatial and LIBERO-Goal tasks, as a phase machine in JAX.
+"""Scripted experts for the registered LIBERO tasks, as a phase machine in JAX.
 
     skills.py   the building blocks: Phase and the phase lists of pick, place, push, hook_pull
     plans.py    per-task plans: the phase list of every task (task_phases)

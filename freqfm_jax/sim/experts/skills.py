@@ -6,7 +6,7 @@
            the live grasp offset (clipped to +-CARRY_SLIP of the recorded one); lift, carry, lower
   RELEASE  hold the previous phase's target and open the gripper
   PUSH     slow straight motion at a held height with a fixed gripper command: pull a drawer
-           handle, push a plate, push the stove knob's fin
+           handle or push it shut, push a plate, push the stove knob's fin
   DONE     hold still
 
 A point is  where(mask_b, P[b], P[a]) + offset  over the scene's reference points P (live
@@ -106,8 +106,9 @@ def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_s
 
 
 def hook_pull(handle, cabinet, pull_x, hook_dx, pitch=0.0, dz=0.0):
-    """Closed gripper behind a drawer handle (on its +x side), pulled toward -x to cabinet +
-    pull_x."""
+    """Closed gripper hook_dx from a drawer handle in x, moved along x to cabinet + pull_x:
+    behind the handle (hook_dx > 0) it pulls the drawer open toward -x, in front of it
+    (hook_dx < 0) it pushes the drawer shut."""
     return [Phase(REACH, handle, offset=(hook_dx, 0.0, dz + 0.09), grip=1.0, pitch=pitch,
                   speed=0.7, tol=0.012, timeout=70, group=1),
             Phase(REACH, handle, offset=(hook_dx, 0.0, dz), grip=1.0, pitch=pitch, speed=0.3,
