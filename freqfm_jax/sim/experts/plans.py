@@ -1,4 +1,4 @@
-"""Per-task plans: the phase list (skills.py) of every LIBERO-Spatial, -Object and -Goal task.
+"""Per-task plans: the phase list (skills.py) of every registered task (Spatial, Object, Goal, 10).
 
 The constants below are where the plans' geometry and speeds are chosen; docs/decisions.md
 ("Simulation and rollouts") records the demo-seed success rates they were chosen on.
@@ -158,24 +158,91 @@ OBJECT_APPROACH_TOL = 0.005
 OBJECT_DESCENT_SPEED = 0.25
 
 
-def _object_phases(task):
-    (_, item, _), = task.goal
+# LIBERO-10's two items in the basket: where the expert releases each, in the order it puts them
+# in, as (dx, dy) from the basket's centre and the item origin's height above the basket's
+# origin. Items collide with each other only where one is stacked (scenes._pairs), so they go
+# side by side along x, where the pads (pinching along y) stay clear of the other item and the
+# open pads clear the walls as in LIBERO-Object: cans 6.4 cm apart, the can and the cream
+# cheese's 6 cm box 6.4 cm apart, each 4 mm or more inside the walls at +-0.3 rad of yaw. The
+# 10 cm butter leaves no room beside it, so it goes first to the centre and the cream cheese onto
+# it, released OBJECT_RELEASE_DZ above its top (docs/decisions.md, "LIBERO-10").
+BASKET_CENTRE = (0.0, 0.0, OBJECT_RELEASE_DZ)
+# Items beyond this table x (m) are grasped with the hand pitched, as the far Spatial bowl
+# (FAR_BOWL_X): LIBERO-10's cream cheese at x = 0.10 is near the vertical hand's reach limit.
+FAR_ITEM_X = 0.08
+FAR_ITEM_PITCH = FAR_BOWL_PITCH
+BASKET_SPOTS = {
+    ("alphabet_soup_1", "tomato_sauce_1"): (("alphabet_soup_1", (0.032, 0.0, OBJECT_RELEASE_DZ)),
+                                           ("tomato_sauce_1", (-0.032, 0.0, OBJECT_RELEASE_DZ))),
+    ("cream_cheese_1", "butter_1"): (
+        ("butter_1", BASKET_CENTRE),
+        ("cream_cheese_1", (0.0, 0.0, OBJECT_RELEASE_DZ + 2 * objects.GROCERIES["butter"][0][2]))),
+    ("alphabet_soup_1", "cream_cheese_1"): (
+        ("alphabet_soup_1", (0.034, 0.0, OBJECT_RELEASE_DZ)),
+        ("cream_cheese_1", (-0.030, 0.0, OBJECT_RELEASE_DZ))),
+}
+
+
+def _basket_item(item, release, start_x):
+    """Pick grocery `item` from the table point x = `start_x` and release it at `release` (dx,
+    dy, dz) from the basket's origin."""
     kind = item[:-len("_1")]
     # the cream cheese is LIBERO-Goal's box
     size = objects.GROCERIES[kind][0] if kind in objects.GROCERIES else objects.CREAM_CHEESE_HALF
     grasp_z = max(min(size[2], CARTON_GRASP_Z), PAD_LOW_Z)
     approach = max(0.08, 2 * size[2] - grasp_z + OBJECT_APPROACH_CLEARANCE)
     # Every item is a box, pinched across its y side, the hand turned with it.
-    return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1",
-                      (0.0, 0.0, OBJECT_RELEASE_DZ), OBJECT_CARRY_Z, align=True,
-                      approach=approach, approach_tol=OBJECT_APPROACH_TOL,
+    return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1", release,
+                      OBJECT_CARRY_Z, pitch=FAR_ITEM_PITCH if start_x > FAR_ITEM_X else 0.0,
+                      align=True, approach=approach, approach_tol=OBJECT_APPROACH_TOL,
                       descent_speed=OBJECT_DESCENT_SPEED)
+
+
+def _basket_phases(task):
+    """LIBERO-Object's one item, or LIBERO-10's two one after the other (BASKET_SPOTS)."""
+    items = tuple(term[1] for term in task.goal)
+    spots = BASKET_SPOTS[items] if len(items) > 1 else ((items[0], BASKET_CENTRE),)
+    layout = dict(task.layout)
+    return [ph for item, release in spots for ph in _basket_item(item, release, layout[item][1])]
+
+
+# Put the bowl in an open drawer and close it (LIBERO-10's bottom drawer): the bowl's origin is
+# released DRAWER_BOWL_OFFSET from the drawer's region site (its floor 8 mm under the bowl, as in
+# the Goal top-drawer task), 2.5 cm toward the robot so that the pads, pinching the bowl's +y
+# wall, come down 2.5 cm clear of the closed middle drawer's handle; carried at DRAWER_CARRY_Z
+# (the origin 12 cm over the table, over the open drawer's 6 cm walls). Then the closed pads
+# on the handle's -x side push the drawer shut, CLOSE_OVERSHOOT past its closed position (the
+# slide stops at 0; Close: q < DRAWER_CLOSE_Q).
+DRAWER_BOWL_OFFSET = (-0.025, 0.0, -0.022)
+DRAWER_CARRY_Z = physics.TABLE_HEIGHT + 0.12
+CLOSE_DX = -(objects.HANDLE_HALF[0] + robot.PAD_HALF[0] + 0.003)
+CLOSE_OVERSHOOT = 0.008
+
+
+def _drawer_phases(task):
+    (_, obj, region), = [term for term in task.goal if term[0] == "in"]
+    cab = scenes.cabinet(task.scene)
+    level = region[len(cab) + 1:-len("_region")]
+    return (pick_place(f"body:{obj}", BOWL_GRASP, f"site:{region}", DRAWER_BOWL_OFFSET,
+                       DRAWER_CARRY_Z, align=True)
+            + hook_pull(f"geom:{cab}_{level}_handle", f"body:{cab}",
+                        HANDLE_X + CLOSE_DX + CLOSE_OVERSHOOT, CLOSE_DX))
+
+
+def _long_phases(task):
+    kinds = sorted(term[0] for term in task.goal)
+    if all(term[0] == "in" and term[2] == "basket_1_contain_region" for term in task.goal):
+        return _basket_phases(task)
+    if kinds == ["close", "in"]:
+        return _drawer_phases(task)
+    raise ValueError(f"no scripted expert for task {task.name!r}")
 
 
 def task_phases(task_id: int) -> list:
     """The phase list of registry task `task_id`."""
     task = tasks.get(task_id)
-    plan = {"spatial": _spatial_phases, "goal": _goal_phases, "object": _object_phases}
+    plan = {"spatial": _spatial_phases, "goal": _goal_phases, "object": _basket_phases,
+            "long": _long_phases}
     phases = plan[task.suite](task)
     if len(phases) >= MAX_PHASES:
         raise ValueError(f"task {task.name!r}: {len(phases)} phases > {MAX_PHASES - 1}")
