@@ -18,6 +18,7 @@ import numpy as np
 
 from freqfm_jax import embodiment
 from freqfm_jax import flow
+from freqfm_jax import observation as observation_lib
 from freqfm_jax import sampling
 from freqfm_jax import spectrum
 from freqfm_jax.model import action_expert
@@ -52,18 +53,27 @@ VARIANTS = tuple(VARIANT_SWITCHES)
 # depth and heads are common to both. Parameters and training FLOPs per sample (flops.py) are
 # those of the pi0 backbone.
 MODEL_PRESETS = {
-    # The default: 29.6M parameters, 5.25 GFLOP.
+    # The default: 29.6M parameters, 5.25 GFLOP (state observations). Its vision tower (pixel
+    # observations) is ViT-S/16-shaped.
     "small": {"depth": 6, "num_heads": 8, "num_kv_heads": 0, "head_dim": 64,
-              "width": 512, "mlp_dim": 2048, "expert_width": 256, "expert_mlp_dim": 1024},
-    # A Gemma-300M-shaped backbone and a half-width expert: 395M parameters, 71 GFLOP.
+              "width": 512, "mlp_dim": 2048, "expert_width": 256, "expert_mlp_dim": 1024,
+              "vision_width": 384, "vision_depth": 12, "vision_mlp_dim": 1536,
+              "vision_heads": 6, "vision_patch": 16},
+    # A Gemma-300M-shaped backbone and a half-width expert: 395M parameters, 71 GFLOP; a
+    # ViT-B/16-shaped vision tower.
     "base": {"depth": 18, "num_heads": 8, "num_kv_heads": 1, "head_dim": 256,
-             "width": 1024, "mlp_dim": 4096, "expert_width": 512, "expert_mlp_dim": 2048},
+             "width": 1024, "mlp_dim": 4096, "expert_width": 512, "expert_mlp_dim": 2048,
+             "vision_width": 768, "vision_depth": 12, "vision_mlp_dim": 3072,
+             "vision_heads": 12, "vision_patch": 16},
     # pi0's shapes (openpi): the PaliGemma Gemma-2B backbone (width 2048, GeGLU 16384, 18 layers,
     # 8 query heads, one KV head of 256) and the Gemma-300M action expert (width 1024, GeGLU
     # 4096). 2.19B parameters (no 257k vocabulary, no SigLIP) and, with no image tokens in our
-    # prefix, 426 GFLOP.
+    # prefix, 426 GFLOP. Pixel observations add PaliGemma's SigLIP So400m/14 tower (width 1152,
+    # 27 layers, MLP 4304, 16 heads; 256 tokens per 224 x 224 camera).
     "paper": {"depth": 18, "num_heads": 8, "num_kv_heads": 1, "head_dim": 256,
-              "width": 2048, "mlp_dim": 16384, "expert_width": 1024, "expert_mlp_dim": 4096},
+              "width": 2048, "mlp_dim": 16384, "expert_width": 1024, "expert_mlp_dim": 4096,
+              "vision_width": 1152, "vision_depth": 27, "vision_mlp_dim": 4304,
+              "vision_heads": 16, "vision_patch": 14},
 }
 MODEL_PRESET_DEFAULT = "small"
 
@@ -110,6 +120,19 @@ def default_config() -> ml_collections.ConfigDict:
     c.model.mlp_dim = size["mlp_dim"]  # prefix stream GeGLU hidden width
     c.model.expert_width = size["expert_width"]  # action-expert stream width
     c.model.expert_mlp_dim = size["expert_mlp_dim"]  # action-expert GeGLU hidden width
+    # What the policy observes (docs/design.md §4), a name from observation.MODES:
+    # "state" (instruction, proprio, the simulator's object rows), "pixels" (instruction, proprio,
+    # the cameras' images through the vision tower; no object state) or "pixels+state" (both).
+    c.model.observation = "state"
+    # Camera images (pixel observations): image_size x image_size RGB per camera, rendered on
+    # device (sim/render.py); a multiple of vision_patch (224: openpi's / PaliGemma's).
+    c.model.image_size = 224
+    # The SigLIP-shaped ViT vision tower (model/vision.py; pixel observations only).
+    c.model.vision_width = size["vision_width"]  # token width
+    c.model.vision_depth = size["vision_depth"]  # pre-LN transformer blocks
+    c.model.vision_mlp_dim = size["vision_mlp_dim"]  # GELU MLP hidden width
+    c.model.vision_heads = size["vision_heads"]  # attention heads (must divide vision_width)
+    c.model.vision_patch = size["vision_patch"]  # P: one token per P x P patch
     c.model.compute_dtype = "bfloat16"  # activations / matmuls; parameters stay float32
     # Training memory: recompute each layer's activations in the backward pass instead of
     # keeping them. "none"; "dots" (keep matmul outputs, recompute norms, RoPE, attention,
@@ -291,6 +314,7 @@ def validate(cfg) -> None:
     _one_of(cfg, "data.normalization", spectrum.NORMALIZATIONS)
     _one_of(cfg, "data.generator", ("mjx", "synthetic"))
     _one_of(cfg, "model.backbone", action_expert.BACKBONES)
+    _one_of(cfg, "model.observation", observation_lib.MODES)
     _one_of(cfg, "model.compute_dtype", action_expert.COMPUTE_DTYPES)
     _one_of(cfg, "model.remat", tuple(action_expert.REMAT_POLICIES))
     _one_of(cfg, "flow.coords", flow.COORDS)
@@ -304,7 +328,9 @@ def validate(cfg) -> None:
         _fail("data.horizon", f"H must be >= 2 for a DCT along the horizon, got {cfg.data.horizon}")
     for field in ("data.batch_size", "data.max_tokens", "model.depth", "model.num_heads",
                   "model.head_dim", "model.width", "model.mlp_dim", "model.expert_width",
-                  "model.expert_mlp_dim", "train.steps", "train.log_every",
+                  "model.expert_mlp_dim", "model.image_size", "model.vision_width",
+                  "model.vision_depth", "model.vision_mlp_dim", "model.vision_heads",
+                  "model.vision_patch", "train.steps", "train.log_every",
                   "train.steps_per_call", "train.ckpt_every", "train.keep_checkpoints",
                   "data.demos_per_task"):
         group, name = field.split(".")
@@ -316,6 +342,12 @@ def validate(cfg) -> None:
               f"(0: num_heads), got {kv_heads}")
     if int(cfg.model.head_dim) % 2:
         _fail("model.head_dim", f"RoPE needs an even head_dim, got {cfg.model.head_dim}")
+    if int(cfg.model.image_size) % int(cfg.model.vision_patch):
+        _fail("model.image_size", f"must be a multiple of model.vision_patch = "
+              f"{cfg.model.vision_patch}, got {cfg.model.image_size}")
+    if int(cfg.model.vision_width) % int(cfg.model.vision_heads):
+        _fail("model.vision_heads", f"must divide model.vision_width = "
+              f"{cfg.model.vision_width}, got {cfg.model.vision_heads}")
     if not 0.0 <= cfg.flow.rho <= 1.0:
         _fail("flow.rho", f"rho must lie in [0, 1], got {cfg.flow.rho}")
     if not 0.0 <= cfg.flow.p_drop < 1.0:

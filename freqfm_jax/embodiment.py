@@ -13,6 +13,10 @@ JOINT_DIM = 7  # arm joint positions
 # The six delta-pose dims are smooth trajectories; the gripper is a switch (docs/design.md §2).
 SMOOTH_DIMS = np.array([True] * 6 + [False])
 
+# Cameras of pixel observations: LIBERO's agentview and wrist views (sim/render.py's
+# DEFAULT_CAMERAS), in that order.
+NUM_CAMERAS = 2
+
 # Object-state tokens: one row per object slot, padded to MAX_OBJECTS.
 # Row layout: position (3), quaternion wxyz (4), joint position (1; drawer slide / knob angle,
 # 0 for free objects), category one-hot (NUM_OBJECT_CATEGORIES), present flag (1).

@@ -109,15 +109,17 @@ class Policy:
             texts = _instructions(obs.pop("instruction"))
             ids, mask = self.tokenizer.encode_batch(texts, self.config.data.max_tokens)
             obs["tokens"], obs["token_mask"] = ids, mask
-        missing = set(Observation._fields) - set(obs)
+        missing = set(Observation._fields) - set(obs) - {"images"}
         if missing:
             raise ValueError(f"observation lacks {sorted(missing)} (give 'instruction' or tokens)")
-        obs = {k: jnp.asarray(obs[k]) for k in Observation._fields}
+        obs = {k: jnp.asarray(obs[k]) for k in Observation._fields if obs.get(k) is not None}
         if obs["tokens"].ndim == 1:  # one instruction's tokens [L]
             obs["tokens"], obs["token_mask"] = obs["tokens"][None], obs["token_mask"][None]
         if obs["state"].ndim == 1:
             obs["state"] = obs["state"][None]
             obs["object_state"] = obs["object_state"][None]
+            if "images" in obs:  # [cameras, S, S, 3]
+                obs["images"] = obs["images"][None]
         batch = obs["state"].shape[0]
         if obs["tokens"].shape[0] not in (1, batch):
             what = "instructions" if "instruction" in observation else "token rows"

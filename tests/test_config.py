@@ -170,6 +170,12 @@ def test_model_size_presets():
             paper.model.head_dim, paper.model.expert_width) == (2048, 16384, 18, 1, 256, 1024)
     assert small.train.workdir == "runs/libero_freqfm_pi0"
     assert paper.train.workdir == "runs/libero_freqfm_pi0_paper"
+    assert small.model.observation == "state"  # the default observation mode
+    for mode in ("state", "pixels", "pixels+state"):
+        small.model.observation = mode
+        config_lib.validate(small)
+    assert (paper.model.vision_width, paper.model.vision_depth, paper.model.vision_mlp_dim,
+            paper.model.vision_heads, paper.model.vision_patch) == (1152, 27, 4304, 16, 14)
     both = libero.get_config("temporal,,base")  # an empty part keeps its default
     assert (both.variant, both.model.backbone, both.model.width) == ("temporal", "pi0", 1024)
     for size in config_lib.MODEL_PRESETS:
@@ -186,6 +192,10 @@ def test_model_size_presets():
     ("model.num_kv_heads", -1, "model.num_kv_heads"),
     ("model.remat", "everything", "model.remat"),
     ("model.head_dim", 63, "model.head_dim"),
+    ("model.observation", "images", "model.observation"),
+    ("model.image_size", 100, "model.image_size"),  # not a multiple of the 16-pixel patch
+    ("model.vision_heads", 5, "model.vision_heads"),  # does not divide 384
+    ("model.vision_depth", 0, "model.vision_depth"),
 ])
 def test_invalid_model_fields_name_the_field(field, value, needle):
     cfg = libero.get_config("freqfm")

@@ -12,6 +12,7 @@ import os
 from collections.abc import Callable, Iterable, Sequence
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
 from freqfm_jax import embodiment, spectrum
@@ -268,7 +269,8 @@ class BatchSampler:
         if not isinstance(k, (int, np.integer)) or k < 1:
             raise ValueError(f"k must be a positive int, got {k!r}")
         batches = [self.next_batch() for _ in range(int(k))]
-        return Batch(Observation(*(np.stack(f) for f in zip(*(b.observation for b in batches)))),
+        observations = [b.observation for b in batches]  # tree_map: images may be None
+        return Batch(jax.tree_util.tree_map(lambda *f: np.stack(f), *observations),
                      np.stack([b.actions for b in batches]))
 
     def __iter__(self):
