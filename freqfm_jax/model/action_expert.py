@@ -2,8 +2,9 @@
 
 Two parameter sets run side by side (as openpi's pi0 with its Gemma backbone and action expert):
 
-- the prefix (condition) stream, width `width`: language tokens, one token per object slot and, for
-  `pi05`, one proprio-state token;
+- the prefix (condition) stream, width `width`: by observation mode (`observation.MODES`) the
+  image tokens of each camera (model/vision.py, before the language as in pi0 / PaliGemma),
+  language tokens, one token per object slot and, for `pi05`, one proprio-state token;
 - the expert (suffix) stream, width `expert_width`: H action tokens and, for `pi0`, the state token.
 
 In every layer each stream pre-norms (RMSNorm) and projects its own Q, K, V (one fused matmul)
@@ -52,6 +53,7 @@ from freqfm_jax import observation as observation_lib
 from freqfm_jax.model.layers import (AdaRMSNorm, GatedMLP, RMSNorm, apply_rope, attention,
                                      fused_projection, linear, rope_table,
                                      sinusoidal_time_embedding)
+from freqfm_jax.model.vision import VisionConfig, VisionTower
 
 BACKBONES = ("pi0", "pi05")
 COMPUTE_DTYPES = ("bfloat16", "float32")
@@ -86,8 +88,21 @@ class ModelConfig:
     object_features: int
     num_kv_heads: int = 0  # keys / values heads (grouped-query attention); 0: num_heads
     remat: str = "none"  # a key of REMAT_POLICIES (training memory; the function is the same)
+    observation: str = "state"  # a name from observation.MODES
+    # The vision tower's shape (pixel modes; 0 in the state mode, where no tower is built).
+    image_size: int = 0
+    vision_patch: int = 0
+    vision_width: int = 0
+    vision_depth: int = 0
+    vision_mlp_dim: int = 0
+    vision_heads: int = 0
 
     def __post_init__(self):
+        if self.observation not in observation_lib.MODES:
+            raise ValueError(f"ModelConfig.observation: {self.observation!r} is not one of "
+                             f"{observation_lib.MODES}")
+        if self.pixels:
+            self.vision  # noqa: B018 (checks the tower's shape)
         if self.backbone not in BACKBONES:
             raise ValueError(f"ModelConfig.backbone: {self.backbone!r} is not one of {BACKBONES}")
         if self.compute_dtype not in COMPUTE_DTYPES:
@@ -118,13 +133,44 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.expert_width: the sinusoidal time embedding needs an "
                              f"even width, got {self.expert_width}")
 
+    @property
+    def pixels(self) -> bool:
+        return observation_lib.uses_pixels(self.observation)
+
+    @property
+    def objects(self) -> bool:
+        return observation_lib.uses_objects(self.observation)
+
+    @property
+    def vision(self) -> VisionConfig | None:
+        """The vision tower's shape (None in the state mode)."""
+        if not self.pixels:
+            return None
+        return VisionConfig(image_size=self.image_size, patch=self.vision_patch,
+                            width=self.vision_width, depth=self.vision_depth,
+                            mlp_dim=self.vision_mlp_dim, num_heads=self.vision_heads)
+
+    @property
+    def image_tokens(self) -> int:
+        """Image tokens of the prefix: N per camera (0 in the state mode)."""
+        return self.vision.tokens * embodiment.NUM_CAMERAS if self.pixels else 0
+
     @classmethod
     def from_config(cls, cfg, vocab_size: int) -> "ModelConfig":
         """From the experiment ConfigDict (model.*, data.horizon, data.max_tokens); the action,
         state and object shapes come from `freqfm_jax.embodiment`."""
         m = cfg.model
-        # .get: bundles exported before these fields existed are multi-head, without remat.
+        # .get: bundles exported before these fields existed are multi-head, without remat, of
+        # state observations.
+        observation = str(m.get("observation", "state"))
+        vision = {}
+        if observation_lib.uses_pixels(observation):
+            vision = dict(image_size=int(m.image_size), vision_patch=int(m.vision_patch),
+                          vision_width=int(m.vision_width), vision_depth=int(m.vision_depth),
+                          vision_mlp_dim=int(m.vision_mlp_dim),
+                          vision_heads=int(m.vision_heads))
         return cls(backbone=str(m.backbone), depth=int(m.depth), num_heads=int(m.num_heads),
+                   observation=observation, **vision,
                    num_kv_heads=int(m.get("num_kv_heads", 0)), remat=str(m.get("remat", "none")),
                    head_dim=int(m.head_dim), width=int(m.width), mlp_dim=int(m.mlp_dim),
                    expert_width=int(m.expert_width), expert_mlp_dim=int(m.expert_mlp_dim),
@@ -136,8 +182,10 @@ class ModelConfig:
 
     @property
     def prefix_length(self) -> int:
-        """Lp: language tokens + object slots (+ the state token for pi05)."""
-        return self.max_tokens + self.max_objects + (1 if self.backbone == "pi05" else 0)
+        """Lp: image tokens (pixel modes) + language tokens + object slots (state modes) (+ the
+        state token for pi05)."""
+        return (self.image_tokens + self.max_tokens + (self.max_objects if self.objects else 0)
+                + (1 if self.backbone == "pi05" else 0))
 
     @property
     def suffix_length(self) -> int:
@@ -265,8 +313,10 @@ class ActionExpert(nnx.Module):
         # Prefix embeddings.
         self.token_embed = nnx.Embed(c.vocab_size, c.width, dtype=dtype, param_dtype=jnp.float32,
                                      rngs=rngs)
-        self.object_in_proj = linear(c.object_features, c.width, dtype, rngs, use_bias=True)
-        self.object_slot_embed = nnx.Param(embed_init(rngs.params(), (c.max_objects, c.width)))
+        if c.objects:
+            self.object_in_proj = linear(c.object_features, c.width, dtype, rngs, use_bias=True)
+            self.object_slot_embed = nnx.Param(embed_init(rngs.params(),
+                                                          (c.max_objects, c.width)))
         self.null_prefix = nnx.Param(embed_init(rngs.params(), (c.prefix_length, c.width)))
         # State token: in the prefix for pi05, in the suffix for pi0.
         self.state_token_proj = linear(c.state_dim, c.width if pi05 else c.expert_width, dtype,
@@ -286,13 +336,17 @@ class ActionExpert(nnx.Module):
                                 for i in range(c.depth)])
         # The velocity head runs in float32 whatever the compute dtype.
         self.action_out_proj = linear(ew, c.action_dim, jnp.float32, rngs, use_bias=True)
+        # Last, so that the state mode's parameter draws are those of a model without a tower.
+        if c.pixels:
+            self.vision = VisionTower(c.vision, c.width, dtype, rngs)
 
     # ----------------------------------------------------------------------------- input checks
     def _check_prefix_obs(self, obs, drop_mask):
         c = self.config
         batch = observation_lib.check(obs, max_tokens=c.max_tokens, state_dim=c.state_dim,
                                       max_objects=c.max_objects,
-                                      object_features=c.object_features)
+                                      object_features=c.object_features,
+                                      image_size=c.image_size if c.pixels else 0)
         if tuple(jnp.shape(drop_mask)) != (batch,):
             raise ValueError(f"drop_mask has shape {tuple(jnp.shape(drop_mask))}, "
                              f"expected ({batch},)")
@@ -321,22 +375,30 @@ class ActionExpert(nnx.Module):
     def embed_prefix(self, obs, drop_mask):
         """-> prefix tokens [B, Lp, width] float32, prefix mask bool [B, Lp].
 
-        Order: language tokens [L], object slots [N], (pi05) state token [1].
+        Order: (pixel modes) image tokens [cameras x N], language tokens [L], (state modes)
+        object slots [N], (pi05) state token [1]: images before the language as in pi0's
+        PaliGemma prefix.
         """
         c = self.config
-        self._check_prefix_obs(obs, drop_mask)
-        objects = obs.object_state
-        object_mask = embodiment.object_mask(objects)
-        # where, not multiply: an absent slot may hold anything (even NaN) and must not leak into
-        # the output or, through the projection's kernel gradient, into the parameters.
-        objects = jnp.where(object_mask[..., None], objects, 0.0)
-        obj = self.object_in_proj(objects).astype(jnp.float32) + self.object_slot_embed[...]
-        obj = jnp.where(object_mask[..., None], obj, 0.0)
-        parts = [self.token_embed(obs.tokens).astype(jnp.float32), obj]
-        masks = [obs.token_mask.astype(bool), object_mask]
+        batch = self._check_prefix_obs(obs, drop_mask)
+        parts, masks = [], []
+        if c.pixels:
+            parts.append(self.vision(obs.images))
+            masks.append(jnp.ones((batch, c.image_tokens), bool))
+        parts.append(self.token_embed(obs.tokens).astype(jnp.float32))
+        masks.append(obs.token_mask.astype(bool))
+        if c.objects:
+            objects = obs.object_state
+            object_mask = embodiment.object_mask(objects)
+            # where, not multiply: an absent slot may hold anything (even NaN) and must not leak
+            # into the output or, through the projection's kernel gradient, into the parameters.
+            objects = jnp.where(object_mask[..., None], objects, 0.0)
+            obj = self.object_in_proj(objects).astype(jnp.float32) + self.object_slot_embed[...]
+            parts.append(jnp.where(object_mask[..., None], obj, 0.0))
+            masks.append(object_mask)
         if c.backbone == "pi05":
             parts.append(self.state_token_proj(obs.state)[:, None].astype(jnp.float32))
-            masks.append(jnp.ones((objects.shape[0], 1), bool))
+            masks.append(jnp.ones((batch, 1), bool))
         tokens = jnp.concatenate(parts, axis=1)
         mask = jnp.concatenate(masks, axis=1)
         drop = jnp.asarray(drop_mask, bool)

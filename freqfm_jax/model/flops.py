@@ -5,13 +5,20 @@ out (they are not what MFU measures). Embedding lookups are gathers, not matmuls
 projection counts as its two parts; grouped-query attention's K, V projections have
 `num_kv_heads x head_dim` outputs, its attention products the FLOPs of all `num_heads` query
 heads. The training count is forward x 3 whatever `remat` recomputes (model FLOPs, not hardware
-FLOPs: recomputation is overhead, as in the usual MFU).
+FLOPs: recomputation is overhead, as in the usual MFU). Pixel observation modes add the vision
+tower's FLOPs per camera (model/vision.py) to the prefix embedding.
 """
+from freqfm_jax import embodiment
+from freqfm_jax.model import vision
 from freqfm_jax.model.action_expert import ModelConfig
 
 
 def _prefix_embed_flops(c: ModelConfig) -> float:
-    flops = 2 * c.max_objects * c.object_features * c.width
+    flops = 0.0
+    if c.objects:
+        flops += 2 * c.max_objects * c.object_features * c.width
+    if c.pixels:
+        flops += embodiment.NUM_CAMERAS * vision.flops_per_image(c.vision, c.width)
     if c.backbone == "pi05":
         flops += 2 * c.state_dim * c.width
     return flops
