@@ -16,6 +16,7 @@ SMOOTH_DIMS = np.array([True] * 6 + [False])
 # Cameras of pixel observations: LIBERO's agentview and wrist views (sim/render.py's
 # DEFAULT_CAMERAS), in that order.
 NUM_CAMERAS = 2
+WRIST_CAMERA_INDEX = 1  # the wrist view: colour jitter only in training (train/augment.py)
 
 # Object-state tokens: one row per object slot, padded to MAX_OBJECTS.
 # Row layout: position (3), quaternion wxyz (4), joint position (1; drawer slide / knob angle,
