@@ -25,15 +25,31 @@ Tokenize = Callable[[str], tuple]  # str -> (ids [L] int, mask [L] bool)
 _STATS_BATCH = 8192  # chunks per batch of the statistics pass
 
 
+class SceneRows(NamedTuple):
+    """What the train step renders a batch's camera images from (pixel observation modes,
+    sim/cameras.py): the steps' scene and raw robot state; the objects are observation's rows.
+
+    scene: int32 [B], an index into the caller's scenes (TrainData.with_scenes);
+    joint_state: float32 [B, 7] arm joints; state: float32 [B, 8] raw (fingers at [6:8]).
+    """
+
+    scene: np.ndarray
+    joint_state: np.ndarray
+    state: np.ndarray
+
+
 class Batch(NamedTuple):
     """A training batch: what the model conditions on and the chunks it learns to generate.
 
-    observation: Observation with the state normalised (object_state raw);
-    actions: float32 [B, H, 7], normalised, time coordinates.
+    observation: Observation with the state normalised (object_state raw; images None: they
+        are rendered on device from `scene_rows`);
+    actions: float32 [B, H, 7], normalised, time coordinates;
+    scene_rows: SceneRows (pixel modes; None otherwise).
     """
 
     observation: Observation
     actions: np.ndarray
+    scene_rows: SceneRows | None = None
 
 
 def stats_path(data_dir: str, name: str, horizon: int, normalization: str,
@@ -72,12 +88,14 @@ class TrainData:
 
     episodes: actions [S, 7] + offsets / lengths [E]; state float32 [S, 8]; object_state float32
     [S, MAX_OBJECTS, OBJECT_FEATURES]; tokens int32 [E, L]; token_mask bool [E, L]; chunk_index
-    int64 [N, 2] rows (episode, t); stats: spectrum.DatasetStats of this data.
+    int64 [N, 2] rows (episode, t); stats: spectrum.DatasetStats of this data; joint_state
+    float32 [S, 7]; episode_scene int32 [E] (with_scenes; None: batches carry no SceneRows).
     """
 
     episodes: chunks.ConcatenatedEpisodes
     state: np.ndarray
     object_state: np.ndarray
+    joint_state: np.ndarray
     tokens: np.ndarray
     token_mask: np.ndarray
     chunk_index: np.ndarray
@@ -87,6 +105,16 @@ class TrainData:
     instructions: tuple[str, ...]
     suites: tuple[str, ...]
     task_ids: np.ndarray  # int32 [E]
+    episode_scene: np.ndarray | None = None
+
+    def with_scenes(self, episode_scene) -> "TrainData":
+        """This data with each episode's scene index int32 [E]: its batches then carry
+        SceneRows, to render images from (pixel modes)."""
+        episode_scene = np.asarray(episode_scene, np.int32)
+        if episode_scene.shape != (self.num_episodes,):
+            raise ValueError(f"episode_scene must be [{self.num_episodes}], got "
+                             f"{episode_scene.shape}")
+        return dataclasses.replace(self, episode_scene=episode_scene)
 
     @property
     def num_chunks(self) -> int:
@@ -121,6 +149,8 @@ class TrainData:
         state = np.concatenate([e.state for e in episodes]).astype(np.float32, copy=False)
         object_state = np.concatenate([e.object_state for e in episodes]).astype(
             np.float32, copy=False)
+        joint_state = np.concatenate([e.joint_state for e in episodes]).astype(
+            np.float32, copy=False)
         expected = {"actions": (embodiment.ACTION_DIM,), "state": (embodiment.STATE_DIM,),
                     "object_state": (embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES)}
         for field, array in (("actions", concatenated.actions), ("state", state),
@@ -132,6 +162,7 @@ class TrainData:
         tokens, token_mask = _tokenize_all([e.instruction for e in episodes], tokenize)
         index = chunks.chunk_index(concatenated.lengths)
         partial = dict(episodes=concatenated, state=state, object_state=object_state,
+                       joint_state=joint_state,
                        tokens=tokens, token_mask=token_mask, chunk_index=index,
                        horizon=int(horizon), normalization=normalization,
                        instructions=tuple(e.instruction for e in episodes),
@@ -176,7 +207,11 @@ class TrainData:
             object_state=self.object_state[rows])
         actions = np.asarray(self.stats.action.normalize(self.raw_chunks(indices), mode),
                              np.float32)
-        return Batch(observation=observation, actions=actions)
+        scene_rows = None
+        if self.episode_scene is not None:
+            scene_rows = SceneRows(scene=self.episode_scene[episode],
+                                   joint_state=self.joint_state[rows], state=self.state[rows])
+        return Batch(observation=observation, actions=actions, scene_rows=scene_rows)
 
 
 def _raw_batches(episodes, state, index, horizon) -> Iterable[dict]:
@@ -269,9 +304,8 @@ class BatchSampler:
         if not isinstance(k, (int, np.integer)) or k < 1:
             raise ValueError(f"k must be a positive int, got {k!r}")
         batches = [self.next_batch() for _ in range(int(k))]
-        observations = [b.observation for b in batches]  # tree_map: images may be None
-        return Batch(jax.tree_util.tree_map(lambda *f: np.stack(f), *observations),
-                     np.stack([b.actions for b in batches]))
+        # tree_map: images and scene_rows may be None
+        return jax.tree_util.tree_map(lambda *f: np.stack(f), *batches)
 
     def __iter__(self):
         while True:

@@ -1,11 +1,14 @@
 """The run's training data: the dataset from data.dir (built first when missing), its cached
-statistics, and the checkpointable batch sampler."""
+statistics, the checkpointable batch sampler and, in pixel observation modes, the scenes its
+images are rendered in."""
 import dataclasses
 import os
 
+import numpy as np
 from absl import logging
 
 from freqfm_jax import data as data_lib
+from freqfm_jax import observation as observation_lib
 from freqfm_jax.model.tokenizer import Tokenizer
 
 SYNTHETIC_EPISODES = 64  # the synthetic debug set: smooth random trajectories, no MJX
@@ -15,6 +18,7 @@ SYNTHETIC_EPISODES = 64  # the synthetic debug set: smooth random trajectories, 
 class RunData:
     train: data_lib.TrainData
     sampler: data_lib.BatchSampler
+    scenes: tuple[str, ...] = ()  # pixel modes: batches' SceneRows.scene indexes these
 
     @property
     def stats(self):
@@ -48,5 +52,38 @@ def load_train_data(cfg, tokenizer: Tokenizer) -> RunData:
         data_dir, name=cfg.data.name, horizon=cfg.data.horizon,
         normalization=cfg.data.normalization, suites=suites,
         tokenize=lambda text: tokenizer.encode(text, cfg.data.max_tokens))
+    scenes = ()
+    if observation_lib.uses_pixels(cfg.model.observation):
+        scenes, episode_scene = episode_scenes(cfg, train)
+        train = train.with_scenes(episode_scene)
     sampler = data_lib.BatchSampler(train, cfg.data.batch_size, cfg.seed)
-    return RunData(train=train, sampler=sampler)
+    return RunData(train=train, sampler=sampler, scenes=scenes)
+
+
+def episode_scenes(cfg, train: data_lib.TrainData):
+    """(scenes, each episode's index into them): an MJX dataset's episodes render in their task's
+    scene; the synthetic set has no scene, so its robot state renders in the built-in "empty"
+    one (a table and the robot)."""
+    if cfg.data.generator == "synthetic":
+        return ("empty",), np.zeros((train.num_episodes,), np.int32)
+    from freqfm_jax.sim import tasks  # MJX: imported only where images are rendered
+
+    names = [tasks.get(int(t)).scene for t in train.task_ids]
+    scenes = tuple(sorted(set(names)))
+    return scenes, np.array([scenes.index(n) for n in names], np.int32)
+
+
+def image_fn(cfg, scenes):
+    """-> fn(SceneRows [B], object_state [B, N, F]) -> uint8 images [B, cameras, S, S, 3],
+    rendered on device (sim/cameras.py); None in the state mode."""
+    if not observation_lib.uses_pixels(cfg.model.observation):
+        return None
+    from freqfm_jax.sim import cameras as cameras_lib
+
+    cams = tuple(cameras_lib.Cameras.of_scene(s, int(cfg.model.image_size)) for s in scenes)
+
+    def images(rows, object_state):
+        return cameras_lib.images_of_rows(cams, rows.scene, rows.joint_state, rows.state,
+                                          object_state)
+
+    return images

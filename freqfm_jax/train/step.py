@@ -2,7 +2,10 @@
 
 Each example's time, source draw and condition-dropout flag come from its own key,
 fold_in(fold_in(seed_key, step), global_example_index), built under vmap. An example's noise is
-then a function of (seed, step, index) alone, so the loss is the same on any mesh.
+then a function of (seed, step, index) alone, so the loss is the same on any mesh. In pixel
+observation modes the step renders each example's camera images from its simulator rows
+(`images_fn`, sim/cameras.py) and augments them (train/augment.py) with a key folded from the
+same example key, so images too are a function of (seed, step, index).
 """
 import functools
 
@@ -14,6 +17,7 @@ import optax
 from flax import nnx
 
 from freqfm_jax import flow
+from freqfm_jax.train import augment
 from freqfm_jax.train import optimizer as optimizer_lib
 from freqfm_jax.train import sharding as sharding_lib
 
@@ -64,11 +68,26 @@ def loss_fn(params, graphdef, batch, keys, power, spec, smooth_mask):
     return loss, aux
 
 
+_AUGMENT_STREAM = 1 << 20  # folded into an example's key for its images' augmentation
+
+
+def training_images(batch, keys, images_fn):
+    """The batch with its observation's images rendered (images_fn) and augmented, per example
+    from fold_in(key, _AUGMENT_STREAM); unchanged when images_fn is None (the state mode)."""
+    if images_fn is None:
+        return batch
+    images = images_fn(batch.scene_rows, batch.observation.object_state)
+    aug_keys = jax.vmap(jax.random.fold_in, (0, None))(keys, _AUGMENT_STREAM)
+    images = jax.vmap(augment.augment_images)(aug_keys, images)
+    return batch._replace(observation=batch.observation._replace(images=images))
+
+
 def train_step(state: TrainState, batch, power, *, graphdef, spec, smooth_mask, optimizer,
-               ema_decay):
+               ema_decay, images_fn=None):
     batch_size = batch.actions.shape[0]
     step_key = jax.random.fold_in(jax.random.wrap_key_data(state.rng), state.step)
     keys = jax.vmap(jax.random.fold_in, (None, 0))(step_key, jnp.arange(batch_size))
+    batch = training_images(batch, keys, images_fn)
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
     (loss, aux), grads = grad_fn(state.params, graphdef, batch, keys, power, spec, smooth_mask)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
@@ -107,14 +126,16 @@ def state_shardings(mesh, state: TrainState):
     return sharding_lib.param_shardings(mesh, state)
 
 
-def jit_train_step(mesh, abstract_state, *, graphdef, spec, smooth_mask, optimizer, ema_decay):
+def jit_train_step(mesh, abstract_state, *, graphdef, spec, smooth_mask, optimizer, ema_decay,
+                   images_fn=None):
     """`train_steps` jitted with explicit in/out shardings: fn(state, batches [k, B, ...], power)
     -> (state, metrics of the last update); the old state's buffers are donated. Several updates
-    per call amortise the host's dispatch of the (~1,000-leaf) state; each k compiles once."""
+    per call amortise the host's dispatch of the (~1,000-leaf) state; each k compiles once.
+    images_fn: training_images' (pixel modes)."""
     smooth_mask = tuple(bool(m) for m in np.asarray(smooth_mask))
     fn = functools.partial(train_steps, graphdef=graphdef, spec=spec,
                            smooth_mask=np.asarray(smooth_mask), optimizer=optimizer,
-                           ema_decay=ema_decay)
+                           ema_decay=ema_decay, images_fn=images_fn)
     s_sharding = state_shardings(mesh, abstract_state)
     return jax.jit(
         fn,
