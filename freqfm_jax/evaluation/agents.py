@@ -8,8 +8,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from freqfm_jax import embodiment
+from freqfm_jax import observation as observation_lib
 from freqfm_jax import sampling
 from freqfm_jax.observation import Observation
+from freqfm_jax.sim import cameras as cameras_lib
 from freqfm_jax.sim import tasks as tasks_lib
 from freqfm_jax.sim.agent import Agent
 
@@ -34,7 +36,7 @@ SAMPLER = "sampler"  # the carry entry of a chunk_agent's sampler diagnostics (r
 
 
 def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_every: int = 5,
-                key=None, diagnostics: bool = False) -> Agent:
+                key=None, diagnostics: bool = False, cameras=None) -> Agent:
     """Replans every `replan_every` steps and executes the first `replan_every` actions of each
     chunk (openpi's LIBERO protocol). sample_fn(params, Observation [B] (raw state), rngs [B]
     keys) -> actions [B, H, 7], or with `diagnostics` (actions, sampling.SamplerDiagnostics
@@ -44,7 +46,9 @@ def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_ever
     diagnostics also carry[SAMPLER] = {"chunks": int32 [] chunks sampled, "sums": the
     SamplerDiagnostics [H] summed over them}. Replanning is decided per episode, but all
     episodes of a rollout start together, so in practice they replan on the same steps;
-    `act_batch` samples only when some episode needs it (lax.cond on any)."""
+    `act_batch` samples only when some episode needs it (lax.cond on any). cameras (pixel
+    observation modes): a sim.cameras.Cameras of the env's scene; each query renders its
+    episodes' images inside the program, only when it samples (never augmented)."""
     horizon, replan_every = int(horizon), int(replan_every)
     if not 1 <= replan_every <= horizon:
         raise ValueError(f"replan_every must be in [1, H={horizon}], got {replan_every}")
@@ -60,9 +64,12 @@ def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_ever
         return carry
 
     def observe(env_state, task_id):
+        images = None
+        if cameras is not None:
+            images = jax.vmap(cameras.of_data)(env_state.data, env_state.obs["object_state"])
         return Observation(tokens=tokens[task_id], token_mask=token_mask[task_id],
                            state=env_state.obs["state"],
-                           object_state=env_state.obs["object_state"])
+                           object_state=env_state.obs["object_state"], images=images)
 
     def act_batch(params, carry, env_state, task_id, rng):
         need = carry["t"] % replan_every == 0  # [B]
@@ -96,13 +103,14 @@ def chunk_agent(sample_fn, params, tokens, token_mask, horizon: int, replan_ever
 
 
 def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every: int = 5,
-                 model_state=None) -> Agent:
+                 model_state=None, env=None) -> Agent:
     """A trained freqfm_jax.policy.Policy as an Agent (guidance None: the policy's own).
     params = {model_state, stats, lambda0, beta} are traced (a sweep, a new EMA or another
     bundle's statistics reuse the program); the guidance kind and num_steps are static. Each
     episode's chunk is sampled with its own key (batch 1 under vmap): results do not depend on
     which episodes share a batch, and the vmapped model runs as one batched call. A guided
-    agent ("cfg", "stb") keeps its sampler diagnostics in its carry (chunk_agent)."""
+    agent ("cfg", "stb") keeps its sampler diagnostics in its carry (chunk_agent). env: the
+    sim.env.Env the agent acts in, required by pixel observation modes (its scene's cameras)."""
     guidance = policy.guidance if guidance is None else guidance
     diagnostics = guidance.kind != "none"
     sampler = policy.sample_fn(guidance, diagnostics)
@@ -123,7 +131,13 @@ def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every
     # The key holds every static input by value (the tokens are constants of the program), so
     # bundles of one architecture share the compiled rollout.
     static = tuple(sorted(policy.static_settings(guidance, diagnostics).items()))
+    cameras, scene = None, None
+    if observation_lib.uses_pixels(policy.config.model.get("observation", "state")):
+        if env is None:
+            raise ValueError("a policy of pixel observations needs the env it acts in (env=)")
+        scene, size = env.scene, int(policy.config.model.image_size)
+        cameras = cameras_lib.Cameras.of_scene(scene, size)
     return chunk_agent(sample, params, tokens, mask, horizon, replan_every,
                        key=("policy", static, np.asarray(tokens).tobytes(),
-                            np.asarray(mask).tobytes(), replan_every, horizon),
-                       diagnostics=diagnostics)
+                            np.asarray(mask).tobytes(), replan_every, horizon, scene),
+                       diagnostics=diagnostics, cameras=cameras)

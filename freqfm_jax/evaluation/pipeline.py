@@ -7,6 +7,7 @@ import os
 import time
 
 from freqfm_jax import bundle as bundle_lib
+from freqfm_jax import observation as observation_lib
 from freqfm_jax import policy as policy_lib
 from freqfm_jax import sampling as sampling_lib
 from freqfm_jax.evaluation import agents as agents_lib
@@ -60,8 +61,14 @@ def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lam
     so repeated calls reuse the compiled rollout. deterministic: rollout.compiler_options'.
     init_states: rollout.evaluate's ("registry" or "libero")."""
     spec = policy.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
-    agent = agents_lib.policy_agent(policy, spec, replan_every, model_state=model_state)
-    rollouts = rollout_lib.evaluate(lambda env: agent, task_ids, episodes, split, max_steps,
+    if observation_lib.uses_pixels(policy.config.model.get("observation", "state")):
+        def make_agent(env):  # the scene's cameras render each query's images
+            return agents_lib.policy_agent(policy, spec, replan_every, model_state=model_state,
+                                           env=env)
+    else:
+        agent = agents_lib.policy_agent(policy, spec, replan_every, model_state=model_state)
+        make_agent = lambda env: agent  # noqa: E731
+    rollouts = rollout_lib.evaluate(make_agent, task_ids, episodes, split, max_steps,
                                     videos=videos, envs=envs, log=log,
                                     deterministic=deterministic, init_states=init_states)
     return metrics.summarize(rollouts), rollouts

@@ -34,12 +34,19 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
         sampling.Guidance(beta=b)
     tasks_lib.check_selection(task_ids, episodes, "validation")
     envs = envs or rollout_lib.EnvCache()
-    agent = agents_lib.policy_agent(policy, policy.guidance.replace(kind="stb",
-                                                                    num_steps=num_steps))
+    guidance = policy.guidance.replace(kind="stb", num_steps=num_steps)
+    agents = {}  # by scene: pixel observations render with the scene's cameras
+
+    def agent_for(env):
+        if env.scene not in agents:
+            agents[env.scene] = agents_lib.policy_agent(policy, guidance, env=env)
+        return agents[env.scene]
 
     def score(lam, beta):
-        params = {**agent.params, "lambda0": np.float32(lam), "beta": np.float32(beta)}
-        r = rollout_lib.evaluate(lambda env: agent.with_params(params), task_ids, episodes,
+        scales = {"lambda0": np.float32(lam), "beta": np.float32(beta)}
+        with_scales = lambda env: agent_for(env).with_params(  # noqa: E731
+            {**agent_for(env).params, **scales})
+        r = rollout_lib.evaluate(with_scales, task_ids, episodes,
                                  "validation", max_steps=max_steps, envs=envs, log=log,
                                  deterministic=deterministic)
         summary = metrics.summarize(r)

@@ -1,0 +1,119 @@
+"""Pixel observations end to end: images from simulator rows, augmentation, training, sampling
+and an evaluation rollout that renders each query, all on the CPU with 32 x 32 cameras."""
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import debug
+from freqfm_jax import embodiment
+from freqfm_jax import policy as policy_lib
+from freqfm_jax.evaluation import pipeline
+from freqfm_jax.evaluation import rollout as rollout_lib
+from freqfm_jax.sim import cameras as cameras_lib
+from freqfm_jax.sim import env as env_lib
+from freqfm_jax.sim import tasks as tasks_lib
+from freqfm_jax.train import augment
+from freqfm_jax.train import loop
+from freqfm_jax.train import step as step_lib
+
+SIZE = 32
+OBJECT_TASK = next(t.id for t in tasks_lib.TASKS if t.suite == "object")  # one that parks objects
+
+
+def test_images_from_dataset_rows_equal_the_rollouts():
+    """A dataset step's rows (joint, finger, object state) rebuild the scene: its images are the
+    env's, before and after physics steps; absent (parked) objects are out of view in both."""
+    scene = tasks_lib.get(OBJECT_TASK).scene
+    env = env_lib.Env(scene)
+    cams = cameras_lib.Cameras.of_scene(scene, SIZE)
+    state = jax.jit(env.reset)(jax.random.key(0), OBJECT_TASK)
+    of_data, of_rows = jax.jit(cams.of_data), jax.jit(cams.of_rows)
+    step = jax.jit(env.step)
+    for _ in range(2):
+        a = of_data(state.data, state.obs["object_state"])
+        b = of_rows(state.obs["joint_state"], state.obs["state"], state.obs["object_state"])
+        assert a.shape == (embodiment.NUM_CAMERAS, SIZE, SIZE, 3) and a.dtype == jnp.uint8
+        assert np.mean(np.asarray(a) != np.asarray(b)) < 0.002  # float32 poses: edge pixels
+        assert a.std() > 10  # not blank
+        for _ in range(3):
+            state = step(state, jnp.array([0.5, 0.3, -0.2, 0.0, 0.0, 0.0, 1.0]))
+
+
+def test_augmentation_is_deterministic_and_changes_the_images():
+    images = jax.random.randint(jax.random.key(0), (embodiment.NUM_CAMERAS, SIZE, SIZE, 3), 0,
+                                256).astype(jnp.uint8)
+    fn = jax.jit(augment.augment_images)
+    a, b = fn(jax.random.key(1), images), fn(jax.random.key(1), images)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == images.shape and a.dtype == jnp.uint8
+    other = fn(jax.random.key(2), images)
+    for cam in range(embodiment.NUM_CAMERAS):
+        assert np.mean(np.asarray(a[cam]) != np.asarray(images[cam])) > 0.5
+        assert not np.array_equal(a[cam], other[cam])
+
+
+def test_train_step_augments_only_with_an_image_fn():
+    """training_images: rendered and augmented per example key in training; evaluation's
+    observe (evaluation/agents.py) renders without it, so its images are the raw renders."""
+    raw = jnp.full((2, embodiment.NUM_CAMERAS, SIZE, SIZE, 3), 128, jnp.uint8)
+    keys = jax.vmap(jax.random.fold_in, (None, 0))(jax.random.key(0), jnp.arange(2))
+
+    class Rows:  # stands for a Batch (only the fields training_images reads)
+        def __init__(self, images=None):
+            from freqfm_jax.observation import fake
+            self.observation = fake(2, 4)._replace(images=images)
+            self.scene_rows = None
+
+        def _replace(self, observation):
+            out = Rows()
+            out.observation = observation
+            return out
+
+    batch = Rows()
+    assert step_lib.training_images(batch, keys, None) is batch
+    out = step_lib.training_images(batch, keys, lambda rows, objects: raw).observation.images
+    again = step_lib.training_images(batch, keys, lambda rows, objects: raw).observation.images
+    np.testing.assert_array_equal(out, again)
+    assert not np.array_equal(out, raw) and not np.array_equal(out[0], out[1])
+
+
+@pytest.fixture(scope="module")
+def pixel_run(tmp_path_factory):
+    tmp = str(tmp_path_factory.mktemp("pixels"))
+    cfg = debug.get_config("freqfm")
+    cfg.model.observation = "pixels"
+    cfg.data.dir = os.path.join(tmp, "data")
+    cfg.train.workdir = os.path.join(tmp, "run")
+    cfg.data.batch_size = 8
+    cfg.train.steps, cfg.train.log_every, cfg.train.ckpt_every = 20, 10, 20
+    cfg.optim.warmup_steps = 5
+    return cfg, loop.train(cfg)
+
+
+def test_pixel_training_exports_a_policy_that_samples(pixel_run):
+    cfg, result = pixel_run
+    assert result["step"] == 20
+    policy = policy_lib.load(result["export"])
+    assert policy.config.model.observation == "pixels"
+    obs = {"instruction": "put the bowl on the plate", "state": np.zeros((2, 8), np.float32),
+           "object_state": np.zeros((2, embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES),
+                                    np.float32),
+           "images": np.zeros((2, embodiment.NUM_CAMERAS, SIZE, SIZE, 3), np.uint8)}
+    actions = policy.sample(obs, jax.random.key(0))
+    assert actions.shape == (2, cfg.data.horizon, 7) and np.all(np.isfinite(actions))
+    with pytest.raises(ValueError, match="observation.images"):
+        policy.sample({k: v for k, v in obs.items() if k != "images"}, jax.random.key(0))
+
+
+@pytest.mark.slow
+def test_pixel_policy_evaluates_rendering_each_query(pixel_run):
+    _, result = pixel_run
+    policy = policy_lib.load(result["export"])
+    summary, rollouts = pipeline.evaluate_policy(
+        policy, [OBJECT_TASK], 1, "validation", max_steps=6, envs=rollout_lib.EnvCache())
+    assert summary["overall"]["episodes"] == 1
+    assert np.all(np.isfinite(rollouts.action))
+    assert rollouts.sampler["chunks"][0] == 2  # 6 policy steps, replanning every 5
