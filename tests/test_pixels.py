@@ -36,7 +36,7 @@ def test_images_from_dataset_rows_equal_the_rollouts():
         a = of_data(state.data, state.obs["object_state"])
         b = of_rows(state.obs["joint_state"], state.obs["state"], state.obs["object_state"])
         assert a.shape == (embodiment.NUM_CAMERAS, SIZE, SIZE, 3) and a.dtype == jnp.uint8
-        assert np.mean(np.asarray(a) != np.asarray(b)) < 0.002  # float32 poses: edge pixels
+        np.testing.assert_array_equal(a, b)
         assert a.std() > 10  # not blank
         for _ in range(3):
             state = step(state, jnp.array([0.5, 0.3, -0.2, 0.0, 0.0, 0.0, 1.0]))
