@@ -119,3 +119,18 @@ def test_pixel_flops_match_xla_cost_analysis():
                              (prefix, prefix_flops_per_sample(cfg))):
             measured = jax.jit(fn).lower(params).compile().cost_analysis()["flops"] / B
             assert measured == pytest.approx(analytic, rel=0.05), mode
+
+
+def test_remat_is_the_same_function_and_gradient_with_a_tower():
+    cfg = pixel_config("pixels")
+    plain, remat = build(cfg), build(dataclasses.replace(cfg, remat="full"))  # same parameters
+    obs = with_images(cfg, make_obs(cfg))
+    z, t = make_suffix(cfg)
+    drop = jnp.zeros((B,), bool)
+
+    def grads(model):
+        graphdef, params = nnx.split(model)
+        return jax.grad(lambda p: jnp.sum(nnx.merge(graphdef, p)(obs, z, t, drop) ** 2))(params)
+
+    for a, b in zip(jax.tree.leaves(grads(remat)), jax.tree.leaves(grads(plain))):
+        np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-4)  # float32 recomputation order

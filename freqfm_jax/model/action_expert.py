@@ -26,9 +26,9 @@ padding neither takes a position nor shifts the suffix; object slots are additio
 a learned slot embedding (they are a set, not a sequence). The RoPE angles are computed once per
 pass, not per layer.
 
-Memory: `remat` recomputes each layer's activations in the backward pass instead of keeping them
-("full": keeps only the layer inputs; "dots": keeps the matmul outputs, recomputes norms, RoPE,
-attention and activations), for large presets at large batches.
+Memory: `remat` recomputes each layer's (and vision block's) activations in the backward pass
+instead of keeping them ("full": keeps only the layer inputs; "dots": keeps the matmul outputs,
+recomputes norms, RoPE, attention and activations), for large presets at large batches.
 
 Time conditioning: `pi0` concatenates the action embedding with a sinusoidal time embedding and
 fuses them with a swish MLP per action token; `pi05` feeds a time MLP into adaRMSNorm
@@ -383,7 +383,7 @@ class ActionExpert(nnx.Module):
         batch = self._check_prefix_obs(obs, drop_mask)
         parts, masks = [], []
         if c.pixels:
-            parts.append(self.vision(obs.images))
+            parts.append(self.vision(obs.images, REMAT_POLICIES[c.remat]))
             masks.append(jnp.ones((batch, c.image_tokens), bool))
         parts.append(self.token_embed(obs.tokens).astype(jnp.float32))
         masks.append(obs.token_mask.astype(bool))

@@ -85,6 +85,10 @@ class VisionBlock(nnx.Module):
         return x + self.mlp_out(jax.nn.gelu(self.mlp_in(h), approximate=True)).astype(jnp.float32)
 
 
+def _block(block, x):  # a function, so that nnx.remat can wrap it
+    return block(x)
+
+
 class VisionTower(nnx.Module):
     """images uint8 [B, cameras, S, S, 3] -> tokens [B, cameras * N, out_width] float32."""
 
@@ -99,7 +103,9 @@ class VisionTower(nnx.Module):
                                         param_dtype=jnp.float32, rngs=rngs)
         self.projector = linear(c.width, out_width, dtype, rngs, use_bias=True)  # PaliGemma's
 
-    def __call__(self, images):
+    def __call__(self, images, remat_policy=None):
+        """remat_policy: a jax.checkpoint policy for each block in the backward pass (None: keep
+        every activation), as the shared layers' ModelConfig.remat."""
         c = self.config
         want = (c.image_size, c.image_size, 3)
         if images.ndim != 5 or tuple(images.shape[2:]) != want:
@@ -109,8 +115,9 @@ class VisionTower(nnx.Module):
         x = images.astype(jnp.float32) * (2.0 / 255.0) - 1.0  # SigLIP's [-1, 1]
         x = patchify(x.reshape(b * cams, *want), c.patch)
         x = self.patch_embed(x.astype(self.dtype)).astype(jnp.float32) + self.pos_embed[...]
+        run = _block if remat_policy is None else nnx.remat(_block, policy=remat_policy)
         for block in self.blocks:
-            x = block(x)
+            x = run(block, x)
         x = self.projector(self.final_norm(x).astype(self.dtype)).astype(jnp.float32)
         return x.reshape(b, cams * c.tokens, -1)
 
