@@ -2,7 +2,7 @@
 
     python bench/train_step.py [--batch 256] [--backbone pi0] [--preset small|base|paper]
         [--variants temporal,freqfm] [--passes 2] [--steps_per_call 10]
-        [--set model.remat=dots ...]
+        [--set model.remat=dots ...] [--set model.observation=pixels]
     python bench/train_step.py --devices 1,2,4,8 --per_device_batch 64 [--fsdp]   (scaling)
 
 Times the jitted, donated, sharded train step of configs/libero.py at a model size of
@@ -14,7 +14,9 @@ times are per update). MFU
 counts the model's matmul FLOPs (freqfm_jax.model.flops_per_sample, forward + backward; not the
 recomputation of model.remat) against the card's bf16 dense peak. Peak memory is the allocator's
 high-water mark of the process so far (`memory_stats`, the largest over the run's devices), next
-to XLA's plan for the step (per device).
+to XLA's plan for the step (per device). In pixel observation modes the step renders each
+example's cameras in the scenes of LIBERO-Spatial and -Goal and augments them, as training does
+(the render is in the step's time, not in its model FLOPs).
 """
 import argparse
 import gc
@@ -40,7 +42,11 @@ from freqfm_jax import embodiment, flow
 from freqfm_jax.observation import Observation
 from freqfm_jax.model import flops_per_sample, ModelConfig
 from freqfm_jax.model.tokenizer import Tokenizer
+from freqfm_jax import observation as observation_lib
+from freqfm_jax.train import data as train_data
 from freqfm_jax.train import loop, optimizer as optimizer_lib, sharding, step as step_lib
+
+PIXEL_SCENES = ("kitchen_goal", "kitchen_table")  # LIBERO-Goal's and -Spatial's
 
 
 def variant_config(args, variant):
@@ -59,7 +65,14 @@ def random_batch(cfg, vocab_size, batch, rng) -> data_lib.Batch:
                                                                        (batch, 1)),
         state=rng.normal(size=(batch, embodiment.STATE_DIM)).astype(np.float32),
         object_state=obj.astype(np.float32))
-    return data_lib.Batch(observation, rng.uniform(-1, 1, (batch, H, D)).astype(np.float32))
+    rows = None
+    if observation_lib.uses_pixels(cfg.model.observation):  # robot near home, fingers open
+        rows = data_lib.SceneRows(
+            scene=rng.integers(0, len(PIXEL_SCENES), batch).astype(np.int32),
+            joint_state=rng.normal(0.0, 0.3, (batch, embodiment.JOINT_DIM)).astype(np.float32),
+            state=np.full((batch, embodiment.STATE_DIM), 0.02, np.float32))
+    return data_lib.Batch(observation, rng.uniform(-1, 1, (batch, H, D)).astype(np.float32),
+                          rows)
 
 
 def peak_memory_gib(devices):
@@ -95,7 +108,8 @@ def bench_variant(variant, args, steps, devices=0):
     t0 = time.perf_counter()
     step_fn = step_lib.jit_train_step(mesh, state, graphdef=graphdef, spec=spec,
                                       smooth_mask=embodiment.SMOOTH_DIMS, optimizer=optimizer,
-                                      ema_decay=cfg.optim.ema_decay)
+                                      ema_decay=cfg.optim.ema_decay,
+                                      images_fn=train_data.image_fn(cfg, PIXEL_SCENES))
     state = jax.device_put(state, step_lib.state_shardings(mesh, state))
     rng = np.random.default_rng(0)
     k = args.steps_per_call or int(cfg.train.steps_per_call)
