@@ -102,8 +102,9 @@ class Policy:
 
     def prepare(self, observation) -> Observation:
         """Host side: the public input dict {"instruction" (or "tokens" and "token_mask"),
-        "state", "object_state"} -> an Observation; tokenises instructions and adds a batch
-        axis to unbatched inputs."""
+        "state", "object_state", and in pixel observation modes "images" (uint8 [cameras, S, S,
+        3] per sample; the record keeps object_state there too, zeros will do for "pixels")}
+        -> an Observation; tokenises instructions and adds a batch axis to unbatched inputs."""
         obs = dict(observation)
         if "instruction" in obs:
             texts = _instructions(obs.pop("instruction"))
