@@ -10,6 +10,7 @@ import numpy as np
 from freqfm_jax import embodiment
 from freqfm_jax import sampling
 from freqfm_jax.observation import Observation
+from freqfm_jax.sim import perturb
 from freqfm_jax.sim import tasks as tasks_lib
 from freqfm_jax.sim.agent import Agent
 
@@ -127,3 +128,35 @@ def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every
                        key=("policy", static, np.asarray(tokens).tobytes(),
                             np.asarray(mask).tobytes(), replan_every, horizon),
                        diagnostics=diagnostics)
+
+
+def state_noise_agent(agent: Agent, level: int) -> Agent:
+    """`agent` reading every step's object-state observation with the state_noise family's
+    Gaussian noise at `level` (sim/perturb.py); the env, and what it records, never sees it.
+    The stds are traced params (every level runs one program; level 0 adds exact zeros) and the
+    noise is drawn from the agent's step key folded with perturb.NOISE_STREAM and the level, so
+    the agent's own draws are unchanged and every agent meets the same noise."""
+    pos_std, rot_std = perturb.noise_stds(level)
+    params = {"agent": agent.params, "pos_std": jnp.float32(pos_std),
+              "rot_std": jnp.float32(rot_std), "level": jnp.int32(level)}
+    inner = agent.batched_act()
+
+    def init(params, task_id, rng, env_state):
+        return agent.init(params["agent"], task_id, rng, env_state)
+
+    def act_batch(params, carry, env_state, task_id, rng):
+        keys = jax.vmap(lambda k: jax.random.fold_in(
+            jax.random.fold_in(k, perturb.NOISE_STREAM), params["level"]))(rng)
+        noisy = jax.vmap(perturb.noisy_object_state, in_axes=(0, 0, None, None))(
+            env_state.obs["object_state"], keys, params["pos_std"], params["rot_std"])
+        seen = env_state.replace(obs={**env_state.obs, "object_state": noisy})
+        return inner(params["agent"], carry, seen, task_id, rng)
+
+    def act(params, carry, env_state, task_id, rng):
+        add = lambda x: x[None]  # noqa: E731
+        action, new = act_batch(params, jax.tree_util.tree_map(add, carry),
+                                jax.tree_util.tree_map(add, env_state), add(task_id), add(rng))
+        return action[0], jax.tree_util.tree_map(lambda x: x[0], new)
+
+    key = None if agent.key is None else ("state_noise", agent.key)
+    return Agent(init, act, params, act_batch, key)

@@ -46,6 +46,7 @@ from freqfm_jax import embodiment
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.sim import env as env_lib
 from freqfm_jax.sim import libero_states
+from freqfm_jax.sim import perturb
 from freqfm_jax.sim import rollout as sim_rollout
 from freqfm_jax.sim import tasks as tasks_lib
 
@@ -292,18 +293,36 @@ def default_scene_workers(num_scenes: int) -> int:
     return num_scenes if jax.default_backend() != "cpu" else 1
 
 
+def check_perturbation(perturbation, task_ids) -> tuple:
+    """perturbation None or (family, level) -> (family or None, level); ValueError for an
+    unknown family or level, or a family that does not apply to one of task_ids."""
+    if perturbation is None:
+        return None, 0
+    family, level = perturbation
+    perturb.magnitude(family, level)  # raises naming a bad family or level
+    left_out = [int(t) for t in task_ids if not perturb.applies(family, int(t))]
+    if left_out:
+        raise ValueError(f"the {family} perturbation does not apply to tasks {left_out}")
+    return family, int(level)
+
+
 def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps=None,
              num_wait: int = NUM_WAIT_STEPS, videos: int = 0, envs: Optional[EnvCache] = None,
              log=None, scene_workers: Optional[int] = None,
-             deterministic: bool = True, init_states: str = "registry") -> Rollouts:
+             deterministic: bool = True, init_states: str = "registry",
+             perturbation=None) -> Rollouts:
     """Evaluate `make_agent(env) -> Agent` on `episodes` fixed initial states of each task in
     `task_ids` (split "test" or "validation"), one program per scene, `scene_workers` scenes at
     once in threads (default_scene_workers). videos: record qpos of the first episode of the
     first `videos` tasks. deterministic: compile with DETERMINISTIC_OPTIONS (see
     compiler_options). init_states: "registry" (the split's seeded layouts) or "libero"
     (LIBERO's own states, sim/libero_states.py; episodes <= 50; the split's seeds key the
-    agents)."""
+    agents). perturbation: (family, level) of sim/perturb.py, None for none: robot_init and
+    layout reset every episode to its perturbed instance of those initial states (drawn on the
+    host; at level 0, the states themselves), state_noise wraps the agent
+    (agents.state_noise_agent); every level of a family runs the same programs."""
     ids = tasks_lib.check_selection(task_ids, episodes, split)
+    family, level = check_perturbation(perturbation, ids)
     check_deterministic(deterministic)
     libero_states.check_episodes(init_states, episodes)
     if int(videos) < 0:
@@ -321,6 +340,9 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         video = tuple(i * episodes for i in range(n_video))
         qpos = (libero_states.episode_qpos(scene_ids, episodes) if init_states == "libero"
                 else None)  # mapped and validated on the host before anything compiles
+        if family in perturb.QPOS_FAMILIES:
+            base = perturb.registry_qpos(scene, tids, seeds) if qpos is None else qpos
+            qpos = perturb.perturbed_qpos(scene, family, level, tids, seeds, base)
         jobs.append((scene, tids, seeds, video, qpos))
     workers = default_scene_workers(len(jobs)) if scene_workers is None else int(scene_workers)
     if workers < 1:
@@ -332,8 +354,11 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         runner = envs.runner(scene)
         if log and time.perf_counter() - t > 0.5:
             log(f"[eval] {scene}: env built in {time.perf_counter() - t:.1f} s")
-        return rollout_scene(runner, make_agent(runner.env), tids, seeds, max_steps, num_wait,
-                             video, log, deterministic, qpos)
+        agent = make_agent(runner.env)
+        if family == "state_noise":
+            agent = agents_lib.state_noise_agent(agent, level)
+        return rollout_scene(runner, agent, tids, seeds, max_steps, num_wait, video, log,
+                             deterministic, qpos)
     if workers == 1 or len(jobs) == 1:
         return concatenate([run(job) for job in jobs])
     with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:

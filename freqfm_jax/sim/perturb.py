@@ -1,0 +1,323 @@
+"""Robustness perturbations (LIBERO-Plus's families that apply to state observations), as data.
+
+Three families, levels 1..LEVELS (level 0 is the unperturbed evaluation):
+  "robot_init"   the arm's initial joints moved along a random unit direction of joint space by
+                 an L2 norm of ROBOT_INIT_NORM[level] rad (LIBERO-Plus's scheme);
+  "layout"       the task's target object (the first object its goal names) moved on the table
+                 by LAYOUT_SHIFT[level] m in a random direction; tasks whose target does not start
+                 on the table (stacked, on a fixture, no free object) are not perturbed by it
+                 (`layout_target` None);
+  "state_noise"  Gaussian noise on the pose rows of the object-state observation the agent
+                 reads, fresh every step: positions with std NOISE_POS_STD[level] m, orientations
+                 turned by a rotation vector of std NOISE_ROT_STD[level] rad per axis. The
+                 physics never sees it.
+
+The first two change an episode's initial qpos, fixed per (task seed, family, level) and drawn on
+the host (`perturbed_qpos`); the rollout resets to it as a traced array, so a level change runs
+the same compiled programs. A draw is kept only if it is valid (`robot_init_problem`,
+`layout_problem`), else the instance's generator draws again (at most MAX_DRAWS): the same seed
+always gives the same instance. state_noise is a traced function of the agent's step key
+(`noisy_object_state`). Distractor objects are not built: adding bodies recompiles the scene.
+"""
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from freqfm_jax import embodiment
+from freqfm_jax.sim import layouts, physics, robot, scenes, world
+from freqfm_jax.sim import tasks as tasks_lib
+
+FAMILIES = ("robot_init", "layout", "state_noise")
+QPOS_FAMILIES = ("robot_init", "layout")  # perturb the initial state; state_noise the observation
+LEVELS = 5
+# Magnitudes per level 1..5 (docs/decisions.md, "Robustness perturbations").
+ROBOT_INIT_NORM = (0.1, 0.2, 0.3, 0.4, 0.5)  # rad, L2 over the 7 arm joints (LIBERO-Plus)
+LAYOUT_SHIFT = (0.02, 0.04, 0.06, 0.08, 0.10)  # m; the training placement noise is +-1 cm
+NOISE_POS_STD = (0.0025, 0.005, 0.01, 0.02, 0.04)  # m
+NOISE_ROT_STD = (0.025, 0.05, 0.1, 0.2, 0.4)  # rad per axis of the rotation vector
+
+MAX_DRAWS = 64
+CLEARANCE = 0.005  # m, least distance of a moved robot or target geom to other solid geoms
+JOINT_MARGIN = 0.02  # rad, kept from each arm joint's limit
+TABLE_MARGIN = 0.05  # m, a moved target's centre stays this far inside the table top's edge
+REACH = 0.85  # m, the most a moved target's centre may be from the arm's base, horizontally
+LAYOUT_TURNS = 72  # directions a layout draw tries: its random one, then turned by 5 degree steps
+NOISE_STREAM = 0x5E45  # folded into the agent's step key: the noise is its own stream
+
+
+def check_spec(spec: str) -> list:
+    """"FAMILY[:LEVEL]" (FAMILY one of FAMILIES or "all"; LEVEL 1..LEVELS, default all) ->
+    [(family, level), ...]; ValueError naming what is wrong otherwise."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"perturbation must be FAMILY[:LEVEL], got {spec!r}")
+    family, _, level = spec.strip().partition(":")
+    if family != "all" and family not in FAMILIES:
+        raise ValueError(f"unknown perturbation family {family!r}; known: "
+                         f"{', '.join(FAMILIES)} or all")
+    if level:
+        if not level.isdigit() or not 1 <= int(level) <= LEVELS:
+            raise ValueError(f"perturbation level must be an integer in [1, {LEVELS}], "
+                             f"got {level!r}")
+        levels = (int(level),)
+    else:
+        levels = tuple(range(1, LEVELS + 1))
+    families = FAMILIES if family == "all" else (family,)
+    return [(f, lv) for f in families for lv in levels]
+
+
+def _check(family, level):
+    if family not in FAMILIES:
+        raise ValueError(f"unknown perturbation family {family!r}; known: {FAMILIES}")
+    if not isinstance(level, (int, np.integer)) or not 0 <= level <= LEVELS:
+        raise ValueError(f"perturbation level must be an integer in [0, {LEVELS}], got {level!r}")
+
+
+def magnitude(family: str, level: int) -> dict:
+    """The family's magnitudes at `level` (0: all zero), by name, as reports show them."""
+    _check(family, level)
+    pick = lambda table: 0.0 if level == 0 else float(table[level - 1])  # noqa: E731
+    if family == "robot_init":
+        return {"joint_l2_rad": pick(ROBOT_INIT_NORM)}
+    if family == "layout":
+        return {"shift_m": pick(LAYOUT_SHIFT)}
+    return {"pos_std_m": pick(NOISE_POS_STD), "rot_std_rad": pick(NOISE_ROT_STD)}
+
+
+def instance_rng(seed: int, family: str, level: int) -> np.random.Generator:
+    """The generator of one perturbed instance: from the episode's seed, the family and level."""
+    _check(family, level)
+    return np.random.default_rng([int(seed), FAMILIES.index(family), int(level)])
+
+
+def layout_target(task_id: int):
+    """The free object the layout family moves in `task_id`: its goal's first object, when that
+    starts on the table; None otherwise (the family leaves the task out)."""
+    task = tasks_lib.get(task_id)
+    kind, *args = task.goal[0]
+    if kind not in ("on", "in"):
+        return None
+    placement = dict(task.layout).get(args[0])
+    if placement is None or placement[0] != "table":
+        return None
+    if any(p[0] == "on" and p[1] == args[0] for _, p in task.layout):
+        return None  # something stacked on it would have to move too
+    return args[0]
+
+
+def applies(family: str, task_id: int) -> bool:
+    """Whether `family` perturbs `task_id` (every family does, but layout only where
+    layout_target names an object)."""
+    _check(family, 0)
+    return family != "layout" or layout_target(task_id) is not None
+
+
+# --- validity ------------------------------------------------------------------------------
+class Scene:
+    """A scene's model with the index sets the validity checks need (host side, cached)."""
+
+    def __init__(self, scene: str):
+        self.scene = scene
+        self.model = world.build_model(scene)
+        m = self.model
+        self.data = mujoco.MjData(m)
+        name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""  # noqa: E731
+        body_name = lambda b: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or ""  # noqa
+        # Solid: every geom but the floor and the objects' floor-catch spheres.
+        self.solid = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] != 0
+                               and not name(g).endswith("_catch")])
+        body = m.geom_bodyid[self.solid]
+        is_robot = np.array([body_name(b).startswith(robot.PREFIX) for b in body])
+        self.robot_moving = self.solid[is_robot & (m.body_weldid[body] != 0)]
+        self.others_of_robot = self.solid[~is_robot]
+        self.table_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, scenes.TABLE)
+        self.indices = world.robot_indices(scene)
+        arm = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in robot.ARM_JOINTS]
+        self.arm_range = m.jnt_range[arm]
+        top = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{scenes.TABLE}_top")
+        mujoco.mj_kinematics(m, self.data)
+        self.table_xy = self.data.geom_xpos[top][:2].copy()
+        self.table_half = m.geom_size[top][:2].copy()
+        names = [n for _, n in scenes.FREE_OBJECTS[scene]]
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{n}_free")  # noqa
+        self.free_qpos = {n: int(m.jnt_qposadr[jid(n)]) for n in names}
+        self.object_body = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in names}
+
+    def min_distance(self, qpos, geoms_a, geoms_b) -> float:
+        """Least distance (m, < 0 inside) between the geoms of a and of b at `qpos`, up to
+        CLEARANCE (further pairs read as CLEARANCE)."""
+        m, d = self.model, self.data
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(m, d)
+        pa, pb = d.geom_xpos[geoms_a], d.geom_xpos[geoms_b]
+        gap = (np.linalg.norm(pa[:, None] - pb[None], axis=-1) - m.geom_rbound[geoms_a][:, None]
+               - m.geom_rbound[geoms_b][None])
+        best = CLEARANCE
+        for i, j in zip(*np.nonzero(gap < CLEARANCE)):  # bounding spheres near: exact distance
+            best = min(best, mujoco.mj_geomDistance(m, d, int(geoms_a[i]), int(geoms_b[j]),
+                                                    CLEARANCE, None))
+        return float(best)
+
+
+@functools.lru_cache(maxsize=None)
+def scene_checks(scene: str) -> Scene:
+    return Scene(scene)
+
+
+def _floor(scene, base, geoms):
+    """The least distance a perturbed state must keep: CLEARANCE, or what the unperturbed state
+    `base` already has if less (some training layouts start a bowl 8 mm from the plate, or the
+    wine bottle's neck at the open gripper's pad); None: CLEARANCE."""
+    if base is None:
+        return CLEARANCE
+    return min(CLEARANCE, scene_checks(scene).min_distance(base, *geoms))
+
+
+def _robot_geoms(s):
+    return s.robot_moving, s.others_of_robot
+
+
+def _target_geoms(s, target):
+    body = s.model.geom_bodyid[s.solid]
+    mine = body == s.object_body[target]
+    return s.solid[mine], s.solid[~mine & (body != s.table_body)]
+
+
+def robot_init_problem(scene: str, qpos, base=None) -> str | None:
+    """Why `qpos` is not a valid perturbed robot start, or None: an arm joint within
+    JOINT_MARGIN of its limit, or a moving robot geom nearer than CLEARANCE to the table, a
+    fixture or an object (nearer than the unperturbed state `base` already is, if that is
+    less)."""
+    s = scene_checks(scene)
+    q = np.asarray(qpos, np.float64)[s.indices.arm_qpos]
+    lo, hi = s.arm_range[:, 0] + JOINT_MARGIN, s.arm_range[:, 1] - JOINT_MARGIN
+    if np.any(q < lo) or np.any(q > hi):
+        return "an arm joint beyond its limits"
+    geoms = _robot_geoms(s)
+    if s.min_distance(qpos, *geoms) < _floor(scene, base, geoms):
+        return "the arm within the clearance of the scene"
+    return None
+
+
+def layout_problem(scene: str, qpos, target: str, base=None) -> str | None:
+    """Why `qpos` is not a valid moved target, or None: its centre off the table top (less
+    TABLE_MARGIN) or beyond REACH from the arm's base, or a geom of it nearer than CLEARANCE to
+    any solid geom but the table's (than the unperturbed state `base` already is, if less)."""
+    s = scene_checks(scene)
+    xy = np.asarray(qpos, np.float64)[s.free_qpos[target]:][:2]
+    if np.any(np.abs(xy - s.table_xy) > s.table_half - TABLE_MARGIN):
+        return "off the table"
+    if np.hypot(*(xy - np.asarray(physics.ROBOT_BASE_POS[:2]))) > REACH:
+        return "out of the arm's reach"
+    geoms = _target_geoms(s, target)
+    if s.min_distance(qpos, *geoms) < _floor(scene, base, geoms):
+        return "within the clearance of another object"
+    return None
+
+
+# --- instances ------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=None)
+def _initial_qpos_fn(scene):
+    model = world.build_model(scene)
+    return jax.jit(jax.vmap(lambda key, t: layouts.initial_qpos(model, t, key, scene)))
+
+
+def registry_qpos(scene: str, task_ids, seeds) -> np.ndarray:
+    """[B, nq] float32: the unperturbed initial states of the seeds, as env.reset builds them."""
+    keys = jax.vmap(jax.random.key)(jnp.asarray(np.asarray(seeds)))
+    qpos = _initial_qpos_fn(scene)(keys, jnp.asarray(np.asarray(task_ids, np.int32)))
+    return np.asarray(jax.device_get(qpos), np.float32)
+
+
+def _robot_init_draw(scene, qpos, rng, level):
+    s = scene_checks(scene)
+    u = rng.standard_normal(len(robot.ARM_JOINTS))
+    out = qpos.copy()
+    out[s.indices.arm_qpos] += ROBOT_INIT_NORM[level - 1] * u / np.linalg.norm(u)
+    return out, robot_init_problem(scene, out, qpos)
+
+
+def _layout_draw(scene, qpos, rng, level, target):
+    # Near the cabinet or the table's far side few directions are free (4% at 8 cm for some
+    # Spatial seeds): turning the drawn one finds them where independent draws might not.
+    s = scene_checks(scene)
+    start = rng.uniform(0.0, 2 * np.pi)
+    adr = s.free_qpos[target]
+    for k in range(LAYOUT_TURNS):
+        angle = start + 2 * np.pi * k / LAYOUT_TURNS
+        out = qpos.copy()
+        out[adr:adr + 2] += LAYOUT_SHIFT[level - 1] * np.array([np.cos(angle), np.sin(angle)])
+        problem = layout_problem(scene, out, target, qpos)
+        if problem is None:
+            break
+    return out, problem
+
+
+def perturbed_qpos(scene: str, family: str, level: int, task_ids, seeds, qpos) -> np.ndarray:
+    """[B, nq] float32 initial states of a qpos family at `level` from the unperturbed `qpos`
+    [B, nq] of the episodes (task_ids, seeds [B]): level 0 returns them unchanged. Each
+    episode's instance is the first valid draw of instance_rng(seed, family, level); ValueError
+    if none of MAX_DRAWS is."""
+    _check(family, level)
+    if family not in QPOS_FAMILIES:
+        raise ValueError(f"{family!r} does not perturb the initial state")
+    qpos = np.asarray(qpos, np.float32)
+    if level == 0:
+        return qpos.copy()
+    out = np.empty_like(qpos)
+    for b, (t, seed) in enumerate(zip(np.asarray(task_ids).tolist(), np.asarray(seeds).tolist())):
+        if family == "layout":
+            target = layout_target(t)
+            if target is None:
+                raise ValueError(f"the layout family does not apply to task {t} (its target "
+                                 "does not start on the table)")
+            draw = functools.partial(_layout_draw, target=target)
+        else:
+            draw = _robot_init_draw
+        rng = instance_rng(seed, family, level)
+        for _ in range(MAX_DRAWS):
+            candidate, problem = draw(scene, qpos[b].astype(np.float64), rng, level)
+            if problem is None:
+                break
+        else:
+            raise ValueError(f"no valid {family} level-{level} instance for task {t} seed {seed} "
+                             f"in {MAX_DRAWS} draws (last: {problem})")
+        out[b] = candidate
+    return out
+
+
+# --- observation noise ---------------------------------------------------------------------
+def _rotvec_quat(v):
+    """Rotation vectors [..., 3] -> unit quaternions wxyz; exactly (1, 0, 0, 0) at v = 0."""
+    angle = jnp.linalg.norm(v, axis=-1, keepdims=True)
+    scale = jnp.where(angle > 1e-12, jnp.sin(angle / 2) / jnp.maximum(angle, 1e-12), 0.5)
+    return jnp.concatenate([jnp.cos(angle / 2), scale * v], axis=-1)
+
+
+def _quat_mul(a, b):
+    aw, av, bw, bv = a[..., :1], a[..., 1:], b[..., :1], b[..., 1:]
+    return jnp.concatenate([aw * bw - jnp.sum(av * bv, -1, keepdims=True),
+                            aw * bv + bw * av + jnp.cross(av, bv)], axis=-1)
+
+
+def noisy_object_state(object_state, key, pos_std, rot_std):
+    """object_state [MAX_OBJECTS, OBJECT_FEATURES] (one episode's) with Gaussian noise on the
+    present rows' positions (std pos_std) and orientations (turned in the world frame by a
+    rotation vector of std rot_std per axis); joint, category and presence columns and padding
+    rows untouched. At zero stds it returns object_state bitwise. Traced in every argument."""
+    k_pos, k_rot = jax.random.split(key)
+    rows = object_state.shape[0]
+    present = object_state[:, embodiment.OBJECT_PRESENT_COLUMN:][:, :1] > 0
+    pos = object_state[:, :3] + pos_std * jax.random.normal(k_pos, (rows, 3), object_state.dtype)
+    turn = _rotvec_quat(rot_std * jax.random.normal(k_rot, (rows, 3), object_state.dtype))
+    quat = _quat_mul(turn, object_state[:, 3:7])
+    noisy = object_state.at[:, :3].set(pos).at[:, 3:7].set(quat)
+    return jnp.where(present, noisy, object_state)
+
+
+def noise_stds(level: int):
+    """(pos_std, rot_std) float32 of state_noise at `level` (0: zeros): traced agent params."""
+    mag = magnitude("state_noise", level)
+    return np.float32(mag["pos_std_m"]), np.float32(mag["rot_std_rad"])
