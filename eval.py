@@ -2,10 +2,12 @@
 
     python eval.py --checkpoint runs/libero_freqfm/export [--suites spatial,goal] [--episodes 50]
         [--guidance stb --lambda0 1 --beta 1] [--split test] [--sweep] [--videos 2] [--out DIR]
-        [--nodeterministic] [--init_states libero]
+        [--nodeterministic] [--init_states libero] [--perturb FAMILY[:LEVEL]]
 
 DIR may be an export bundle or a train workdir holding export/. Prints the markdown table and
 writes results.json / results.md (+ videos/*.gif) to --out. Protocol: freqfm_jax/evaluation/rollout.py.
+--perturb adds the robustness families' levels (freqfm_jax/sim/perturb.py) after the plain
+evaluation (level 0), and robustness.png beside the results.
 """
 import os
 import sys
@@ -35,6 +37,9 @@ _OUT = flags.DEFINE_string("out", None, "directory for results.json / results.md
 _INIT_STATES = flags.DEFINE_enum(
     "init_states", "registry", ["registry", "libero"], "initial states: the registry's seeded "
     "layouts of --split, or LIBERO's own 50 per task (sim/libero_states.py; --episodes <= 50)")
+_PERTURB = flags.DEFINE_string(
+    "perturb", None, "robustness perturbations FAMILY[:LEVEL]: FAMILY robot_init, layout, "
+    "state_noise or all; LEVEL 1-5 (default: every level)")
 _DETERMINISTIC = flags.DEFINE_bool(
     "deterministic", True, "compile with XLA:GPU's deterministic ops, so that reruns give the "
     "same episodes (--nodeterministic: XLA's defaults; no effect on a CPU)")
@@ -56,7 +61,7 @@ def main(argv):
         guidance=_GUIDANCE.value, lambda0=_LAMBDA0.value, beta=_BETA.value,
         num_steps=_NUM_STEPS.value, split=_SPLIT.value, do_sweep=_SWEEP.value,
         videos=_VIDEOS.value, max_steps=_MAX_STEPS.value, deterministic=_DETERMINISTIC.value,
-        init_states=_INIT_STATES.value)
+        init_states=_INIT_STATES.value, perturb=_PERTURB.value)
     try:  # a bad flag is one line, as absl reports its own
         pipeline.check_request(_CHECKPOINT.value, **request)
     except ValueError as e:
@@ -67,6 +72,9 @@ def main(argv):
     except bundle.BundleError as e:  # a damaged or edited bundle: the message names the file
         sys.exit(f"FATAL {e}")
     print(report.markdown(result["summary"], result["title"]))
+    if "robustness" in result:
+        from freqfm_jax.evaluation import robustness
+        print(robustness.markdown(result["robustness"]))
     if "paths" in result:
         print(f"wrote {result['paths']}")
 

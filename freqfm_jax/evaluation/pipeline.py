@@ -12,6 +12,7 @@ from freqfm_jax import sampling as sampling_lib
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.evaluation import metrics
 from freqfm_jax.evaluation import report
+from freqfm_jax.evaluation import robustness
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.evaluation import sweep as sweep_lib
 from freqfm_jax.sim import experts
@@ -38,17 +39,31 @@ def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan
 def check_request(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0=None,
                   beta=None, num_steps=None, split="test", do_sweep=False, videos=0,
                   max_steps=None, replan_every=rollout_lib.REPLAN_EVERY, deterministic=True,
-                  init_states="registry"):
+                  init_states="registry", perturb=None):
     """run's checks, without JAX: -> (the bundle dir, the task ids); ValueError otherwise."""
     task_ids = tasks_lib.select_tasks(suites, tasks)
     tasks_lib.check_selection(task_ids, episodes, split)
     check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every,
                    deterministic, init_states)
     libero_states.check_episodes(init_states, episodes)
+    check_perturb(perturb, task_ids, do_sweep, videos)
     if do_sweep and guidance not in (None, "stb"):
         raise ValueError(f"--sweep selects STB-CFG's lambda0 then beta; guidance must be 'stb', "
                          f"got {guidance!r}")
     return bundle_lib.locate(checkpoint), task_ids
+
+
+def check_perturb(perturb, task_ids, do_sweep=False, videos=0):
+    """A --perturb spec (None: none) against the rest of the request; ValueError otherwise."""
+    if perturb is None:
+        return None
+    specs = robustness.check(perturb, task_ids)
+    if do_sweep:
+        raise ValueError("--perturb evaluates given guidance scales: run the sweep (--sweep) "
+                         "without it first")
+    if int(videos):
+        raise ValueError("--perturb renders no videos: leave --videos at 0")
+    return specs
 
 
 def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lambda0=None,
@@ -70,7 +85,7 @@ def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lam
 def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lambda0, beta,
                         num_steps, max_steps, videos, replan_every, envs, out, log, t0,
                         result=None, sweep_grids=None, deterministic=True,
-                        init_states="registry") -> dict:
+                        init_states="registry", perturb=None) -> dict:
     """One test-style evaluation of a loaded policy -> its result dict (summary, settings,
     episodes, title; "sampler" for guided kinds: metrics.sampler_diagnostics), written to `out`
     as JSON + markdown (+ GIFs) when given. result: entries to keep (a sweep)."""
@@ -83,7 +98,20 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
                 "replan_every": int(replan_every), "deterministic": bool(deterministic),
                 "init_states": init_states,
                 # the grids the validation sweep chose lambda0 and beta from (None: given)
-                "sweep": sweep_grids}
+                "sweep": sweep_grids, "perturb": perturb}
+    title = (f"{policy.config.variant} ({spec.kind}, lambda0={spec.lambda0:g}, "
+             f"beta={spec.beta:g}), {_states_label(split, init_states)}, {episodes} episodes "
+             f"per task")
+    if perturb:
+        agent = agents_lib.policy_agent(policy, spec, replan_every)
+        result.update(robustness.evaluate(
+            lambda env: agent, task_ids, episodes, check_perturb(perturb, task_ids), split,
+            max_steps, envs, log, deterministic, init_states))
+        settings["wall_s"] = time.perf_counter() - t0
+        result.update(settings=settings, title=f"{title}, perturbations {perturb}")
+        if out:
+            result["paths"] = robustness.write(out, result)
+        return result
     summary, rollouts = evaluate_policy(
         policy, task_ids, episodes, split, spec.kind, spec.lambda0, spec.beta, spec.num_steps,
         max_steps, videos, replan_every=replan_every, envs=envs, log=log,
@@ -91,9 +119,7 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
     settings["wall_s"] = time.perf_counter() - t0
     result.update(summary=summary, settings=settings,
                   episodes=metrics.episode_outcomes(rollouts, init_states=init_states),
-                  title=f"{policy.config.variant} ({spec.kind}, lambda0={spec.lambda0:g}, "
-                        f"beta={spec.beta:g}), {_states_label(split, init_states)}, {episodes} "
-                        f"episodes per task")
+                  title=title)
     sampler = metrics.sampler_diagnostics(rollouts, policy.sampler_stats.radius_sq)
     if sampler is not None:
         result["sampler"] = sampler
@@ -116,15 +142,16 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
         num_steps=None, split="test", do_sweep=False, videos=0, out=None, max_steps=None,
         replan_every=rollout_lib.REPLAN_EVERY, lambda0s=sweep_lib.DEFAULT_LAMBDA0S,
         betas=sweep_lib.DEFAULT_BETAS, log=print, deterministic=True,
-        init_states="registry") -> dict:
+        init_states="registry", perturb=None) -> dict:
     """Everything is checked before JAX compiles anything. Returns the result dict (summary,
     settings, optional sweep, sampler diagnostics of guided kinds, paths) and writes it to `out`
     as JSON + markdown (+ GIFs). deterministic: compile with XLA's deterministic options
     (rollout.compiler_options). init_states: the test evaluation's initial states, "registry"
-    or "libero" (rollout.evaluate); a sweep selects on the validation split's registry states."""
+    or "libero" (rollout.evaluate); a sweep selects on the validation split's registry states.
+    perturb: a robustness spec "FAMILY[:LEVEL]" (evaluation/robustness.py; None: none)."""
     bundle, task_ids = check_request(checkpoint, suites, tasks, episodes, guidance, lambda0,
                                      beta, num_steps, split, do_sweep, videos, max_steps,
-                                     replan_every, deterministic, init_states)
+                                     replan_every, deterministic, init_states, perturb)
     t0 = time.perf_counter()
     policy = policy_lib.load(bundle)
     log(f"[eval] loaded {bundle} (variant {policy.config.variant})")
@@ -140,7 +167,7 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
              if do_sweep else None)
     return _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lambda0, beta,
                                num_steps, max_steps, videos, replan_every, envs, out, log, t0,
-                               result, grids, deterministic, init_states)
+                               result, grids, deterministic, init_states, perturb)
 
 
 def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split="test",
@@ -177,31 +204,39 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
 
 
 def run_expert(tasks, episodes=50, split="test", max_steps=None, out=None, envs=None,
-               log=print, deterministic=True, init_states="registry") -> dict:
+               log=print, deterministic=True, init_states="registry", perturb=None) -> dict:
     """The scripted experts (sim.experts.expert_agent) on the evaluation protocol and initial
     states that policies see: a floor of the jerk (and a ceiling of success). Returns and
     writes the result dict as run() does (settings name agent "expert"). init_states:
-    "registry" or "libero" (rollout.evaluate)."""
+    "registry" or "libero" (rollout.evaluate). perturb: as run()'s (the expert reads the
+    simulator's state, so state_noise leaves it as it is)."""
     task_ids = tasks_lib.select_tasks(None, tasks)
     tasks_lib.check_selection(task_ids, episodes, split)
     libero_states.check_episodes(init_states, episodes)
+    specs = check_perturb(perturb, task_ids)
     if max_steps is not None and int(max_steps) < 1:
         raise ValueError(f"max_steps must be a positive integer, got {max_steps}")
     deterministic = rollout_lib.check_deterministic(deterministic)
+    envs = envs or rollout_lib.EnvCache()
     t0 = time.perf_counter()
     rollouts = rollout_lib.evaluate(experts.expert_agent, task_ids, episodes, split, max_steps,
                                     envs=envs, log=log, deterministic=deterministic,
                                     init_states=init_states)
+    title = f"scripted expert, {_states_label(split, init_states)}, {episodes} episodes per task"
+    if specs:
+        result = robustness.evaluate(experts.expert_agent, task_ids, episodes, specs, split,
+                                     max_steps, envs, log, deterministic, init_states, rollouts)
+        title += f", perturbations {perturb}"
+    else:
+        result = {"summary": metrics.summarize(rollouts),
+                  "episodes": metrics.episode_outcomes(rollouts, init_states=init_states)}
     settings = {"agent": "expert", "split": split, "episodes_per_task": int(episodes),
                 "task_ids": task_ids, "max_steps": max_steps, "deterministic": deterministic,
                 "init_states": init_states, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
-                "wall_s": time.perf_counter() - t0}
-    result = {"summary": metrics.summarize(rollouts), "settings": settings,
-              "episodes": metrics.episode_outcomes(rollouts, init_states=init_states),
-              "title": f"scripted expert, {_states_label(split, init_states)}, {episodes} "
-                       f"episodes per task"}
+                "perturb": perturb, "wall_s": time.perf_counter() - t0}
+    result.update(settings=settings, title=title)
     if out:
-        result["paths"] = report.write(out, result)
+        result["paths"] = (robustness.write if specs else report.write)(out, result)
     return result
 
 

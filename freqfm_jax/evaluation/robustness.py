@@ -1,0 +1,156 @@
+"""Robustness evaluation (LIBERO-Plus style): success per perturbation family and level.
+
+    specs = check(perturb_spec, task_ids)               # before anything compiles
+    result = evaluate(make_agent, task_ids, episodes, specs, envs=envs)
+    paths = write(out, result)                          # results.{json,md}, robustness.png
+
+Level 0 is the plain evaluation, run once: its summary and episodes are the result's own
+"summary" and "episodes", as a plain evaluation's (so evaluation/paired.py pairs it), and each
+family's level 0 is its rows of the tasks the family perturbs. Each (family, level) keeps its
+summary and per-episode outcomes under result["robustness"][family]["levels"][level]. The
+families, levels, magnitudes and instances are sim/perturb.py's.
+"""
+import os
+
+import numpy as np
+
+from freqfm_jax.evaluation import metrics
+from freqfm_jax.evaluation import report
+from freqfm_jax.evaluation import rollout as rollout_lib
+from freqfm_jax.sim import perturb
+
+FIGURE = "robustness.png"
+
+
+def check(spec: str, task_ids) -> list:
+    """A --perturb spec -> [(family, level)]; ValueError for a bad spec or a family that
+    perturbs none of task_ids."""
+    specs = perturb.check_spec(spec)
+    for family in dict.fromkeys(f for f, _ in specs):
+        if not any(perturb.applies(family, int(t)) for t in task_ids):
+            raise ValueError(f"the {family} perturbation applies to none of tasks "
+                             f"{[int(t) for t in task_ids]}")
+    return specs
+
+
+def _select(rollouts, keep):
+    """The episodes `keep` [B] bool of Rollouts (videos dropped)."""
+    sampler = (None if rollouts.sampler is None
+               else {k: np.asarray(v)[keep] for k, v in rollouts.sampler.items()})
+    return rollouts._replace(
+        task_id=rollouts.task_id[keep], seed=rollouts.seed[keep], success=rollouts.success[keep],
+        diverged=rollouts.diverged[keep], length=rollouts.length[keep],
+        joint_target=rollouts.joint_target[keep], executed=rollouts.executed[keep], videos=(),
+        action=None if rollouts.action is None else rollouts.action[keep], sampler=sampler)
+
+
+def _level(rollouts, family, level, init_states):
+    return {"magnitude": perturb.magnitude(family, level),
+            "summary": metrics.summarize(rollouts),
+            "episodes": metrics.episode_outcomes(rollouts, init_states=init_states)}
+
+
+def evaluate(make_agent, task_ids, episodes: int, specs, split: str = "test", max_steps=None,
+             envs=None, log=None, deterministic: bool = True, init_states: str = "registry",
+             baseline=None) -> dict:
+    """rollout.evaluate at level 0 (or `baseline`, its Rollouts) and at each (family, level) of
+    `specs` -> {"summary", "episodes" (level 0's), "robustness": {family: {"task_ids",
+    "left_out", "levels": {"0".."5": {"magnitude", "summary", "episodes"}}}}}."""
+    task_ids = [int(t) for t in task_ids]
+    envs = envs or rollout_lib.EnvCache()
+    log = log or (lambda *_: None)
+    common = dict(split=split, max_steps=max_steps, envs=envs, log=log,
+                  deterministic=deterministic, init_states=init_states)
+    if baseline is None:
+        baseline = rollout_lib.evaluate(make_agent, task_ids, episodes, **common)
+    out = {"summary": metrics.summarize(baseline),
+           "episodes": metrics.episode_outcomes(baseline, init_states=init_states),
+           "robustness": {}}
+    for family in dict.fromkeys(f for f, _ in specs):
+        ids = [t for t in task_ids if perturb.applies(family, t)]
+        keep = np.isin(baseline.task_id, ids)
+        levels = {"0": _level(_select(baseline, keep), family, 0, init_states)}
+        for f, level in specs:
+            if f != family:
+                continue
+            log(f"[robustness] {family} level {level}: {perturb.magnitude(family, level)}")
+            r = rollout_lib.evaluate(make_agent, ids, episodes, perturbation=(family, level),
+                                     **common)
+            levels[str(level)] = _level(r, family, level, init_states)
+        out["robustness"][family] = {"task_ids": ids,
+                                     "left_out": [t for t in task_ids if t not in ids],
+                                     "levels": levels}
+    return out
+
+
+def _cell(row):
+    return f"{100 * row['success_rate']:.1f} ({row['successes']}/{row['episodes']})"
+
+
+def _magnitude_text(mag):
+    return ", ".join(f"{k} {v:g}" for k, v in mag.items())
+
+
+def markdown(robustness: dict) -> str:
+    """One table: a row per family (and per suite of it), success % (successes / episodes) per
+    level, then the magnitudes of each level."""
+    levels = sorted({int(lv) for fam in robustness.values() for lv in fam["levels"]})
+    head = "| family | " + " | ".join(f"level {lv}" for lv in levels) + " |"
+    lines = ["### Robustness (success %, by perturbation level)", "", head,
+             "|---|" + "---|" * len(levels)]
+    for family, entry in robustness.items():
+        lv = entry["levels"]
+        rows = [(f"**{family}**", lambda s: s["overall"])]
+        rows += [(f"{family} {suite}", lambda s, suite=suite: s["suites"][suite])
+                 for suite in lv["0"]["summary"]["suites"]]
+        for name, pick in rows:
+            cells = [_cell(pick(lv[str(k)]["summary"])) if str(k) in lv else "-" for k in levels]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", "| family | " + " | ".join(f"level {lv}" for lv in levels) + " |",
+              "|---|" + "---|" * len(levels)]
+    for family, entry in robustness.items():
+        cells = [_magnitude_text(perturb.magnitude(family, k)) for k in levels]
+        lines.append(f"| {family} | " + " | ".join(cells) + " |")
+    notes = [f"- {family} leaves out tasks {e['left_out']} (perturb.layout_target)"
+             for family, e in robustness.items() if e["left_out"]]
+    return "\n".join(lines + ([""] + notes if notes else [])) + "\n"
+
+
+def figure(robustness: dict, path: str, title: str = "") -> str:
+    """Success (overall, with its 95% Wilson interval) vs level, a line per family -> PNG."""
+    # Imported here: only the figure needs matplotlib, and it is slow to import.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 4), dpi=120)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for family, entry in robustness.items():
+        levels = sorted(int(k) for k in entry["levels"])
+        rows = [entry["levels"][str(k)]["summary"]["overall"] for k in levels]
+        rate = np.array([r["success_rate"] for r in rows]) * 100
+        ci = np.array([r["ci95"] for r in rows]).T * 100
+        ax.errorbar(levels, rate, yerr=[rate - ci[0], ci[1] - rate], marker="o", capsize=3,
+                    label=family)
+    ax.set_xlabel("perturbation level (0: none)")
+    ax.set_ylabel("success %")
+    ax.set_ylim(-2, 102)
+    ax.set_xticks(range(perturb.LEVELS + 1))
+    ax.grid(alpha=0.3)
+    ax.legend()
+    if title:
+        ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def write(out_dir: str, result: dict) -> dict:
+    """report.write's results.{json,md} (the markdown with the robustness table after level 0's
+    table) and the figure FIGURE beside them -> their paths."""
+    paths = report.write(out_dir, result)
+    with open(paths["markdown"], "a") as f:
+        f.write("\n" + markdown(result["robustness"]))
+    paths["figure"] = figure(result["robustness"], os.path.join(out_dir, FIGURE),
+                             result.get("title", ""))
+    return paths
