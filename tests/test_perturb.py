@@ -299,3 +299,15 @@ def test_eval_py_perturb_end_to_end(tmp_path):
     assert sorted(saved["robustness"]["robot_init"]["levels"]) == ["0", "1"]
     assert saved["robustness"]["robot_init"]["levels"]["1"]["episodes"]["task_id"] == [0]
     assert os.path.getsize(out / "robustness.png") > 0
+
+
+def test_figure_draws_rates_at_the_bounds(tmp_path):
+    # 10/10: Wilson's upper bound rounds below the rate; the bar must not go negative.
+    from freqfm_jax.evaluation import metrics
+
+    def level(k, n):
+        return {"summary": {"overall": {"success_rate": k / n,
+                                        "ci95": list(metrics.wilson_interval(k, n))}}}
+    rob = {"layout": {"levels": {"0": level(10, 10), "1": level(4, 10), "5": level(0, 10)}}}
+    path = robustness.figure(rob, str(tmp_path / "f.png"))
+    assert os.path.getsize(path) > 0

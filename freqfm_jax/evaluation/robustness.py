@@ -130,8 +130,9 @@ def figure(robustness: dict, path: str, title: str = "") -> str:
         rows = [entry["levels"][str(k)]["summary"]["overall"] for k in levels]
         rate = np.array([r["success_rate"] for r in rows]) * 100
         ci = np.array([r["ci95"] for r in rows]).T * 100
-        ax.errorbar(levels, rate, yerr=[rate - ci[0], ci[1] - rate], marker="o", capsize=3,
-                    label=family)
+        # Wilson's bounds can miss 0% or 100% by a rounding error: no negative bar
+        yerr = np.maximum(0.0, [rate - ci[0], ci[1] - rate])
+        ax.errorbar(levels, rate, yerr=yerr, marker="o", capsize=3, label=family)
     ax.set_xlabel("perturbation level (0: none)")
     ax.set_ylabel("success %")
     ax.set_ylim(-2, 102)

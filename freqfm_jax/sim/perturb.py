@@ -15,8 +15,8 @@ Three families, levels 1..LEVELS (level 0 is the unperturbed evaluation):
 The first two change an episode's initial qpos, fixed per (task seed, family, level) and drawn on
 the host (`perturbed_qpos`); the rollout resets to it as a traced array, so a level change runs
 the same compiled programs. A draw is kept only if it is valid (`robot_init_problem`,
-`layout_problem`), else the instance's generator draws again (at most MAX_DRAWS): the same seed
-always gives the same instance. state_noise is a traced function of the agent's step key
+`layout_problem`); else layout turns its direction in 5 degree steps, and the instance's
+generator draws again (at most MAX_DRAWS times): the same seed always gives the same instance. state_noise is a traced function of the agent's step key
 (`noisy_object_state`). Distractor objects are not built: adding bodies recompiles the scene.
 """
 import functools
