@@ -215,16 +215,17 @@ def test_level_zero_is_the_plain_evaluation_and_levels_share_programs(envs, plai
         zero = rollout_lib.evaluate(experts.expert_agent, [0], 2, max_steps=SHORT, envs=envs,
                                     perturbation=(family, 0))
         assert _same_episodes(zero, plain), family
-        programs = (len(runner.executables), len(runner._programs))
+        programs = (len(runner.executables), len(runner._programs),
+                    perturb._initial_qpos_fn("kitchen_table")._cache_size())
         for level in LEVELS:
             r = rollout_lib.evaluate(experts.expert_agent, [0], 2, max_steps=SHORT, envs=envs,
                                      perturbation=(family, level))
-            assert (len(runner.executables), len(runner._programs)) == programs, (family, level)
+            assert (len(runner.executables), len(runner._programs), perturb._initial_qpos_fn(
+                "kitchen_table")._cache_size()) == programs, (family, level)
             if family == "robot_init":
                 assert not np.array_equal(r.joint_target[:, 0], plain.joint_target[:, 0])
             if family == "state_noise":  # the expert reads the simulator: physics untouched
                 assert _same_episodes(r, plain)
-    assert perturb._initial_qpos_fn("kitchen_table")._cache_size() == 1
     with pytest.raises(ValueError, match="does not apply to tasks \\[3\\]"):
         rollout_lib.evaluate(experts.expert_agent, [3], 2, envs=envs, perturbation=("layout", 1))
 
