@@ -312,3 +312,18 @@ def test_figure_draws_rates_at_the_bounds(tmp_path):
     rob = {"layout": {"levels": {"0": level(10, 10), "1": level(4, 10), "5": level(0, 10)}}}
     path = robustness.figure(rob, str(tmp_path / "f.png"))
     assert os.path.getsize(path) > 0
+
+
+@pytest.mark.slow
+def test_perturbations_apply_to_liberos_initial_states_too(envs, plain):
+    from freqfm_jax.sim import libero_states
+    kw = dict(max_steps=SHORT, envs=envs, init_states="libero")
+    zero = rollout_lib.evaluate(experts.expert_agent, [0], 2, **kw)
+    moved = rollout_lib.evaluate(experts.expert_agent, [0], 2, perturbation=("robot_init", 3),
+                                 **kw)
+    assert not np.allclose(moved.joint_target[:, 0], zero.joint_target[:, 0])
+    base = libero_states.episode_qpos([0], 2)  # what evaluate perturbs: LIBERO's states
+    q = perturb.perturbed_qpos("kitchen_table", "robot_init", 3, [0, 0],
+                               tasks.seeds(0, "test", 2), base)
+    arm = perturb.scene_checks("kitchen_table").indices.arm_qpos
+    np.testing.assert_allclose(np.linalg.norm(q[:, arm] - base[:, arm], axis=1), 0.3, atol=1e-5)
