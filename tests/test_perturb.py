@@ -315,7 +315,7 @@ def test_figure_draws_rates_at_the_bounds(tmp_path):
 
 
 @pytest.mark.slow
-def test_perturbations_apply_to_liberos_initial_states_too(envs, plain):
+def test_perturbations_apply_to_liberos_initial_states_too(envs):
     from freqfm_jax.sim import libero_states
     kw = dict(max_steps=SHORT, envs=envs, init_states="libero")
     zero = rollout_lib.evaluate(experts.expert_agent, [0], 2, **kw)
