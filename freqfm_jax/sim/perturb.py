@@ -93,11 +93,11 @@ def instance_rng(seed: int, family: str, level: int) -> np.random.Generator:
 
 
 def layout_target(task_id: int):
-    """The free object the layout family moves in `task_id`: its goal's first object, when that
-    starts on the table; None otherwise (the family leaves the task out)."""
+    """The free object the layout family moves in `task_id`: the object of its goal's first On or
+    In term, when that starts on the table; None otherwise (the family leaves the task out)."""
     task = tasks_lib.get(task_id)
-    kind, *args = task.goal[0]
-    if kind not in ("on", "in"):
+    args = next((args for kind, *args in task.goal if kind in ("on", "in")), None)
+    if args is None:
         return None
     placement = dict(task.layout).get(args[0])
     if placement is None or placement[0] != "table":
