@@ -142,8 +142,8 @@ def test_every_expert_succeeds(expert_rollouts, scene):
 
 
 # The living_room_floor scene's tasks, one seed each, one compiled rollout: LIBERO-Object's
-# experts succeed by step ~70, LIBERO-10's two-item ones by ~210 (their slow can carries; the
-# first demo seeds of tasks 30-32: 207, 148 and 150 steps).
+# experts succeed by step ~70, LIBERO-10's two-item ones by ~200 (two carries, tasks 30 and 32's
+# at TWO_ITEM_CARRY_SPEED; the first demo seeds of tasks 30-32: 198, 167 and 164 steps).
 BASKET_ROLLOUT_STEPS = 230
 
 

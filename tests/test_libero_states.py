@@ -64,9 +64,12 @@ def test_every_registered_task_maps_into_validated_rows():
 def _object_columns(model, scene):
     cols = [a + k for _, n in scenes.FREE_OBJECTS[scene] for a in [_adr(model, f"{n}_free")]
             for k in range(7)]
-    return cols + [_adr(model, j) for j in ("wooden_cabinet_1_top_level",
-                                            "wooden_cabinet_1_middle_level",
-                                            "wooden_cabinet_1_bottom_level", "flat_stove_1_knob")]
+    # the fixtures' joints that LIBERO's states set (the wooden or the white cabinet's drawers,
+    # the knob), those the scene has
+    joints = [f"{cab}_{lv}_level" for cab in ("wooden_cabinet_1", "white_cabinet_1")
+              for lv in scenes.DRAWERS] + ["flat_stove_1_knob"]
+    return cols + [_adr(model, j) for j in joints
+                   if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) >= 0]
 
 
 @pytest.mark.parametrize("task_id", [0, 10, 20])

@@ -194,7 +194,7 @@ def _check_stack_in_basket(m, d, world):
     mujoco.mj_forward(m, d)
     basket = d.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "basket_1")].copy()
     floor_top = basket[2] + 2 * objects.BASKET_BASE_HALF_Z - 0.0005
-    lower_top = floor_top + 2 * objects.GROCERIES["butter"][1][2] - 0.0005
+    lower_top = floor_top + 2 * objects.GROCERIES["butter"][0][2] - 0.0005
     home = np.asarray(robot.HOME_QPOS, np.float32)
     _, rot, _, _ = controller.forward_kinematics(home)
     tcp = np.array([basket[0], basket[1], lower_top + objects.CREAM_CHEESE_HALF[2]], np.float32)

@@ -72,7 +72,8 @@ FREE_OBJECTS = {
     "kitchen_scene4": (("bowl", "akita_black_bowl_1"), ("wine_bottle", "wine_bottle_1")),
 }
 # Items that LIBERO-10's experts stack in the basket, (upper, lower): the only item-item pairs
-# (experts/plans.BASKET_SPOTS; the others go in side by side, apart).
+# (experts/plans.BASKET_SPOTS; the others go in side by side along y, their footprints may
+# overlap).
 ITEM_STACKS = {"living_room_floor": (("cream_cheese_1", "butter_1"),)}
 # Where a scene's objects absent from a task wait (offsets from TABLE_CENTER, unturned, no noise):
 # a row along the table's far edge, over 1 m from the robot's base (the arm reaches 0.86 m), 10 cm

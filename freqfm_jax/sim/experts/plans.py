@@ -7,7 +7,7 @@ import numpy as np
 
 from freqfm_jax.sim import objects, physics, robot, scenes, tasks
 from freqfm_jax.sim.experts.skills import (DONE, MAX_PHASES, PUSH, REACH, Phase, hook_pull,
-                                           pad_tip, pick_place, push)
+                                           pad_tip, pick, pick_place, place, push)
 
 _CAB = scenes.CABINET
 BOWL_GRASP = (0.0, objects.BOWL_HALF - objects.BOWL_WALL, 0.03)  # pinch the +y wall
@@ -160,50 +160,92 @@ OBJECT_DESCENT_SPEED = 0.25
 
 # LIBERO-10's two items in the basket: where the expert releases each, in the order it puts them
 # in, as (dx, dy) from the basket's centre and the item origin's height above the basket's
-# origin. Items collide with each other only where one is stacked (scenes._pairs), so they go
-# side by side along x, where the pads (pinching along y) stay clear of the other item and the
-# open pads clear the walls as in LIBERO-Object: cans 6.4 cm apart, the can and the cream
-# cheese's 6 cm box 6.4 cm apart, each 4 mm or more inside the walls at +-0.3 rad of yaw. The
-# 10 cm butter leaves no room beside it, so it goes first to the centre and the cream cheese onto
-# it, released OBJECT_RELEASE_DZ above its top (docs/decisions.md, "LIBERO-10").
+# origin. The basket is 11.74 x 12.96 cm inside (objects.BASKET_HALF less its 2 cm walls: half
+# 5.87 x 6.48 cm). Items collide with each other only where one is stacked (scenes._pairs); the
+# pads collide with them. A pad is 2.6 cm wide (robot.PAD_HALF, +-1.3 cm across the pinch axis) and
+# the open pads span +-4.8 cm along it, so a hand pinching along the basket's x (hand yaw
+# BASKET_HAND_YAW) leaves its item +-1.07 cm of play in x, one pinching along y +-1.68 cm in y.
+# Side by side along x (the pinch along y) two 6.24 cm cans fit the walls only within
+# |dx| <= 2.75 cm, while the second can's pads (+-1.3 cm of its centre in x) clear the first only
+# 4.42 cm apart or more: 1.1 cm to share among both walls, the pads and the +-3 mm waypoint noise,
+# and a can turned by +-0.3 rad (its half width 3.9 cm) leaves no spacing at all. So the items go
+# along y, the longer inner side, the hand turned to pinch along x, and are turned to yaw 0 in the
+# carry (place at the fixed hand yaw, not the grasp's): the cans at dy = +-2.7 cm, each 6.6 mm
+# inside the y walls, the second can's pads (+-1.3 cm in y of its centre) 9.8 mm clear of the
+# first can (their footprints overlap by 8.4 mm, which the items' missing contact allows), the open
+# pads 1.07 cm inside the x walls. Both places share one noise group, so the noise moves both items
+# alike and leaves the spacing. The alphabet soup and the cream cheese (pinched across its 6 cm x
+# side: 4 cm along y) at dy = +2.5 / -3.1 cm: 4.8 mm apart, the soup 8.6 mm inside its wall, the
+# cheese 1.38 cm inside its wall, its pads 1.18 cm clear of the soup. The 7.62 x 3.95 cm butter
+# and the cheese do not fit side by side: along x the walls allow the butter |dx| <= 2.06 cm and
+# the cheese <= 2.87 cm, 4.93 cm together, but the cheese's pads clear the butter only 5.11 cm
+# apart (and pinched along y they are 0.25 mm outside the butter's 3.95 cm side); along y the
+# pinching pads would stand between the two, and the butter (7.62 cm long) cannot be pinched
+# along x. So the butter goes first to the centre and the cream cheese onto it, released
+# OBJECT_RELEASE_DZ above its top (scenes.ITEM_STACKS; docs/decisions.md, "LIBERO-10").
 BASKET_CENTRE = (0.0, 0.0, OBJECT_RELEASE_DZ)
+BASKET_HAND_YAW = np.pi / 2
+# After releasing one of two items the hand rises straight to this TCP height before it leaves
+# for the next: the pads' lower edge (1.1 cm under the TCP) then 3.75 cm over the basket's
+# 14.15 cm walls. place's usual 8 cm rise left the pads 0.9-3.1 cm under the wall tops, and the
+# reach to the second item swept the basket 20-50 cm across the table or tipped it (every
+# failure of 6 demo seeds of tasks 30 / 31 / 32: 4 / 4 / 5, CPU, 2026-12-24).
+BASKET_LEAVE_Z = physics.TABLE_HEIGHT + 0.19
+# The side-by-side (turned) items are carried at this speed (action units, 1.5 cm per step;
+# place's default 0.6, which task 31's stack keeps: 16/16 there, 15/16 at 0.3). At 0.6 the carry
+# from the items' -y side overshot the spot by 1.5-3 cm in y while the item was lowered, landing
+# the first on the +y wall (it tipped over) or the second's pads on the first. Tasks 30 / 32 went
+# 15/16 / 14/16 -> 15/16 / 15/16 (CPU, demo seeds, 2026-12-24); the failures left are a pad
+# landing on the alphabet soup's top in the turned hand's descent.
+TWO_ITEM_CARRY_SPEED = 0.3
 # Items beyond this table x (m) are grasped with the hand pitched, as the far Spatial bowl
 # (FAR_BOWL_X): LIBERO-10's cream cheese at x = 0.10 is near the vertical hand's reach limit.
 FAR_ITEM_X = 0.08
 FAR_ITEM_PITCH = FAR_BOWL_PITCH
+# (item, release offset, turned: pinched along x and placed at BASKET_HAND_YAW).
 BASKET_SPOTS = {
-    ("alphabet_soup_1", "tomato_sauce_1"): (("alphabet_soup_1", (0.032, 0.0, OBJECT_RELEASE_DZ)),
-                                           ("tomato_sauce_1", (-0.032, 0.0, OBJECT_RELEASE_DZ))),
+    ("alphabet_soup_1", "tomato_sauce_1"): (
+        ("alphabet_soup_1", (0.0, 0.027, OBJECT_RELEASE_DZ), True),
+        ("tomato_sauce_1", (0.0, -0.027, OBJECT_RELEASE_DZ), True)),
     ("cream_cheese_1", "butter_1"): (
-        ("butter_1", BASKET_CENTRE),
-        ("cream_cheese_1", (0.0, 0.0, OBJECT_RELEASE_DZ + 2 * objects.GROCERIES["butter"][0][2]))),
+        ("butter_1", BASKET_CENTRE, False),
+        ("cream_cheese_1", (0.0, 0.0, OBJECT_RELEASE_DZ + 2 * objects.GROCERIES["butter"][0][2]),
+         False)),
     ("alphabet_soup_1", "cream_cheese_1"): (
-        ("alphabet_soup_1", (0.034, 0.0, OBJECT_RELEASE_DZ)),
-        ("cream_cheese_1", (-0.030, 0.0, OBJECT_RELEASE_DZ))),
+        ("alphabet_soup_1", (0.0, 0.025, OBJECT_RELEASE_DZ), True),
+        ("cream_cheese_1", (0.0, -0.031, OBJECT_RELEASE_DZ), True)),
 }
 
 
-def _basket_item(item, release, start_x):
+def _basket_item(item, release, start_x, turned=False, leave_z=None):
     """Pick grocery `item` from the table point x = `start_x` and release it at `release` (dx,
-    dy, dz) from the basket's origin."""
+    dy, dz) from the basket's origin; `turned`: pinched across its x side and released at the
+    world yaw BASKET_HAND_YAW - pi / 2 = 0 (BASKET_SPOTS), else across its y side, at its own yaw;
+    `leave_z`: place's."""
     kind = item[:-len("_1")]
     # the cream cheese is LIBERO-Goal's box
     size = objects.GROCERIES[kind][0] if kind in objects.GROCERIES else objects.CREAM_CHEESE_HALF
     grasp_z = max(min(size[2], CARTON_GRASP_Z), PAD_LOW_Z)
     approach = max(0.08, 2 * size[2] - grasp_z + OBJECT_APPROACH_CLEARANCE)
-    # Every item is a box, pinched across its y side, the hand turned with it.
-    return pick_place(f"body:{item}", (0.0, 0.0, grasp_z), "body:basket_1", release,
-                      OBJECT_CARRY_Z, pitch=FAR_ITEM_PITCH if start_x > FAR_ITEM_X else 0.0,
-                      align=True, approach=approach, approach_tol=OBJECT_APPROACH_TOL,
-                      descent_speed=OBJECT_DESCENT_SPEED)
+    pitch = FAR_ITEM_PITCH if start_x > FAR_ITEM_X else 0.0
+    yaw = BASKET_HAND_YAW if turned else 0.0
+    # Every item is a box, the hand turned with it.
+    return (pick(f"body:{item}", (0.0, 0.0, grasp_z), lift_z=OBJECT_CARRY_Z, pitch=pitch,
+                 align=True, approach=approach, approach_tol=OBJECT_APPROACH_TOL,
+                 descent_speed=OBJECT_DESCENT_SPEED, yaw=yaw)
+            + place(f"body:{item}", "body:basket_1", release, OBJECT_CARRY_Z, pitch=pitch,
+                    align=not turned, yaw=yaw, leave_z=leave_z,
+                    carry_speed=TWO_ITEM_CARRY_SPEED if turned else 0.6))
 
 
 def _basket_phases(task):
     """LIBERO-Object's one item, or LIBERO-10's two one after the other (BASKET_SPOTS)."""
     items = tuple(term[1] for term in task.goal)
-    spots = BASKET_SPOTS[items] if len(items) > 1 else ((items[0], BASKET_CENTRE),)
+    spots = BASKET_SPOTS[items] if len(items) > 1 else ((items[0], BASKET_CENTRE, False),)
     layout = dict(task.layout)
-    return [ph for item, release in spots for ph in _basket_item(item, release, layout[item][1])]
+    leave_z = BASKET_LEAVE_Z if len(items) > 1 else None
+    return [ph for item, release, turned in spots
+            for ph in _basket_item(item, release, layout[item][1], turned, leave_z)]
 
 
 # Put the bowl in an open drawer and close it (LIBERO-10's bottom drawer): the bowl's origin is

@@ -55,17 +55,19 @@ class Phase:
 
 # --- skills (phase lists) ------------------------------------------------------------------
 def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5, held=None,
-         pitch=0.0, align=False, approach_tol=0.015, descent_speed=0.35):
+         pitch=0.0, align=False, approach_tol=0.015, descent_speed=0.35, yaw=0.0):
     """Reach above `obj` + grasp_offset, descend, close; optional lift (object origin to lift_z).
 
     `held`: the body that is carried (default `obj`); `obj` may then be a part of it (a geom) that
     the approach and the grasp aim at. `pitch`: the hand's pitch in every phase (Phase.pitch).
     `align`: the hand turns with the held body's yaw and grasp_offset is in its frame (YAW_OBJECT),
     and keeps the grasp's yaw while lifting (YAW_GRASP). `approach_tol`: how close to the point
-    above the grasp the hand gets before it descends, and `descent_speed` how fast."""
+    above the grasp the hand gets before it descends, and `descent_speed` how fast. `yaw`: the
+    phases' hand yaw (Phase.yaw; with `align`, added to the object's: pi / 2 pinches a box across
+    its x side)."""
     held = held or obj
     gx, gy, gz = grasp_offset
-    yaw = {"held": held, "align": YAW_OBJECT if align else YAW_FIXED}
+    yaw = {"held": held, "align": YAW_OBJECT if align else YAW_FIXED, "yaw": yaw}
     out = [Phase(REACH, obj, offset=(gx, gy, gz + approach), pitch=pitch, speed=0.8,
                  tol=approach_tol, group=group, **yaw),
            Phase(REACH, obj, offset=(gx, gy, gz), pitch=pitch, speed=descent_speed, tol=0.005,
@@ -74,23 +76,28 @@ def pick(obj, grasp_offset, group=1, approach=0.08, lift_z=None, lift_speed=0.5,
                  hold=7, group=group, **yaw)]
     if lift_z is not None:
         out.append(Phase(CARRY, held, "world", (False, False, True), (0.0, 0.0, lift_z), grip=1.0,
-                         pitch=pitch, speed=lift_speed, tol=0.015, held=held,
+                         pitch=pitch, speed=lift_speed, tol=0.015, held=held, yaw=yaw["yaw"],
                          align=YAW_GRASP if align else YAW_FIXED))
     return out
 
 
 def place(obj, dest, offset, carry_z, group=2, release_hold=5, carry_speed=0.6, pitch=0.0,
-          align=False):
+          align=False, yaw=0.0, leave_z=None):
     """Carry the held `obj` above dest + offset (origin at carry_z), lower it there, release.
-    `align`: keep the grasp's hand yaw throughout (pick(align=True))."""
+    `align`: keep the grasp's hand yaw throughout (pick(align=True)), plus `yaw`; without it the
+    hand turns to the world yaw `yaw` (turning the held object with it). The hand then rises 8
+    cm, or straight up to the world height `leave_z` (TCP)."""
     dx, dy, dz = offset
-    hand = {"pitch": pitch, "align": YAW_GRASP if align else YAW_FIXED}
+    hand = {"pitch": pitch, "align": YAW_GRASP if align else YAW_FIXED, "yaw": yaw}
     return [Phase(CARRY, dest, "world", (False, False, True), (dx, dy, carry_z), grip=1.0,
                   speed=carry_speed, tol=0.012, group=group, held=obj, **hand),
             Phase(CARRY, dest, offset=(dx, dy, dz), grip=1.0, speed=0.3, tol=0.006,
                   timeout=40, group=group, held=obj, **hand),
             Phase(RELEASE, grip=-1.0, tol=1.0, hold=release_hold, **hand),
-            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), speed=0.5, tol=0.02, **hand)]
+            Phase(REACH, "entry", offset=(0.0, 0.0, 0.08), speed=0.5, tol=0.02, **hand)
+            if leave_z is None else
+            Phase(REACH, "entry", "world", (False, False, True), (0.0, 0.0, leave_z), speed=0.5,
+                  tol=0.02, **hand)]
 
 
 def pick_place(obj, grasp_offset, dest, offset, carry_z, carry_speed=0.6, lift_speed=0.5,
