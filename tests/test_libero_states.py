@@ -64,8 +64,10 @@ def test_every_registered_task_maps_into_validated_rows():
 def _object_columns(model, scene):
     cols = [a + k for _, n in scenes.FREE_OBJECTS[scene] for a in [_adr(model, f"{n}_free")]
             for k in range(7)]
-    cab = scenes.cabinet(scene) or "wooden_cabinet_1"
-    joints = [f"{cab}_{level}_level" for level in ("top", "middle", "bottom")] + ["flat_stove_1_knob"]
+    # the fixtures' joints that LIBERO's states set (the wooden or the white cabinet's drawers,
+    # the knob), those the scene has
+    joints = [f"{cab}_{lv}_level" for cab in ("wooden_cabinet_1", "white_cabinet_1")
+              for lv in scenes.DRAWERS] + ["flat_stove_1_knob"]
     return cols + [_adr(model, j) for j in joints
                    if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j) >= 0]
 
