@@ -318,7 +318,7 @@ def test_chunk_agent_sums_its_sampler_diagnostics_over_the_chunks_it_executes():
 def test_bad_selections_fail_before_compiling(tmp_path):
     missing = str(tmp_path / "nothing")
     with pytest.raises(ValueError, match="unknown suite"):
-        pipeline.run(missing, suites=["long"])
+        pipeline.run(missing, suites=["libero_10"])
     with pytest.raises(ValueError, match="unknown task"):
         pipeline.run(missing, tasks=["pick_up_the_moon"])
     with pytest.raises(ValueError, match="task_id"):
@@ -338,7 +338,7 @@ def test_bad_selections_fail_before_compiling(tmp_path):
     with pytest.raises(ValueError, match="export bundle"):
         pipeline.run(missing, tasks=["0"], episodes=1)
     cfg = debug.get_config()
-    cfg.eval.suites = ("long",)
+    cfg.eval.suites = ("libero_10",)
     from freqfm_jax import config as config_lib
     with pytest.raises(ValueError, match="eval.suites"):
         config_lib.validate(cfg)
