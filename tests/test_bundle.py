@@ -18,9 +18,8 @@ from freqfm_jax.model import ActionExpert, ModelConfig
 from freqfm_jax.model.tokenizer import Tokenizer
 
 
-@pytest.fixture(scope="module")
-def parts():
-    """A debug model's state, its config as JSON and statistics of random chunks."""
+def debug_parts():
+    """An untrained debug model's state, its config as JSON and statistics of random chunks."""
     cfg = debug.get_config()
     model = ActionExpert(ModelConfig.from_config(cfg, Tokenizer.load().vocab_size),
                          rngs=nnx.Rngs(params=3))
@@ -31,6 +30,11 @@ def parts():
     stats = spectrum.compute_stats(iter(batches), embodiment.SMOOTH_DIMS, cfg.data.normalization,
                                    cfg.data.horizon)
     return json.loads(cfg.to_json()), state, stats
+
+
+@pytest.fixture(scope="module")
+def parts():
+    return debug_parts()
 
 
 def assert_same_tree(a, b):

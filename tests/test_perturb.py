@@ -271,23 +271,11 @@ def test_eval_py_bad_perturbations_are_one_line(tmp_path):
 @pytest.mark.slow
 def test_eval_py_perturb_end_to_end(tmp_path):
     # An untrained debug bundle (tests/test_bundle.py's) on task 0: level 0 and robot_init 1.
-    from flax import nnx
+    from freqfm_jax import bundle
+    from tests.test_bundle import debug_parts
 
-    from configs import debug
-    from freqfm_jax import bundle, spectrum
-    from freqfm_jax.model import ActionExpert, ModelConfig
-    from freqfm_jax.model.tokenizer import Tokenizer
-
-    cfg = debug.get_config()
-    model = ActionExpert(ModelConfig.from_config(cfg, Tokenizer.load().vocab_size),
-                         rngs=nnx.Rngs(params=3))
-    _, state = nnx.split(model)
-    rng = np.random.default_rng(0)
-    batches = [{"actions": rng.normal(size=(16, cfg.data.horizon, embodiment.ACTION_DIM)),
-                "state": rng.normal(size=(16, embodiment.STATE_DIM))} for _ in range(2)]
-    stats = spectrum.compute_stats(iter(batches), embodiment.SMOOTH_DIMS, cfg.data.normalization,
-                                   cfg.data.horizon)
-    written = bundle.write(tmp_path / "export", state, json.loads(cfg.to_json()), stats)
+    config, state, stats = debug_parts()
+    written = bundle.write(tmp_path / "export", state, config, stats)
     out = tmp_path / "eval"
     proc = subprocess.run([sys.executable, "eval.py", "--checkpoint", written, "--tasks", "0",
                            "--episodes", "1", "--max_steps", "5", "--perturb", "robot_init:1",
