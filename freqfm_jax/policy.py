@@ -212,3 +212,39 @@ def _check_settings(cfg, stats: spectrum.DatasetStats) -> None:
     if cfg.data.horizon != stats.horizon:
         raise ValueError(f"field 'data.horizon': {cfg.data.horizon}, but the statistics "
                          f"({bundle.STATS_FILE}) are of chunks of H = {stats.horizon}")
+
+
+class StepPolicy:
+    """One action per call for per-step control loops (LeRobot's `select_action`): samples a
+    chunk, plays its first `replan_every` actions from a queue, then samples afresh.
+
+        stepper = StepPolicy(policy, replan_every=5, seed=0)
+        stepper.reset()                      # at each episode's start
+        action = stepper.select_action(obs)  # [7] (one unbatched observation)
+
+    Request i draws with fold_in(key(seed), i), so a run is reproducible given the seed and the
+    call order; reset() empties the queue but keeps the counter (episodes draw fresh noise).
+    """
+
+    def __init__(self, policy, replan_every: int, seed: int = 0, **sample_kwargs):
+        horizon = policy.stats.horizon
+        if not 1 <= replan_every <= horizon:
+            raise ValueError(f"replan_every must be in [1, {horizon}] (the chunk length), got "
+                             f"{replan_every}")
+        self.policy, self.replan_every, self.sample_kwargs = policy, replan_every, sample_kwargs
+        self.key, self.requests = jax.random.key(seed), 0
+        self.queue: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        self.queue = []
+
+    def select_action(self, observation) -> np.ndarray:
+        if not self.queue:
+            rng = jax.random.fold_in(self.key, self.requests)
+            self.requests += 1
+            chunk = np.asarray(self.policy.sample(observation, rng, **self.sample_kwargs))
+            if chunk.shape[0] != 1:
+                raise ValueError(f"select_action takes one observation, got a batch of "
+                                 f"{chunk.shape[0]}")
+            self.queue = list(chunk[0, :self.replan_every].astype(np.float32))
+        return self.queue.pop(0)
