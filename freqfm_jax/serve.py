@@ -87,9 +87,10 @@ def _require(obs: dict, *names):
     return value
 
 
-def to_policy_input(obs, mode: str) -> dict:
+def to_policy_input(obs, mode: str, image_size: int | None = None) -> dict:
     """A request's observation dict (ours or openpi's LIBERO keys) -> policy.sample's input for
-    a bundle of observation mode `mode`; a missing field raises ValueError naming it."""
+    a bundle of observation mode `mode` (pixel modes: of `image_size` images); a missing field,
+    or images of another size, raises ValueError naming it."""
     if not isinstance(obs, dict):
         raise ValueError(f"a request must be an observation dict, got {type(obs).__name__}")
     out = {}
@@ -110,6 +111,12 @@ def to_policy_input(obs, mode: str) -> dict:
             views = [_require(obs, "observation/image"), _require(obs, "observation/wrist_image")]
             images = np.stack([np.asarray(v) for v in views], axis=-4)
         out["images"] = np.asarray(images, np.uint8)
+        size = (image_size, image_size, 3)
+        if image_size is not None and out["images"].shape[-3:] != size:
+            # no resizing here: the bundle was trained on its renderer's images of one size
+            raise ValueError(f"observation images (images, or observation/image and "
+                             f"observation/wrist_image) must be uint8 {list(size)} per camera, "
+                             f"got {list(out['images'].shape)}")
     return out
 
 
@@ -130,7 +137,7 @@ class PolicyServer:
             "seed": seed}
 
     def infer(self, obs) -> dict:
-        inputs = to_policy_input(obs, self.mode)
+        inputs = to_policy_input(obs, self.mode, self.metadata["image_size"])
         with self._lock:
             rng = jax.random.fold_in(self.key, self.requests)
             self.requests += 1

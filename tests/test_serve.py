@@ -1,5 +1,6 @@
 """The policy server (freqfm_jax/serve.py) driven by openpi's own client, and the per-step
 wrapper (policy.StepPolicy)."""
+import json
 import threading
 import time
 import types
@@ -134,6 +135,35 @@ def test_openpi_keys_map_to_the_policy_input():
         serve.to_policy_input({k: v for k, v in obs.items() if "wrist" not in k}, "pixels")
     with pytest.raises(ValueError, match="object_state"):
         serve.to_policy_input(obs, "pixels+state")
+    with pytest.raises(ValueError, match=r"uint8 \[64, 64, 3\]"):
+        serve.to_policy_input(obs, "pixels", image_size=64)
+
+
+def test_a_pixel_bundle_answers_openpi_libero_keys(tmp_path):
+    from configs import debug
+    from flax import nnx
+
+    from freqfm_jax import spectrum
+    from freqfm_jax.model import ActionExpert, ModelConfig
+    from freqfm_jax.model.tokenizer import Tokenizer
+
+    cfg = debug.get_config()
+    cfg.model.observation = "pixels"
+    model = ActionExpert(ModelConfig.from_config(cfg, Tokenizer.load().vocab_size),
+                         rngs=nnx.Rngs(params=3))
+    rng = np.random.default_rng(0)
+    batches = [{"actions": rng.normal(size=(16, cfg.data.horizon, embodiment.ACTION_DIM)),
+                "state": rng.normal(size=(16, embodiment.STATE_DIM))}]
+    stats = spectrum.compute_stats(iter(batches), embodiment.SMOOTH_DIMS, cfg.data.normalization,
+                                   cfg.data.horizon)
+    written = bundle.write(tmp_path / "export", nnx.split(model)[1],
+                           json.loads(cfg.to_json()), stats)
+    server = serve.PolicyServer(policy_lib.load(written))
+    assert server.metadata["image_size"] == 32 and server.metadata["observation_mode"] == "pixels"
+    image = rng.integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    actions = server.infer({"prompt": "open the drawer", "observation/state": np.zeros(8),
+                            "observation/image": image, "observation/wrist_image": image})
+    assert actions["actions"].shape == (10, 7) and np.isfinite(actions["actions"]).all()
 
 
 class _CountingPolicy:
