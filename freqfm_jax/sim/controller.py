@@ -92,6 +92,15 @@ def mat_to_axis_angle(mat):
     return quat_to_axis_angle(mat_to_quat(mat))
 
 
+def quat_mul(a, b, xp=jnp):
+    """Hamilton product of wxyz quaternions [..., 4], broadcast over leading axes; xp=np keeps
+    host float64 arrays in numpy (sim/libero_states.py)."""
+    (aw, ax, ay, az), (bw, bx, by, bz) = (xp.moveaxis(a, -1, 0), xp.moveaxis(b, -1, 0))
+    return xp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw],
+                    axis=-1)
+
+
 # --- kinematics ---------------------------------------------------------------------------------
 _DH_POS, _DH_ROT = robot.dh_link_offsets()
 

@@ -107,19 +107,11 @@ def check_episodes(init_states, episodes: int) -> None:
                          f"episodes per task must be in [1, {NUM_INIT_STATES}], got {episodes}")
 
 
-def _quat_mul(a, b):
-    """Hamilton product of (w, x, y, z) quaternions, broadcast over leading axes."""
-    (aw, ax, ay, az), (bw, bx, by, bz) = np.moveaxis(a, -1, 0), np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw],
-                    axis=-1)
-
-
 def mesh_yaw(quat, category):
     """[N] rad in [-pi, pi): the turns about world z that take `category`'s MESH_QUAT to LIBERO's
     quaternions `quat` [N, 4], or None if some is not such a turn (a tilted start)."""
-    w, x, y, z = np.moveaxis(_quat_mul(quat, np.multiply(MESH_QUAT[category], (1, -1, -1, -1))),
-                             -1, 0)
+    inverse = np.multiply(MESH_QUAT[category], (1, -1, -1, -1))
+    w, x, y, z = np.moveaxis(controller.quat_mul(quat, inverse, xp=np), -1, 0)
     if max(np.abs(x).max(), np.abs(y).max()) > _TILT_TOL:
         return None
     return np.remainder(2 * np.arctan2(z, w) + math.pi, 2 * math.pi) - math.pi

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 
 from freqfm_jax import embodiment
-from freqfm_jax.sim import layouts, physics, robot, scenes, world
+from freqfm_jax.sim import controller, layouts, physics, robot, scenes, world
 from freqfm_jax.sim import tasks as tasks_lib
 
 FAMILIES = ("robot_init", "layout", "state_noise")
@@ -296,12 +296,6 @@ def _rotvec_quat(v):
     return jnp.concatenate([jnp.cos(angle / 2), scale * v], axis=-1)
 
 
-def _quat_mul(a, b):
-    aw, av, bw, bv = a[..., :1], a[..., 1:], b[..., :1], b[..., 1:]
-    return jnp.concatenate([aw * bw - jnp.sum(av * bv, -1, keepdims=True),
-                            aw * bv + bw * av + jnp.cross(av, bv)], axis=-1)
-
-
 def noisy_object_state(object_state, key, pos_std, rot_std):
     """object_state [MAX_OBJECTS, OBJECT_FEATURES] (one episode's) with Gaussian noise on the
     present rows' positions (std pos_std) and orientations (turned in the world frame by a
@@ -312,7 +306,7 @@ def noisy_object_state(object_state, key, pos_std, rot_std):
     present = object_state[:, embodiment.OBJECT_PRESENT_COLUMN:][:, :1] > 0
     pos = object_state[:, :3] + pos_std * jax.random.normal(k_pos, (rows, 3), object_state.dtype)
     turn = _rotvec_quat(rot_std * jax.random.normal(k_rot, (rows, 3), object_state.dtype))
-    quat = _quat_mul(turn, object_state[:, 3:7])
+    quat = controller.quat_mul(turn, object_state[:, 3:7])
     noisy = object_state.at[:, :3].set(pos).at[:, 3:7].set(quat)
     return jnp.where(present, noisy, object_state)
 
