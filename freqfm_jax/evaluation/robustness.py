@@ -33,17 +33,6 @@ def check(spec: str, task_ids) -> list:
     return specs
 
 
-def _select(rollouts, keep):
-    """The episodes `keep` [B] bool of Rollouts (videos dropped)."""
-    sampler = (None if rollouts.sampler is None
-               else {k: np.asarray(v)[keep] for k, v in rollouts.sampler.items()})
-    return rollouts._replace(
-        task_id=rollouts.task_id[keep], seed=rollouts.seed[keep], success=rollouts.success[keep],
-        diverged=rollouts.diverged[keep], length=rollouts.length[keep],
-        joint_target=rollouts.joint_target[keep], executed=rollouts.executed[keep], videos=(),
-        action=None if rollouts.action is None else rollouts.action[keep], sampler=sampler)
-
-
 def _level(rollouts, family, level, init_states):
     return {"magnitude": perturb.magnitude(family, level),
             "summary": metrics.summarize(rollouts),
@@ -69,7 +58,7 @@ def evaluate(make_agent, task_ids, episodes: int, specs, split: str = "test", ma
     for family in dict.fromkeys(f for f, _ in specs):
         ids = [t for t in task_ids if perturb.applies(family, t)]
         keep = np.isin(baseline.task_id, ids)
-        levels = {"0": _level(_select(baseline, keep), family, 0, init_states)}
+        levels = {"0": _level(rollout_lib.select(baseline, keep), family, 0, init_states)}
         for f, level in specs:
             if f != family:
                 continue

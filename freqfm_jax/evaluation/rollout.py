@@ -286,6 +286,17 @@ def concatenate(parts) -> Rollouts:
         sum((p.videos for p in parts), ()), actions, sampler)
 
 
+def select(rollouts: Rollouts, keep) -> Rollouts:
+    """The episodes `keep` [B] bool of `rollouts` (videos dropped: they index the whole batch)."""
+    sampler = (None if rollouts.sampler is None
+               else {k: np.asarray(v)[keep] for k, v in rollouts.sampler.items()})
+    return rollouts._replace(
+        task_id=rollouts.task_id[keep], seed=rollouts.seed[keep], success=rollouts.success[keep],
+        diverged=rollouts.diverged[keep], length=rollouts.length[keep],
+        joint_target=rollouts.joint_target[keep], executed=rollouts.executed[keep], videos=(),
+        action=None if rollouts.action is None else rollouts.action[keep], sampler=sampler)
+
+
 def default_scene_workers(num_scenes: int) -> int:
     """Scenes evaluated at once: all of them on an accelerator, where each scene's compile (most
     of an evaluation's wall time, CPU-bound) overlaps the others' compiles and rollouts; one on
