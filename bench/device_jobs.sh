@@ -69,6 +69,17 @@ opt_args() { # FLAG SETTING -> args=(FLAG o1 FLAG o2 ...): a setting's options j
   done
 }
 for job in $JOBS; do case $job in
+main) # the main command end to end (dataset, training, test evaluation of every task) in
+  # /tmp/fq/main; a later call on the same warm machine resumes it where the last one stopped
+  resume=(); compgen -G "/tmp/fq/main/checkpoints/[0-9]*" >/dev/null && resume=(--config.resume=True)
+  TAILN=40 run main 600 python -c "import sys, runpy; sys.path.insert(0, '.'); \
+import bench.jax_compat; sys.argv = ['train.py'] + sys.argv[1:]; \
+runpy.run_path('train.py', run_name='__main__')" --config configs/libero.py \
+    --config.train.workdir=/tmp/fq/main --config.data.dir=/tmp/fq/data "${resume[@]}"
+  mkdir -p "$OUT/main"
+  (cd /tmp/fq/main && find . -maxdepth 2 \( -name '*.json' -o -name '*.jsonl' -o -name '*.md' \
+    -o -name '*.png' -o -name '*.csv' \) -not -path './checkpoints/*' | tar -cf - -T -) | tar -C "$OUT/main" -xf -
+  find /tmp/fq/data \( -name expert_success.json -o -name quality.json \) -exec cp {} "$OUT/main/" \; ;;
 paper) paper /tmp/fq/paper ;;
 paper_sweep) paper /tmp/fq/paper_sweep --sweep ;;
 study) # the study of record on the human-like dataset (results/study_h100/README.md): the
