@@ -71,7 +71,7 @@ opt_args() { # FLAG SETTING -> args=(FLAG o1 FLAG o2 ...): a setting's options j
 for job in $JOBS; do case $job in
 main) # the main command end to end (dataset, training, test evaluation of every task) in
   # /tmp/fq/main; a later call on the same warm machine resumes it where the last one stopped
-  resume=(); compgen -G "/tmp/fq/main/checkpoints/[0-9]*" >/dev/null && resume=(--config.resume=True)
+  resume=(); ls /tmp/fq/main/checkpoints 2>/dev/null | grep -qx "[0-9]*" && resume=(--config.resume=True)
   TAILN=40 run main 600 python -c "import sys, runpy; sys.path.insert(0, '.'); \
 import bench.jax_compat; sys.argv = ['train.py'] + sys.argv[1:]; \
 runpy.run_path('train.py', run_name='__main__')" --config configs/libero.py \
