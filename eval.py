@@ -9,6 +9,8 @@ writes results.json / results.md (+ videos/*.gif) to --out. Protocol: freqfm_jax
 --perturb adds the robustness families' levels (freqfm_jax/sim/perturb.py) after the plain
 evaluation (level 0), and robustness.png beside the results. The image families (camera, light,
 background, sensor_noise) need a pixel policy; `all` on a state policy runs the state families.
+distractors perturbs only the tasks that park objects (LIBERO-Object's, LIBERO-10's basket and
+living-room table tasks); `all` leaves it out where none of the tasks does.
 """
 import os
 import sys
@@ -40,6 +42,7 @@ _INIT_STATES = flags.DEFINE_enum(
     "layouts of --split, or LIBERO's own 50 per task (sim/libero_states.py; --episodes <= 50)")
 _PERTURB = flags.DEFINE_string(
     "perturb", None, "robustness perturbations FAMILY[:LEVEL]: FAMILY robot_init, layout, "
+    "distractors (tasks that park objects: up to LEVEL of them put on the table), "
     "state_noise, language, camera, light, background, sensor_noise (the last four: pixel "
     "policies) or all; LEVEL 1-5 (default: every level)")
 _DETERMINISTIC = flags.DEFINE_bool(
@@ -78,7 +81,8 @@ def main(argv):
     print(report.markdown(result["summary"], result["title"]))
     if "robustness" in result:
         from freqfm_jax.evaluation import robustness
-        print(robustness.markdown(result["robustness"], result.get("families_left_out", ())))
+        print(robustness.markdown(result["robustness"], result.get("families_left_out", ()),
+                                  result.get("families_inapplicable", ())))
     if "paths" in result:
         print(f"wrote {result['paths']}")
 

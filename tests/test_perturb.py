@@ -211,7 +211,9 @@ def _same_episodes(a, b):
 @pytest.mark.slow
 def test_level_zero_is_the_plain_evaluation_and_levels_share_programs(envs, plain):
     runner = envs.runner("kitchen_table")
-    for family in perturb.STATE_FAMILIES:  # the image families: tests/test_image_perturb.py
+    # the image families: tests/test_image_perturb.py; distractors (task 0 parks nothing):
+    # tests/test_perturb.py's distractor tests
+    for family in [f for f in perturb.STATE_FAMILIES if perturb.applies(f, 0)]:
         zero = rollout_lib.evaluate(experts.expert_agent, [0], 2, max_steps=SHORT, envs=envs,
                                     perturbation=(family, 0))
         assert _same_episodes(zero, plain), family
@@ -315,3 +317,140 @@ def test_perturbations_apply_to_liberos_initial_states_too(envs):
                                tasks.seeds(0, "test", 2), base)
     arm = perturb.scene_checks("kitchen_table").indices.arm_qpos
     np.testing.assert_allclose(np.linalg.norm(q[:, arm] - base[:, arm], axis=1), 0.3, atol=1e-5)
+
+
+# --- distractors ---------------------------------------------------------------------------
+DISTRACTOR_TASKS = (20, 32, 36)  # LIBERO-Object (4 parked), LIBERO-10 basket (6), mugs (2)
+
+
+def _moved_objects(scene, q, base):
+    """[B] the names of the free objects whose qpos differs from base's, in scene order."""
+    s = perturb.scene_checks(scene)
+    return [tuple(n for n, a in s.free_qpos.items() if not np.array_equal(row[a:a + 7], b[a:a + 7]))
+            for row, b in zip(q, base)]
+
+
+def test_distractors_apply_to_the_tasks_that_park_objects():
+    applied = [t.id for t in tasks.TASKS if perturb.applies("distractors", t.id)]
+    assert applied == [t.id for t in tasks.TASKS if any(p == ("park",) for _, p in t.layout)]
+    assert applied == list(range(20, 33)) + [35, 36]
+    assert [len(perturb.parked_objects(t)) for t in (20, 30, 32, 35, 36)] == [4, 3, 6, 1, 2]
+    scene, tids, seeds, base = _episodes(0, 1)
+    with pytest.raises(ValueError, match="does not apply to task 0"):
+        perturb.perturbed_qpos(scene, "distractors", 1, tids, seeds, base)
+    with pytest.raises(ValueError, match="parks no objects"):
+        from freqfm_jax.sim import env as env_lib
+        env_lib.Env(scene).reset_to(base[0], 0, np.ones(embodiment.MAX_OBJECTS, np.float32))
+    with pytest.raises(ValueError, match="the distractors perturbation applies to none of"):
+        robustness.check("distractors:2", [0, 12])
+    with pytest.raises(ValueError, match="does not apply to tasks \\[0\\]"):
+        rollout_lib.check_perturbation(("distractors", 1), [0, 20])
+    with pytest.raises(ValueError, match="level must be an integer in \\[1, 5\\], got '6'"):
+        perturb.check_spec("distractors:6")
+    assert ("distractors", 1) in robustness.check("all", [0])  # "all": evaluate leaves it out
+    assert robustness.inapplicable_families(robustness.check("all", [0]), [0]) == ["distractors"]
+    # a family added later keeps the other families' generators (instance_rng)
+    assert perturb.RNG_ORDER[:len(perturb.FAMILIES) - 1] == tuple(
+        f for f in perturb.FAMILIES if f != "distractors")
+
+
+@pytest.mark.parametrize("task_id", DISTRACTOR_TASKS)
+def test_distractors_put_parked_objects_on_free_spots_of_the_table(task_id):
+    scene, tids, seeds, base = _episodes(task_id)
+    s = perturb.scene_checks(scene)
+    m, d = s.model, mujoco.MjData(s.model)
+    parked = perturb.parked_objects(task_id)
+    names = [n for _, n in perturb.scenes.FREE_OBJECTS[scene]]
+    sites = perturb.goal_sites(task_id)
+    assert sites  # the basket's contain region, the plate's right region
+    task_present = perturb.episode_presence(scene, tids, base)
+    previous, instances = [()] * len(base), {}
+    for level in range(perturb.LEVELS + 1):
+        q = instances[level] = perturb.perturbed_qpos(scene, "distractors", level, tids, seeds,
+                                                      base)
+        moved = _moved_objects(scene, q, base)
+        for b, row in enumerate(q):
+            # exactly min(level, parked) of the parked objects, the lower level's among them
+            assert len(moved[b]) == min(level, len(parked)) and set(moved[b]) <= set(parked)
+            assert set(previous[b]) <= set(moved[b])
+            for name in moved[b]:
+                adr = s.free_qpos[name]
+                assert row[adr + 2] == base[b, adr + 2]  # at its parked height: on the table
+                np.testing.assert_allclose(row[adr + 4:adr + 6], 0.0)  # upright, turned in yaw
+                assert not perturb._spot_problem(s, row[adr:adr + 2].astype(np.float64))
+                mine, others = perturb._target_geoms(s, name)
+                assert s.min_distance(row, mine, others) >= perturb.CLEARANCE  # nothing overlaps
+                d.qpos[:] = row
+                mujoco.mj_forward(m, d)
+                body = s.object_body[name]
+                for site in sites:  # its centre outside every goal region's box
+                    local = (d.xpos[body] - d.site_xpos[site]) @ d.site_xmat[site].reshape(3, 3)
+                    assert np.any(np.abs(local[:2]) > m.site_size[site][:2])
+            # the scene's own contacts: a distractor touches only the table, 1 mm deep at most
+            d.qpos[:] = row
+            mujoco.mj_forward(m, d)
+            bodies = [s.object_body[n] for n in moved[b]]
+            for c in d.contact[:d.ncon] if d.ncon else ():
+                if set(m.geom_bodyid[c.geom].tolist()) & set(bodies):
+                    assert c.dist >= -1e-3 and s.table_body in m.geom_bodyid[c.geom]
+            assert not moved[b] or perturb.settle_problem(scene, row, moved[b]) is None
+        # their rows become present: the task's presence and the moved objects
+        want = task_present.copy()
+        for b, row_names in enumerate(moved):
+            want[b, [names.index(n) for n in row_names]] = 1.0
+        np.testing.assert_array_equal(perturb.episode_presence(scene, tids, q), want)
+        previous = moved
+    # the same seed gives the same instance, from scratch; another seed another one
+    perturb._DISTRACTORS.clear()
+    again = perturb.perturbed_qpos(scene, "distractors", 3, tids, seeds, base)
+    np.testing.assert_array_equal(again, instances[3])
+    np.testing.assert_array_equal(instances[0], base)
+    spots = [row[[perturb.scene_checks(scene).free_qpos[n] for n in parked]] for row in again]
+    assert len({tuple(x) for x in spots}) == len(spots)  # each seed its own spots
+
+
+@pytest.fixture(scope="module")
+def distractor_env():
+    from freqfm_jax.sim import env as env_lib
+    return env_lib.Env(tasks.get(20).scene)
+
+
+def test_distractors_are_present_in_the_observation_and_the_images(distractor_env):
+    from freqfm_jax.sim import cameras as cameras_lib
+    env = distractor_env
+    scene, tids, seeds, base = _episodes(20, 1)
+    q = perturb.perturbed_qpos(scene, "distractors", 2, tids, seeds, base)
+    present = perturb.episode_presence(scene, tids, q)
+    (moved,) = _moved_objects(scene, q, base)
+    names = [n for _, n in perturb.scenes.FREE_OBJECTS[scene]]
+    rows = [names.index(n) for n in moved]
+    reset_to, step = jax.jit(env.reset_to), jax.jit(env.step)
+    plain = reset_to(base[0], 20)
+    # the task's presence, given, is the default bitwise (level 0 is the plain evaluation)
+    given = reset_to(base[0], 20, perturb.episode_presence(scene, tids, base)[0])
+    for a, b in zip(jax.tree_util.tree_leaves(plain), jax.tree_util.tree_leaves(given)):
+        np.testing.assert_array_equal(a, b)
+    state = reset_to(q[0], 20, present[0])
+    np.testing.assert_array_equal(state.info["present"], present[0])
+    for _ in range(2):  # at reset and after steps: the distractors' rows carry their poses
+        obs = np.asarray(state.obs["object_state"])
+        assert np.all(obs[rows, embodiment.OBJECT_PRESENT_COLUMN] == 1.0)
+        np.testing.assert_array_equal(obs[rows, :3], np.asarray(state.data.xpos)[
+            [perturb.scene_checks(scene).object_body[n] for n in moved]])
+        hidden = present[0] == 0
+        assert not obs[hidden].any()  # the still-parked objects (and padding) read as padding
+        np.testing.assert_array_equal(obs[present[0] > 0][:, -1], 1.0)
+        state = step(state, jnp.zeros(embodiment.ACTION_DIM).at[-1].set(-1.0))
+    # the cameras' absent-slot handling keeps them in view and hides the parked ones
+    cams = cameras_lib.Cameras.of_scene(scene, 32)  # tests/test_pixels.py's: one compile
+    shown = np.asarray(cams._hide_absent(jnp.asarray(q[0]), state.obs["object_state"]))
+    s = perturb.scene_checks(scene)
+    for n in names:
+        z, kept = shown[s.free_qpos[n] + 2], n in moved or n not in perturb.parked_objects(20)
+        assert z == q[0, s.free_qpos[n] + 2] if kept else z == cameras_lib._PARKED_Z
+    # the same state with the task's presence: only the distractors' pixels differ
+    of_data = jax.jit(cams.of_data)
+    start, hidden = reset_to(q[0], 20, present[0]), reset_to(q[0], 20)
+    seen = np.asarray(of_data(start.data, start.obs["object_state"]))
+    without = np.asarray(of_data(hidden.data, hidden.obs["object_state"]))
+    assert (seen[cameras_lib.AGENTVIEW] != without[cameras_lib.AGENTVIEW]).any(axis=-1).sum() > 4

@@ -162,11 +162,13 @@ def episode_video(cams, qpos, task_id: int, success: bool, length: int) -> np.nd
     its cameras saw (sim/cameras.py, agentview then wrist, side by side, each pixel shown as
     VIDEO_SCALE x VIDEO_SCALE) above the task's instruction and, on every frame, the step and the
     episode's outcome."""
-    from freqfm_jax.sim import layouts
+    from freqfm_jax.sim import perturb
     from freqfm_jax.sim import tasks as tasks_lib
 
     qpos = np.asarray(qpos)[:int(length) + 1]
-    images = cams.of_episode(qpos, layouts.presence(cams.scene, task_id))  # [T, C, S, S, 3]
+    # the episode's presence at its start: its task's, and any distractor put on the table
+    present = perturb.episode_presence(cams.scene, [task_id], qpos[:1])[0]
+    images = cams.of_episode(qpos, present)  # [T, C, S, S, 3]
     images = images.repeat(VIDEO_SCALE, axis=2).repeat(VIDEO_SCALE, axis=3)
     steps, n_cams, size = images.shape[0], images.shape[1], images.shape[2]
     row = np.concatenate(list(images.transpose(1, 0, 2, 3, 4)), axis=2)  # [T, S, C * S, 3]

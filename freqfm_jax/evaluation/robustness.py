@@ -10,7 +10,13 @@ family's level 0 is its rows of the tasks the family perturbs. Each (family, lev
 summary and per-episode outcomes under result["robustness"][family]["levels"][level]. The
 families, levels, magnitudes and instances are sim/perturb.py's. The image families need an agent
 that sees images: `check` refuses one named for a state agent, and `evaluate` leaves them out of
-"all" for it (result["families_left_out"], a note under the table).
+"all" for it (result["families_left_out"], a note under the table). So it does with a family
+that perturbs none of the tasks (result["families_inapplicable"]: distractors on tasks that park
+no objects), which `check` refuses where it is named.
+
+LIBERO-Plus's "Layout" family is two of ours: layout (the target displaced) and distractors
+(parked objects put on the table), reported apart (docs/decisions.md, "Robustness
+perturbations").
 """
 import os
 
@@ -34,21 +40,29 @@ def left_out_families(spec: str, observation) -> list:
             if perturb.needs_pixels(f)]
 
 
+def inapplicable_families(specs, task_ids) -> list:
+    """The families of `specs` [(family, level)] that perturb none of task_ids (perturb.applies:
+    layout where no target starts on the table, distractors where no task parks objects)."""
+    return [f for f in dict.fromkeys(f for f, _ in specs)
+            if not any(perturb.applies(f, int(t)) for t in task_ids)]
+
+
 def check(spec: str, task_ids, observation=None) -> list:
-    """A --perturb spec -> [(family, level)]; ValueError for a bad spec, a family that perturbs
-    none of task_ids, or an image family named for an agent of `observation` ("state",
-    "pixels", "pixels+state"; the scripted expert's is "state"; None: not known yet) that sees
-    no image. "all" keeps them: `evaluate` leaves them out of a state agent's, saying so."""
+    """A --perturb spec -> [(family, level)]; ValueError for a bad spec, a family named that
+    perturbs none of task_ids, or an image family named for an agent of `observation`
+    ("state", "pixels", "pixels+state"; the scripted expert's is "state"; None: not known yet)
+    that sees no image. "all" keeps them: `evaluate` leaves them out, saying so."""
     specs = perturb.check_spec(spec)
+    named = spec.strip().partition(":")[0] != "all"
     dropped = left_out_families(spec, observation)
-    if dropped and spec.strip().partition(":")[0] != "all":
+    if dropped and named:
         raise ValueError(f"the {dropped[0]} perturbation changes camera images: a policy of "
                          f"observation {observation!r} sees none (image families need "
                          "model.observation pixels or pixels+state)")
-    for family in dict.fromkeys(f for f, _ in specs):
-        if not any(perturb.applies(family, int(t)) for t in task_ids):
-            raise ValueError(f"the {family} perturbation applies to none of tasks "
-                             f"{[int(t) for t in task_ids]}")
+    inapplicable = inapplicable_families(specs, task_ids)
+    if inapplicable and named:
+        raise ValueError(f"the {inapplicable[0]} perturbation applies to none of tasks "
+                         f"{[int(t) for t in task_ids]}")
     return specs
 
 
@@ -64,9 +78,10 @@ def evaluate(make_agent, task_ids, episodes: int, specs, split: str = "test", ma
     """rollout.evaluate at level 0 (or `baseline`, its Rollouts) and at each (family, level) of
     `specs` -> {"summary", "episodes" (level 0's), "robustness": {family: {"task_ids",
     "left_out", "levels": {"0".."5": {"magnitude", "summary", "episodes"(, "instructions":
-    {task id: the reworded text} for language)}}}}, and "families_left_out": the image families
-    of `specs` that an agent of `observation` (None: unknown, none left out) cannot meet, left
-    out with a log line}."""
+    {task id: the reworded text} for language)}}}}, "families_left_out": the image families
+    of `specs` that an agent of `observation` (None: unknown, none left out) cannot meet, and
+    "families_inapplicable": those that perturb none of task_ids ("all" on tasks without a
+    parked object has no distractors), each left out with a log line}."""
     task_ids = [int(t) for t in task_ids]
     envs = envs or rollout_lib.EnvCache()
     log = log or (lambda *_: None)
@@ -76,13 +91,18 @@ def evaluate(make_agent, task_ids, episodes: int, specs, split: str = "test", ma
         log(f"[robustness] observation {observation!r} sees no camera image: the image families "
             f"{', '.join(dropped)} are left out (state families only)")
         specs = [(f, lv) for f, lv in specs if f not in dropped]
+    inapplicable = inapplicable_families(specs, task_ids)
+    if inapplicable:
+        log(f"[robustness] {', '.join(inapplicable)} perturb none of tasks {task_ids}: left out")
+        specs = [(f, lv) for f, lv in specs if f not in inapplicable]
     common = dict(split=split, max_steps=max_steps, envs=envs, log=log,
                   deterministic=deterministic, init_states=init_states)
     if baseline is None:
         baseline = rollout_lib.evaluate(make_agent, task_ids, episodes, **common)
     out = {"summary": metrics.summarize(baseline),
            "episodes": metrics.episode_outcomes(baseline, init_states=init_states),
-           "robustness": {}, "families_left_out": dropped}
+           "robustness": {}, "families_left_out": dropped,
+           "families_inapplicable": inapplicable}
     for family in dict.fromkeys(f for f, _ in specs):
         ids = [t for t in task_ids if perturb.applies(family, t)]
         keep = np.isin(baseline.task_id, ids)
@@ -111,9 +131,15 @@ def _magnitude_text(mag):
     return ", ".join(f"{k} {v:g}" for k, v in mag.items())
 
 
-def markdown(robustness: dict, families_left_out=()) -> str:
+# Why a family leaves tasks out (perturb.applies), for the table's notes.
+LEFT_OUT_REASON = {"layout": "perturb.layout_target: no target starting on the table",
+                   "distractors": "perturb.parked_objects: no parked object"}
+
+
+def markdown(robustness: dict, families_left_out=(), families_inapplicable=()) -> str:
     """One table: a row per family (and per suite of it), success % (successes / episodes) per
-    level, then the magnitudes of each level; a note per family left out."""
+    level, then the magnitudes of each level; a note per family left out, or that leaves tasks
+    out."""
     levels = sorted({int(lv) for fam in robustness.values() for lv in fam["levels"]})
     head = "| family | " + " | ".join(f"level {lv}" for lv in levels) + " |"
     lines = ["### Robustness (success %, by perturbation level)", "", head,
@@ -131,11 +157,14 @@ def markdown(robustness: dict, families_left_out=()) -> str:
     for family, entry in robustness.items():
         cells = [_magnitude_text(perturb.magnitude(family, k)) for k in levels]
         lines.append(f"| {family} | " + " | ".join(cells) + " |")
-    notes = [f"- {family} leaves out tasks {e['left_out']} (perturb.layout_target)"
+    notes = [f"- {family} leaves out tasks {e['left_out']} ({LEFT_OUT_REASON[family]})"
              for family, e in robustness.items() if e["left_out"]]
     if families_left_out:
         notes.append(f"- left out: {', '.join(families_left_out)} (image families; this agent "
                      "sees no camera image)")
+    if families_inapplicable:
+        notes.append(f"- left out: {', '.join(families_inapplicable)} (perturbs none of these "
+                     "tasks)")
     return "\n".join(lines + ([""] + notes if notes else [])) + "\n"
 
 
@@ -174,7 +203,8 @@ def write(out_dir: str, result: dict) -> dict:
     table) and the figure FIGURE beside them -> their paths."""
     paths = report.write(out_dir, result)
     with open(paths["markdown"], "a") as f:
-        f.write("\n" + markdown(result["robustness"], result.get("families_left_out", ())))
+        f.write("\n" + markdown(result["robustness"], result.get("families_left_out", ()),
+                                 result.get("families_inapplicable", ())))
     paths["figure"] = figure(result["robustness"], os.path.join(out_dir, FIGURE),
                              result.get("title", ""))
     return paths

@@ -163,12 +163,13 @@ def episode_limits(task_ids, max_steps, num_wait: int) -> np.ndarray:
 
 def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=None,
                   num_wait: int = NUM_WAIT_STEPS, video: tuple = (), log=None,
-                  deterministic: bool = True, init_qpos=None) -> Rollouts:
+                  deterministic: bool = True, init_qpos=None, init_present=None) -> Rollouts:
     """task_ids, seeds [B] (tasks of runner's scene) -> Rollouts. max_steps: override the
     registry's per-task max steps (short CPU tests); video: indices into B whose qpos is
     recorded; deterministic: compile the reset and the rollout with DETERMINISTIC_OPTIONS;
     init_qpos: [B, nq] initial states to reset to instead of the seeds' layouts (the seeds
-    still key the agents)."""
+    still key the agents); init_present: with init_qpos, [B, MAX_OBJECTS] the episodes' object
+    presence (env.reset_to's `present`; None: their tasks')."""
     log = log or (lambda *_: None)
     env = runner.env
     task_ids = runner.check_tasks(task_ids)
@@ -189,6 +190,13 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
             raise ValueError(f"init_qpos must be [{len(task_ids)}, {env.model.nq}] (episodes, "
                              f"nq of scene {env.scene!r}), got {init_qpos.shape}")
         init_qpos = jnp.asarray(init_qpos)
+    if init_present is not None:
+        if init_qpos is None:
+            raise ValueError("init_present goes with init_qpos: the presence of given states")
+        init_present = np.asarray(init_present, np.float32)
+        if init_present.shape != (len(task_ids), embodiment.MAX_OBJECTS):
+            raise ValueError(f"init_present must be [{len(task_ids)}, {embodiment.MAX_OBJECTS}] "
+                             f"(episodes, object rows), got {init_present.shape}")
     reset, first = (runner.reset, None) if init_qpos is None else (runner.reset_to, init_qpos)
     t0 = time.perf_counter()
     log(f"[eval] {env.scene}: reset {len(task_ids)} episodes")
@@ -198,8 +206,10 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
     # same function are different executables (and persistent-cache entries).
     options_key = tuple(sorted(options.items()))
     compiled_key = (fn, len(task_ids), options_key)
-    reset_key = (reset, len(task_ids), options_key)
     reset_args = (rngs if first is None else first, ids)
+    if init_present is not None:
+        reset_args += (jnp.asarray(init_present),)
+    reset_key = (reset, len(task_ids), options_key, len(reset_args))
 
     def compile_reset():
         if reset_key not in runner.executables:
@@ -328,9 +338,10 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     first `videos` tasks. deterministic: compile with DETERMINISTIC_OPTIONS (see
     compiler_options). init_states: "registry" (the split's seeded layouts) or "libero"
     (LIBERO's own states, sim/libero_states.py; episodes <= 50; the split's seeds key the
-    agents). perturbation: (family, level) of sim/perturb.py, None for none: robot_init and
-    layout reset every episode to its perturbed instance of those initial states (drawn on the
-    host; at level 0, the states themselves), state_noise wraps the agent
+    agents). perturbation: (family, level) of sim/perturb.py, None for none: robot_init,
+    layout and distractors reset every episode to its perturbed instance of those initial states
+    (drawn on the host; at level 0, the states themselves; distractors with the episodes' own
+    object presence, perturb.episode_presence), state_noise wraps the agent
     (agents.state_noise_agent), language swaps its token table (agents.language_agent), the
     image families (perturb.IMAGE_FAMILIES) wrap it too (agents.view_agent: they change what a
     pixel policy's cameras render, nothing for an agent that renders none;
@@ -355,18 +366,21 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         video = tuple(i * episodes for i in range(n_video))
         qpos = (libero_states.episode_qpos(scene_ids, episodes) if init_states == "libero"
                 else None)  # mapped and validated on the host before anything compiles
+        present = None
         if family in perturb.QPOS_FAMILIES:
             base = perturb.registry_qpos(scene, tids, seeds) if qpos is None else qpos
             qpos = perturb.perturbed_qpos(scene, family, level, tids, seeds, base)
+            if family in perturb.PRESENCE_FAMILIES:
+                present = perturb.episode_presence(scene, tids, qpos)
         views = (perturb.image_views(scene, family, level, seeds)
                  if family in perturb.IMAGE_FAMILIES else None)
-        jobs.append((scene, tids, seeds, video, qpos, views))
+        jobs.append((scene, tids, seeds, video, qpos, present, views))
     workers = default_scene_workers(len(jobs)) if scene_workers is None else int(scene_workers)
     if workers < 1:
         raise ValueError(f"scene_workers must be >= 1, got {workers}")
 
     def run(job):  # the env is built in the scene's thread too (seconds of model compile)
-        scene, tids, seeds, video, qpos, views = job
+        scene, tids, seeds, video, qpos, present, views = job
         t = time.perf_counter()
         runner = envs.runner(scene)
         if log and time.perf_counter() - t > 0.5:
@@ -379,7 +393,7 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         if views is not None:
             agent = agents_lib.view_agent(agent, views)
         return rollout_scene(runner, agent, tids, seeds, max_steps, num_wait, video, log,
-                             deterministic, qpos)
+                             deterministic, qpos, present)
     if workers == 1 or len(jobs) == 1:
         return concatenate([run(job) for job in jobs])
     with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:

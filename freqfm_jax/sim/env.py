@@ -6,8 +6,11 @@
 
 Task variation is data: `task_id` indexes per-task tables (max_steps here; initial layouts in
 sim/layouts.py, success predicates in sim/goals.py, object slots in sim/scenes.py), never a Python
-branch. A diverging env (non-finite or huge qpos / qvel) is marked done, failed and frozen: its
-data stops advancing and holds its last good qpos with zero velocity, so it never poisons its batch.
+branch. In scenes whose tasks park objects, which object-state rows read as padding is data of
+the episode too: info["present"], the task's unless reset_to is given another (the robustness
+distractors, sim/perturb.py). A diverging env (non-finite or huge qpos / qvel) is marked done,
+failed and frozen: its data stops advancing and holds its last good qpos with zero velocity, so
+it never poisons its batch.
 """
 import copy
 from typing import Mapping, Optional, Sequence
@@ -36,7 +39,9 @@ class State:
     done: jax.Array  # [] bool, latched: success, timeout or divergence
     success: jax.Array  # [] bool, latched (never true for a diverged env)
     metrics: dict  # success, diverged (floats)
-    info: dict  # task_id, step, joint_target [7], diverged, last_good_qpos [nq]
+    # task_id, step, joint_target [7], diverged, last_good_qpos [nq]; present [MAX_OBJECTS] in
+    # scenes that park objects (the episode's object presence, reset_to)
+    info: dict
 
 
 def _tree_where(cond, a, b):
@@ -107,21 +112,31 @@ class Env:
                                        dtype=np.int32)
 
     # --- observations -------------------------------------------------------------------------
-    def _object_state(self, data, task_id):
+    @property
+    def parks(self) -> bool:
+        """Whether some task of this scene parks objects (their rows then read as padding, by
+        the episode's presence)."""
+        return self.registry is not None and not layouts.LAYOUTS[self.scene]["present"].all()
+
+    def _object_state(self, data, task_id, present):
         if self.registry is None:
             return jnp.zeros((embodiment.MAX_OBJECTS, embodiment.OBJECT_FEATURES), jnp.float32)
         # The objects a task parks (LIBERO-Object) read as padding rows; scenes that park none
         # keep their program as it was.
-        parks = not layouts.LAYOUTS[self.scene]["present"].all()
-        present = layouts.presence(self.scene, task_id) if parks and task_id is not None else None
+        if not self.parks:
+            if present is not None:
+                raise ValueError(f"scene {self.scene!r} parks no objects: its presence is fixed")
+        elif present is None and task_id is not None:
+            present = layouts.presence(self.scene, task_id)
         return scenes.object_state(self.model, data, self.scene, present)
 
-    def observe(self, data, task_id=None) -> dict:
+    def observe(self, data, task_id=None, present=None) -> dict:
         """The observation of `data`; `task_id` (a registry scene's task) zeroes the rows of the
-        objects that task parks."""
+        objects that task parks, or `present` [MAX_OBJECTS] (an episode's own presence, in a
+        scene that parks objects) those of its 0 entries."""
         return {"state": self.controller.proprio(data),
                 "joint_state": self.controller.arm_q(data),
-                "object_state": self._object_state(data, task_id)}
+                "object_state": self._object_state(data, task_id, present)}
 
     def _success(self, data, task_id):
         if self.registry is None:
@@ -139,11 +154,25 @@ class Env:
                                jnp.float32)
         return self.reset_to(qpos, task_id)
 
-    def reset_to(self, qpos, task_id) -> State:
+    def reset_to(self, qpos, task_id, present=None) -> State:
         """qpos [nq] (traced: a precomputed initial state, e.g. sim/libero_states.py's), task_id
-        [] int -> State at rest there, the servos holding its arm and finger joints."""
+        [] int -> State at rest there, the servos holding its arm and finger joints. present
+        [MAX_OBJECTS] (traced; scenes that park objects only): the episode's object presence,
+        1 for the rows its observations show, kept in info["present"] (None: the task's,
+        layouts.presence; sim/perturb.py's distractors show parked objects it put on the
+        table)."""
         task_id = jnp.asarray(task_id, jnp.int32)
         qpos = jnp.asarray(qpos, jnp.float32)
+        info = {}
+        if self.parks:
+            present = (layouts.presence(self.scene, task_id) if present is None
+                       else jnp.asarray(present, jnp.float32))
+            if present.shape != (embodiment.MAX_OBJECTS,):
+                raise ValueError(f"present must be [{embodiment.MAX_OBJECTS}], got "
+                                 f"{present.shape}")
+            info["present"] = present
+        elif present is not None:
+            raise ValueError(f"scene {self.scene!r} parks no objects: its presence is fixed")
         arm_q = qpos[self.indices.arm_qpos]
         ctrl = jnp.asarray(self._home_ctrl).at[self.indices.arm_actuators].set(arm_q)
         ctrl = ctrl.at[self.indices.finger_actuators].set(qpos[self.indices.finger_qpos])
@@ -155,10 +184,11 @@ class Env:
         data = mjx.kinematics(self.mjx_model, data)
         zero = jnp.zeros((), jnp.float32)
         return State(
-            data=data, obs=self.observe(data, task_id), reward=zero, done=jnp.zeros((), bool),
-            success=jnp.zeros((), bool), metrics={"success": zero, "diverged": zero},
+            data=data, obs=self.observe(data, task_id, info.get("present")), reward=zero,
+            done=jnp.zeros((), bool), success=jnp.zeros((), bool),
+            metrics={"success": zero, "diverged": zero},
             info={"task_id": task_id, "step": jnp.zeros((), jnp.int32), "joint_target": arm_q,
-                  "diverged": jnp.zeros((), bool), "last_good_qpos": qpos})
+                  "diverged": jnp.zeros((), bool), "last_good_qpos": qpos, **info})
 
     def step(self, state: State, action: jax.Array) -> State:
         """action [7] in [-1, 1] (clipped) -> State one 20 Hz control step later."""
@@ -181,7 +211,7 @@ class Env:
         success = (state.success | success_now) & ~diverged
         max_steps = jnp.take(jnp.asarray(self._max_steps), task_id, mode="clip")
         done = state.done | success | diverged | (step >= max_steps)
-        obs = self.observe(data, task_id)
+        obs = self.observe(data, task_id, state.info.get("present"))
         obs = _tree_where(diverged, _sanitize(state.obs), obs)
         return State(
             data=data, obs=obs, reward=success_now.astype(jnp.float32), done=done,

@@ -273,12 +273,7 @@ def check_rows(task_id: int, qpos) -> dict:
         return bool(_goal(table, _padded_state(data), t.id))
 
     for i, row in enumerate(np.asarray(qpos, np.float64)):
-        mujoco.mj_resetData(model, data)
-        data.qpos[:] = row
-        data.ctrl[:] = world.home_ctrl(model)
-        data.ctrl[ri.arm_actuators] = row[ri.arm_qpos]  # the zero action holds the arm
-        data.ctrl[ri.finger_actuators] = row[ri.finger_qpos]
-        mujoco.mj_forward(model, data)
+        hold(model, data, row, ri)
         depth = float(-data.contact.dist[:data.ncon].min()) if data.ncon else 0.0
         if depth > PENETRATION_TOL:
             k = int(np.argmin(data.contact.dist[:data.ncon]))
@@ -288,10 +283,7 @@ def check_rows(task_id: int, qpos) -> dict:
                              f"mm into {g2!r} (tolerance {1000 * PENETRATION_TOL:g} mm)")
         if goal_holds():
             raise ValueError(f"{where}: the goal already holds in initial state {i}")
-        start = data.xpos[bodies].copy()
-        for _ in range(SETTLE_STEPS):
-            mujoco.mj_step(model, data)
-        moved = np.linalg.norm(data.xpos[bodies] - start, axis=1)
+        moved = settle_moves(model, data, bodies)
         if moved.max() > SETTLE_TOL:
             name = scenes.FREE_OBJECTS[t.scene][int(np.argmax(moved))][1]
             raise ValueError(f"{where}: {name!r} moves {1000 * moved.max():.1f} mm in the "
@@ -302,6 +294,25 @@ def check_rows(task_id: int, qpos) -> dict:
         worst["penetration"] = max(worst["penetration"], depth)
         worst["settle"] = max(worst["settle"], float(moved.max()))
     return worst
+
+
+def hold(model, data, row, indices) -> None:
+    """Resets the mujoco `data` to the state `row` [nq] at rest, its arm and fingers held there
+    (the zero action: world.robot_indices `indices`), and runs a forward."""
+    mujoco.mj_resetData(model, data)
+    data.qpos[:] = row
+    data.ctrl[:] = world.home_ctrl(model)
+    data.ctrl[indices.arm_actuators] = row[indices.arm_qpos]
+    data.ctrl[indices.finger_actuators] = row[indices.finger_qpos]
+    mujoco.mj_forward(model, data)
+
+
+def settle_moves(model, data, bodies, steps: int = SETTLE_STEPS) -> np.ndarray:
+    """[len(bodies)] m each body moves in `steps` physics steps from `data` (advanced)."""
+    start = data.xpos[bodies].copy()
+    for _ in range(steps):
+        mujoco.mj_step(model, data)
+    return np.linalg.norm(data.xpos[bodies] - start, axis=1)
 
 
 _CONTACT_ROWS = 256  # contacts a padded SimState holds: one compiled goal check for every row

@@ -1,6 +1,6 @@
 """Robustness perturbations (LIBERO-Plus's families, arXiv 2510.13626), as data.
 
-Eight families, levels 1..LEVELS (level 0 is the unperturbed evaluation). STATE_FAMILIES apply
+Nine families, levels 1..LEVELS (level 0 is the unperturbed evaluation). STATE_FAMILIES apply
 to every policy:
   "robot_init"   the arm's initial joints moved along a random unit direction of joint space by
                  an L2 norm of ROBOT_INIT_NORM[level] rad (LIBERO-Plus's scheme);
@@ -8,6 +8,14 @@ to every policy:
                  by LAYOUT_SHIFT[level] m in a random direction; tasks whose target does not start
                  on the table (stacked, on a fixture, no free object) are not perturbed by it
                  (`layout_target` None);
+  "distractors"  min(level, parked) of the objects the task parks (`parked_objects`: LIBERO-
+                 Object's four, LIBERO-10's basket and living-room table tasks' one to six) put on
+                 free spots of the table, upright at a random yaw, out of the task's goal regions
+                 and its contacts' broad phase; the episode's object presence shows them
+                 (`episode_presence`, env.reset_to's `present`), so the observation's rows and the
+                 cameras hold them. Level L holds level L-1's distractors and one more. Tasks that
+                 park nothing are not perturbed by it. With LIBERO-Plus's target displacement
+                 ("layout") it makes LIBERO-Plus's "Layout" family;
   "state_noise"  Gaussian noise on the pose rows of the object-state observation the agent
                  reads, fresh every step: positions with std NOISE_POS_STD[level] m, orientations
                  turned by a rotation vector of std NOISE_ROT_STD[level] rad per axis. The
@@ -34,15 +42,19 @@ sees no image, so they leave it out, `needs_pixels`):
                  Gaussian, zoom or glass blur, fog), the kind drawn per episode from its seed
                  alone (so levels differ only in severity), at corruptions' severity `level`.
 
-robot_init and layout change an episode's initial qpos, fixed per (task seed, family, level) and
-drawn on the host (`perturbed_qpos`); the rollout resets to it as a traced array, so a level change
-runs the same compiled programs. A draw is kept only if it is valid (`robot_init_problem`,
-`layout_problem`); else layout turns its direction in 5 degree steps, and the instance's
-generator draws again (at most MAX_DRAWS times): the same seed always gives the same instance.
+robot_init, layout and distractors change an episode's initial qpos, fixed per (task seed,
+family, level) and drawn on the host (`perturbed_qpos`); the rollout resets to it as a traced
+array (distractors: with the episode's presence, traced too), so a level change runs the same
+compiled programs. A draw is kept only if it is valid (`robot_init_problem`, `layout_problem`;
+`distractor_problem` and `settle_problem`); else layout turns its direction in 5 degree steps,
+and the instance's generator draws again (at most MAX_DRAWS times; a distractor's spot
+DISTRACTOR_SPOTS times): the same seed always gives the same instance.
 state_noise is a traced function of the agent's step key (`noisy_object_state`). The image
 families' instances are drawn on the host too (`image_views`, from instance_rng) and reach the
-rendering as traced arrays (evaluation/agents.view_agent). Distractor objects are not built:
-adding bodies recompiles the scene.
+rendering as traced arrays (evaluation/agents.view_agent). Distractors are only the bodies a
+scene already holds (a task's parked objects): adding bodies would recompile the scene, so the
+scenes that park nothing have none. They meet the other objects only through the scene's contact
+pairs (objects.py: a carried item passes through a distractor; the fingers touch it).
 """
 import functools
 
@@ -53,14 +65,20 @@ import numpy as np
 
 from freqfm_jax import embodiment
 from freqfm_jax.sim import cameras as cameras_lib
-from freqfm_jax.sim import controller, corruptions, language, layouts, physics, render, robot
-from freqfm_jax.sim import scenes, world
+from freqfm_jax.sim import controller, corruptions, language, layouts, libero_states, objects
+from freqfm_jax.sim import physics, render, robot, scenes, world
 from freqfm_jax.sim import tasks as tasks_lib
 
-STATE_FAMILIES = ("robot_init", "layout", "state_noise", "language")  # every policy
+STATE_FAMILIES = ("robot_init", "layout", "distractors", "state_noise", "language")  # every policy
 IMAGE_FAMILIES = ("camera", "light", "background", "sensor_noise")  # pixel policies only
 FAMILIES = STATE_FAMILIES + IMAGE_FAMILIES
-QPOS_FAMILIES = ("robot_init", "layout")  # perturb the initial state; state_noise the observation
+# perturb the initial state (state_noise perturbs the observation)
+QPOS_FAMILIES = ("robot_init", "layout", "distractors")
+PRESENCE_FAMILIES = ("distractors",)  # episodes that show objects their task parks
+# Each family's index in its instances' generators (instance_rng): the order the families were
+# built in, so that a family added later leaves every other family's instances as they were.
+RNG_ORDER = ("robot_init", "layout", "state_noise", "language", "camera", "light", "background",
+             "sensor_noise", "distractors")
 LEVELS = 5
 # Magnitudes per level 1..5 (docs/decisions.md, "Robustness perturbations").
 ROBOT_INIT_NORM = (0.1, 0.2, 0.3, 0.4, 0.5)  # rad, L2 over the 7 arm joints (LIBERO-Plus)
@@ -86,6 +104,8 @@ TABLE_MARGIN = 0.05  # m, a moved target's centre stays this far inside the tabl
 REACH = 0.85  # m, the most a moved target's centre may be from the arm's base, horizontally
 LAYOUT_TURNS = 72  # directions a layout draw tries: its random one, then turned by 5 degree steps
 NOISE_STREAM = 0x5E45  # folded into the agent's step key: the noise is its own stream
+DISTRACTOR_SPOTS = 256  # random spots a distractor tries before its instance fails
+PARKED_TOL = 1e-3  # m, a parked object further than this from its parking spot is on the table
 
 
 def check_spec(spec: str) -> list:
@@ -141,13 +161,15 @@ def magnitude(family: str, level: int) -> dict:
         return {"severity": float(level)}
     if family == "language":
         return {"rewording_level": level}
+    if family == "distractors":  # at most the task's parked objects (parked_objects)
+        return {"distractors": level}
     return {"pos_std_m": pick(NOISE_POS_STD), "rot_std_rad": pick(NOISE_ROT_STD)}
 
 
 def instance_rng(seed: int, family: str, level: int) -> np.random.Generator:
     """The generator of one perturbed instance: from the episode's seed, the family and level."""
     _check(family, level)
-    return np.random.default_rng([int(seed), FAMILIES.index(family), int(level)])
+    return np.random.default_rng([int(seed), RNG_ORDER.index(family), int(level)])
 
 
 def layout_target(task_id: int):
@@ -165,11 +187,21 @@ def layout_target(task_id: int):
     return args[0]
 
 
+def parked_objects(task_id: int) -> tuple:
+    """The free objects `task_id` parks (scenes.PARKING), in the scene's order: the bodies the
+    distractors family may put on the table."""
+    return tuple(n for n, placement in tasks_lib.get(task_id).layout if placement[0] == "park")
+
+
 def applies(family: str, task_id: int) -> bool:
     """Whether `family` perturbs `task_id` (every family does, but layout only where
-    layout_target names an object)."""
+    layout_target names an object, distractors only where the task parks objects)."""
     _check(family, 0)
-    return family != "layout" or layout_target(task_id) is not None
+    if family == "layout":
+        return layout_target(task_id) is not None
+    if family == "distractors":
+        return bool(parked_objects(task_id))
+    return True
 
 
 # --- validity ------------------------------------------------------------------------------
@@ -259,19 +291,88 @@ def robot_init_problem(scene: str, qpos, base=None) -> str | None:
     return None
 
 
+def _spot_problem(s, xy):
+    """Why a moved object's centre xy [2] is off the workspace, or None."""
+    if np.any(np.abs(xy - s.table_xy) > s.table_half - TABLE_MARGIN):
+        return "off the table"
+    if np.hypot(*(xy - np.asarray(physics.ROBOT_BASE_POS[:2]))) > REACH:
+        return "out of the arm's reach"
+    return None
+
+
 def layout_problem(scene: str, qpos, target: str, base=None) -> str | None:
     """Why `qpos` is not a valid moved target, or None: its centre off the table top (less
     TABLE_MARGIN) or beyond REACH from the arm's base, or a geom of it nearer than CLEARANCE to
     any solid geom but the table's (than the unperturbed state `base` already is, if less)."""
     s = scene_checks(scene)
-    xy = np.asarray(qpos, np.float64)[s.free_qpos[target]:][:2]
-    if np.any(np.abs(xy - s.table_xy) > s.table_half - TABLE_MARGIN):
-        return "off the table"
-    if np.hypot(*(xy - np.asarray(physics.ROBOT_BASE_POS[:2]))) > REACH:
-        return "out of the arm's reach"
+    problem = _spot_problem(s, np.asarray(qpos, np.float64)[s.free_qpos[target]:][:2])
+    if problem:
+        return problem
     geoms = _target_geoms(s, target)
     if s.min_distance(qpos, *geoms) < _floor(scene, base, geoms):
         return "within the clearance of another object"
+    return None
+
+
+@functools.lru_cache(maxsize=None)
+def goal_sites(task_id: int) -> tuple:
+    """The site ids (in its scene's model) of the regions `task_id`'s On and In terms name: the
+    places a distractor must stay out of."""
+    task = tasks_lib.get(task_id)
+    model = scene_checks(task.scene).model
+    regions = scenes.regions(task.scene)
+    return tuple(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, regions[args[1]].site)
+                 for kind, *args in task.goal if kind in ("on", "in") and args[1] in regions)
+
+
+def distractor_problem(scene: str, qpos, name: str, task_id: int) -> str | None:
+    """Why `qpos` is not a valid spot for the distractor `name` (a parked object of `task_id`
+    moved onto the table), or None: its centre off the workspace (as layout_problem's), a geom
+    of it nearer than CLEARANCE to any solid geom but the table's, or within a goal region of
+    the task (a geom's bounding sphere over the region's box, in xy), or one of its contact
+    pairs but its support on the table in MJX's broad phase (the pair's bounding spheres
+    overlap: it would take a slot of the scene's max_geom_pairs, scenes.CONTACT_BUDGET, from the
+    task's own contacts)."""
+    s = scene_checks(scene)
+    m, d = s.model, s.data
+    problem = _spot_problem(s, np.asarray(qpos, np.float64)[s.free_qpos[name]:][:2])
+    if problem:
+        return problem
+    mine, others = _target_geoms(s, name)
+    if s.min_distance(qpos, mine, others) < CLEARANCE:  # runs the kinematics of qpos
+        return "within the clearance of another object"
+    for site in goal_sites(task_id):
+        local = (d.geom_xpos[mine] - d.site_xpos[site]) @ d.site_xmat[site].reshape(3, 3)
+        reach = m.site_size[site][:2] + m.geom_rbound[mine][:, None]
+        if np.any(np.all(np.abs(local[:, :2]) < reach, axis=1)):
+            return "inside a goal region"
+    # MJX's broad phase (mjx collision_driver): a pair's centre distance less both rbounds.
+    g1, g2 = m.pair_geom1, m.pair_geom2
+    b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
+    body = s.object_body[name]
+    mine = ((b1 == body) != (b2 == body)) & ~np.isin(b1, [0, s.table_body]) & ~np.isin(
+        b2, [0, s.table_body])  # its support on the table, its catch on the floor: as parked
+    gap = (np.linalg.norm(d.geom_xpos[g1[mine]] - d.geom_xpos[g2[mine]], axis=1)
+           - m.geom_rbound[g1[mine]] - m.geom_rbound[g2[mine]])
+    if np.any(gap <= 0.0):
+        return "in the contact broad phase of another object"
+    return None
+
+
+def settle_problem(scene: str, qpos, names) -> str | None:
+    """Why the objects `names` do not rest at `qpos`, or None: a contact of theirs deeper than
+    libero_states.PENETRATION_TOL, or one of them moving more than libero_states.SETTLE_TOL in
+    its SETTLE_STEPS physics steps with the arm held (its initial-state check)."""
+    s = scene_checks(scene)
+    m, d = s.model, s.data
+    libero_states.hold(m, d, np.asarray(qpos, np.float64), s.indices)
+    bodies = [s.object_body[n] for n in names]
+    touching = np.isin(m.geom_bodyid[d.contact.geom[:d.ncon]], bodies).any(axis=1)
+    if np.any(d.contact.dist[:d.ncon][touching] < -libero_states.PENETRATION_TOL):
+        return "inside another geom"
+    moved = libero_states.settle_moves(m, d, bodies)
+    if moved.max() > libero_states.SETTLE_TOL:
+        return f"{names[int(np.argmax(moved))]!r} does not rest on the table"
     return None
 
 
@@ -313,6 +414,44 @@ def _layout_draw(scene, qpos, rng, level, target):
     return out, problem
 
 
+_DISTRACTORS = {}  # (scene, task, seed, base qpos bytes) -> placements, see _distractor_draws
+
+
+def _distractor_draws(scene, task_id, seed, base):
+    """((qpos address, pose [7]), ...) of up to LEVELS of `task_id`'s parked objects put on the
+    table, in order, from instance_rng(seed, "distractors", 0): level L shows the first
+    min(L, parked) of them, so a level holds the lower levels' distractors and one more. Each
+    spot is drawn uniformly over the table top (less TABLE_MARGIN) with a uniform yaw, upright at
+    its parked height, and kept when valid with the earlier ones in place (distractor_problem,
+    then settle_problem); ValueError if none of DISTRACTOR_SPOTS is."""
+    key = (scene, int(task_id), int(seed), base.tobytes())
+    if key in _DISTRACTORS:
+        return _DISTRACTORS[key]
+    s = scene_checks(scene)
+    rng = instance_rng(seed, "distractors", 0)
+    names = list(rng.permutation(parked_objects(task_id)))[:LEVELS]
+    qpos, placed, draws = base.copy(), [], []
+    lo, hi = s.table_xy - s.table_half + TABLE_MARGIN, s.table_xy + s.table_half - TABLE_MARGIN
+    for name in names:
+        adr = s.free_qpos[name]
+        for _ in range(DISTRACTOR_SPOTS):
+            candidate = qpos.copy()
+            candidate[adr:adr + 2] = rng.uniform(lo, hi)
+            candidate[adr + 3:adr + 7] = objects.yaw_quat(rng.uniform(-np.pi, np.pi))
+            problem = (distractor_problem(scene, candidate, name, task_id)
+                       or settle_problem(scene, candidate, placed + [name]))
+            if problem is None:
+                break
+        else:
+            raise ValueError(f"no valid spot for distractor {name!r} of task {task_id} seed "
+                             f"{seed} in {DISTRACTOR_SPOTS} draws (last: {problem})")
+        qpos = candidate
+        placed.append(name)
+        draws.append((adr, candidate[adr:adr + 7].copy()))
+    _DISTRACTORS[key] = tuple(draws)
+    return _DISTRACTORS[key]
+
+
 def perturbed_qpos(scene: str, family: str, level: int, task_ids, seeds, qpos) -> np.ndarray:
     """[B, nq] float32 initial states of a qpos family at `level` from the unperturbed `qpos`
     [B, nq] of the episodes (task_ids, seeds [B]): level 0 returns them unchanged. Each
@@ -326,6 +465,14 @@ def perturbed_qpos(scene: str, family: str, level: int, task_ids, seeds, qpos) -
         return qpos.copy()
     out = np.empty_like(qpos)
     for b, (t, seed) in enumerate(zip(np.asarray(task_ids).tolist(), np.asarray(seeds).tolist())):
+        if family == "distractors":
+            if not applies(family, t):
+                raise ValueError(f"the distractors family does not apply to task {t} (it parks "
+                                 "no objects)")
+            out[b] = qpos[b]
+            for adr, pose in _distractor_draws(scene, t, seed, qpos[b].astype(np.float64))[:level]:
+                out[b, adr:adr + 7] = pose
+            continue
         if family == "layout":
             target = layout_target(t)
             if target is None:
@@ -343,6 +490,23 @@ def perturbed_qpos(scene: str, family: str, level: int, task_ids, seeds, qpos) -
             raise ValueError(f"no valid {family} level-{level} instance for task {t} seed {seed} "
                              f"in {MAX_DRAWS} draws (last: {problem})")
         out[b] = candidate
+    return out
+
+
+def episode_presence(scene: str, task_ids, qpos) -> np.ndarray:
+    """[B, MAX_OBJECTS] float32: each episode's object presence (env.reset_to's `present`) at
+    its initial state qpos [B, nq]: its task's (layouts.presence), and 1 for a parked object that
+    qpos puts off its parking spot (PARKED_TOL; the distractors family's)."""
+    s = scene_checks(scene)
+    names = [n for _, n in scenes.FREE_OBJECTS[scene]]
+    qpos = np.asarray(qpos, np.float64)
+    task_rows = {t: np.asarray(layouts.presence(scene, t)) for t in set(np.asarray(task_ids)
+                                                                         .tolist())}
+    out = np.stack([task_rows[t] for t in np.asarray(task_ids).tolist()]).astype(np.float32)
+    for name, spot in scenes.PARKING.get(scene, {}).items():
+        adr = s.free_qpos[name]
+        away = np.linalg.norm(qpos[:, adr:adr + 2] - scenes.world_xy(spot), axis=1) > PARKED_TOL
+        out[away, names.index(name)] = 1.0
     return out
 
 
