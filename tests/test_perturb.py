@@ -266,6 +266,8 @@ def test_eval_py_bad_perturbations_are_one_line(tmp_path):
                           (["--perturb=layout:7"], "level must be an integer in [1, 5]"),
                           (["--perturb=layout", "--tasks=10"],
                            "the layout perturbation applies to none of tasks [10]"),
+                          (["--perturb=distractors:2", "--tasks=0"],
+                           "the distractors perturbation applies to none of tasks [0]"),
                           (["--perturb=state_noise", "--sweep"], "--perturb")):
         _one_line_fatal(["--checkpoint", str(tmp_path), *flags], needle)
 

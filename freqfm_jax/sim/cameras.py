@@ -10,7 +10,9 @@
 (object_state: a free object's qpos is its body's world pose, an articulated one's its joint
 position). An absent slot (the objects a LIBERO-Object task parks at the table's edge) is moved
 out of view, in rollouts too, so that both see the same scene (LIBERO's own scenes of those tasks
-hold only the task's objects). So training renders the demonstrations' images without storing a
+hold only the task's objects). Absent is what the observation's present column says: a parked
+object that the robustness distractors put on the table is present in its episode
+(sim/perturb.py), and in view. So training renders the demonstrations' images without storing a
 single pixel. Fixed geoms (table,
 walls, racks) come from the model; the images are those the rollouts see at the same state.
 
@@ -119,8 +121,9 @@ class Cameras:
         return default_view(self.params)
 
     def of_episode(self, qpos_seq, present, frames_per_call: int = 32) -> np.ndarray:
-        """A recorded episode (qpos_seq [T, nq]; present [MAX_OBJECTS], layouts.presence of its
-        task) -> uint8 [T, cameras, S, S, 3], what a pixel policy saw at each step."""
+        """A recorded episode (qpos_seq [T, nq]; present [MAX_OBJECTS], its presence: the
+        task's layouts.presence, perturb.episode_presence with distractors) -> uint8
+        [T, cameras, S, S, 3], what a pixel policy saw at each step."""
         qpos_seq = np.asarray(qpos_seq, np.float32)
         present = jnp.asarray(present) > 0
         if qpos_seq.ndim != 2 or qpos_seq.shape[1] != self.home_qpos.shape[0]:

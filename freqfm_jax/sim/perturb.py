@@ -54,7 +54,7 @@ families' instances are drawn on the host too (`image_views`, from instance_rng)
 rendering as traced arrays (evaluation/agents.view_agent). Distractors are only the bodies a
 scene already holds (a task's parked objects): adding bodies would recompile the scene, so the
 scenes that park nothing have none. They meet the other objects only through the scene's contact
-pairs (objects.py: a carried item passes through a distractor; the fingers touch it).
+pairs (scenes.pairs, robot_pairs: the fingers touch it, a carried grocery item passes through).
 """
 import functools
 
@@ -350,10 +350,11 @@ def distractor_problem(scene: str, qpos, name: str, task_id: int) -> str | None:
     g1, g2 = m.pair_geom1, m.pair_geom2
     b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
     body = s.object_body[name]
-    mine = ((b1 == body) != (b2 == body)) & ~np.isin(b1, [0, s.table_body]) & ~np.isin(
+    pairs = ((b1 == body) != (b2 == body)) & ~np.isin(b1, [0, s.table_body]) & ~np.isin(
         b2, [0, s.table_body])  # its support on the table, its catch on the floor: as parked
-    gap = (np.linalg.norm(d.geom_xpos[g1[mine]] - d.geom_xpos[g2[mine]], axis=1)
-           - m.geom_rbound[g1[mine]] - m.geom_rbound[g2[mine]])
+    g1, g2 = g1[pairs], g2[pairs]
+    gap = (np.linalg.norm(d.geom_xpos[g1] - d.geom_xpos[g2], axis=1) - m.geom_rbound[g1]
+           - m.geom_rbound[g2])
     if np.any(gap <= 0.0):
         return "in the contact broad phase of another object"
     return None
@@ -362,7 +363,7 @@ def distractor_problem(scene: str, qpos, name: str, task_id: int) -> str | None:
 def settle_problem(scene: str, qpos, names) -> str | None:
     """Why the objects `names` do not rest at `qpos`, or None: a contact of theirs deeper than
     libero_states.PENETRATION_TOL, or one of them moving more than libero_states.SETTLE_TOL in
-    its SETTLE_STEPS physics steps with the arm held (its initial-state check)."""
+    its SETTLE_STEPS physics steps with the arm held (the check of LIBERO's initial states)."""
     s = scene_checks(scene)
     m, d = s.model, s.data
     libero_states.hold(m, d, np.asarray(qpos, np.float64), s.indices)
@@ -456,7 +457,9 @@ def perturbed_qpos(scene: str, family: str, level: int, task_ids, seeds, qpos) -
     """[B, nq] float32 initial states of a qpos family at `level` from the unperturbed `qpos`
     [B, nq] of the episodes (task_ids, seeds [B]): level 0 returns them unchanged. Each
     episode's instance is the first valid draw of instance_rng(seed, family, level); ValueError
-    if none of MAX_DRAWS is."""
+    if none of MAX_DRAWS is. distractors: the first min(level, parked) objects of the episode's
+    _distractor_draws (their presence: episode_presence); ValueError for a task that parks
+    nothing."""
     _check(family, level)
     if family not in QPOS_FAMILIES:
         raise ValueError(f"{family!r} does not perturb the initial state")
