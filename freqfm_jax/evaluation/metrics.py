@@ -45,11 +45,42 @@ def difference_interval(successes_a: int, trials_a: int, successes_b: int, trial
     intervals, so it stays inside [-1, 1] and behaves at 0% / 100%."""
     pa = successes_a / trials_a if trials_a > 0 else 0.0
     pb = successes_b / trials_b if trials_b > 0 else 0.0
-    la, ua = wilson_interval(successes_a, trials_a, z)
-    lb, ub = wilson_interval(successes_b, trials_b, z)
-    d = pa - pb
+    return _newcombe(pa, wilson_interval(successes_a, trials_a, z), pb,
+                     wilson_interval(successes_b, trials_b, z))
+
+
+def _newcombe(pa, interval_a, pb, interval_b):
+    """Newcombe's hybrid of two single-proportion intervals -> (low, high) of pa - pb."""
+    (la, ua), (lb, ub), d = interval_a, interval_b, pa - pb
     return (max(-1.0, d - math.sqrt((pa - la) ** 2 + (ub - pb) ** 2)),
             min(1.0, d + math.sqrt((ua - pa) ** 2 + (pb - lb) ** 2)))
+
+
+def mean_rate_interval(successes, trials, z: float = Z95):
+    """The unweighted mean of K binomial proportions (LIBERO's average: the mean of the suites'
+    success rates, each suite a stratum) -> (mean, low, high). The interval is Wilson's at Kish's
+    effective sample size n_eff = p (1 - p) / Var(p), Var(p) = sum_k p_k (1 - p_k) / n_k / K^2,
+    capped at the pooled count sum_k n_k (Korn & Graubard 1998): with equal n_k the mean is the
+    pooled rate and n_eff >= sum_k n_k (Jensen), so the interval is the pooled counts' Wilson
+    interval; with unequal n_k it widens as the small strata weigh in. successes, trials: [K]."""
+    k, n = np.asarray(successes, float), np.asarray(trials, float)
+    if k.shape != n.shape or k.ndim != 1 or not len(k) or np.any(n <= 0):
+        raise ValueError(f"mean_rate_interval needs [K] successes and positive trials, got "
+                         f"{successes} / {trials}")
+    rates = k / n
+    p, total = float(rates.mean()), float(n.sum())
+    var = float(np.sum(rates * (1 - rates) / n)) / len(n) ** 2
+    n_eff = total if var <= p * (1 - p) / total else p * (1 - p) / var
+    return (p, *wilson_interval(p * n_eff, n_eff, z))
+
+
+def mean_rate_difference_interval(successes_a, trials_a, successes_b, trials_b,
+                                  z: float = Z95):
+    """(low, high) of mean_k p_a,k - mean_k p_b,k for independent policies: Newcombe's hybrid of
+    the two mean_rate_intervals (difference_interval's with one stratum each)."""
+    pa, *ia = mean_rate_interval(successes_a, trials_a, z)
+    pb, *ib = mean_rate_interval(successes_b, trials_b, z)
+    return _newcombe(pa, ia, pb, ib)
 
 
 JERK_MEASURES = ("joint", "action")  # the per-episode columns jerk_<m>, summary mean_jerk_<m>

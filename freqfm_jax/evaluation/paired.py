@@ -60,13 +60,22 @@ def mde(pairs: int, discordant_rate: float, z_alpha: float = Z95, z_power: float
 
 
 def _keys(episodes):
-    return list(zip((int(t) for t in episodes["task_id"]), (int(s) for s in episodes["seed"])))
+    keys = zip((int(t) for t in episodes["task_id"]), (int(s) for s in episodes["seed"]))
+    if episodes.get("instance") is None:
+        return list(keys)
+    return [(*k, str(i)) for k, i in zip(keys, episodes["instance"])]
+
+
+def _key_text(k):
+    return f"task {k[0]}, seed {k[1]}" + (f", instance {k[2]}" if len(k) > 2 else "")
 
 
 def pair(episodes_a: dict, episodes_b: dict):
     """Per-episode columns of two evaluations -> (task_id [N], success_a [N], success_b [N]) in
-    a's order, matched on (task id, seed). Refuses (PairingError) evaluations whose initial states
-    differ, naming the first episode of either that the other lacks."""
+    a's order, matched on (task id, seed), or (task id, seed, instance) where the columns have an
+    "instance" (several perturbed instances of one initial state: robustness's "family:level").
+    Refuses (PairingError) evaluations whose initial states differ, naming the first episode of
+    either that the other lacks."""
     source_a, source_b = (e.get("init_states", "registry") for e in (episodes_a, episodes_b))
     if source_a != source_b:  # the same (task, seed) starts elsewhere under the other source
         raise PairingError(f"initial states differ: a starts from the {source_a!r} states, b "
@@ -78,12 +87,12 @@ def pair(episodes_a: dict, episodes_b: dict):
     index_b = {k: i for i, k in enumerate(keys_b)}
     for i, k in enumerate(keys_a):
         if k not in index_b:
-            raise PairingError(f"initial states differ: episode {i} of a (task {k[0]}, seed "
-                               f"{k[1]}) is not in b")
+            raise PairingError(f"initial states differ: episode {i} of a ({_key_text(k)}) "
+                               "is not in b")
     if len(keys_b) != len(keys_a):
         k = next(k for k in keys_b if k not in set(keys_a))
-        raise PairingError(f"initial states differ: episode {keys_b.index(k)} of b (task {k[0]}, "
-                           f"seed {k[1]}) is not in a")
+        raise PairingError(f"initial states differ: episode {keys_b.index(k)} of b "
+                           f"({_key_text(k)}) is not in a")
     order = np.array([index_b[k] for k in keys_a], int)
     success_a = np.asarray(episodes_a["success"], bool)
     success_b = np.asarray(episodes_b["success"], bool)[order]
@@ -139,12 +148,7 @@ def compare(episodes_a, episodes_b, group="overall", samples=BOOTSTRAP_SAMPLES, 
     (McNemar approximation at the observed discordant rate), "mde_bootstrap" ((z_a + z_b) x the
     bootstrap standard error, which carries the task clustering)}; None when the group has no
     pair."""
-    pairs = []
-    for a, b in zip(episodes_a, episodes_b):
-        task, sa, sb = pair(a, b)
-        sel = _in_group(task, group)
-        if sel.any():
-            pairs.append((task[sel], sa[sel], sb[sel]))
+    pairs = _group_pairs(episodes_a, episodes_b, group)
     if not pairs:
         return None
     tasks = sorted({int(t) for task, _, _ in pairs for t in task})
@@ -152,17 +156,68 @@ def compare(episodes_a, episodes_b, group="overall", samples=BOOTSTRAP_SAMPLES, 
     total, n_a, n_b = int(n.sum()), int(plus.sum()), int(minus.sum())
     per_seed = [float(np.mean(a.astype(float) - b)) for _, a, b in pairs]
     reps = bootstrap(n, plus, minus, samples, seed)
-    se = float(np.std(reps, ddof=1)) if samples > 1 else None
     fixed = bootstrap(n, plus, minus, samples, seed, resample_tasks=False)
     rate = (n_a + n_b) / total
-    return {"delta": (n_a - n_b) / total, "per_seed": per_seed,
-            "sd": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else None,
-            "ci95": [float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5))],
-            "interval": "paired bootstrap", "se_bootstrap": se,
-            "ci95_fixed_tasks": [float(np.percentile(fixed, 2.5)),
-                                 float(np.percentile(fixed, 97.5))],
-            "discordant": [n_a, n_b],
+    return {"delta": (n_a - n_b) / total, **_spread(per_seed, reps, fixed),
+            "interval": "paired bootstrap", "discordant": [n_a, n_b],
             "p_mcnemar": mcnemar_exact(n_a, n_b), "pairs": total, "tasks": len(tasks),
             "seeds": len(pairs), "episodes_per_task": total / (len(tasks) * len(pairs)),
-            "discordant_rate": rate, "mde": mde(total, rate),
+            "discordant_rate": rate, "mde": mde(total, rate)}
+
+
+def _group_pairs(episodes_a, episodes_b, group):
+    """[(task_id, success_a, success_b)] of `group`'s episodes, one per training seed that has
+    them (pair's columns)."""
+    pairs = []
+    for a, b in zip(episodes_a, episodes_b):
+        task, sa, sb = pair(a, b)
+        sel = _in_group(task, group)
+        if sel.any():
+            pairs.append((task[sel], sa[sel], sb[sel]))
+    return pairs
+
+
+def _spread(per_seed, reps, fixed):
+    """compare's spread entries from the per-seed differences and the bootstrap replicates
+    (two-stage and with the tasks kept)."""
+    se = float(np.std(reps, ddof=1)) if len(reps) > 1 else None
+    return {"per_seed": per_seed,
+            "sd": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else None,
+            "ci95": [float(np.percentile(reps, 2.5)), float(np.percentile(reps, 97.5))],
+            "se_bootstrap": se,
+            "ci95_fixed_tasks": [float(np.percentile(fixed, 2.5)),
+                                 float(np.percentile(fixed, 97.5))],
             "mde_bootstrap": None if se is None else (Z95 + Z80) * se}
+
+
+def compare_mean(episodes_a, episodes_b, groups, samples=BOOTSTRAP_SAMPLES, seed=0):
+    """a - b in the unweighted mean of the groups' success rates (LIBERO's average of its
+    suites), on identical initial states, one (episodes_a, episodes_b) pair per training seed.
+
+    A stratified paired bootstrap: each group's replicates as compare draws them (its tasks
+    resampled within the group, then the episodes), from its own stream, averaged over the
+    groups replicate by replicate. -> compare's keys with "delta" the mean of the groups' pooled
+    differences, "interval": "paired bootstrap, suite mean", "groups" (their number), and no
+    McNemar test ("p_mcnemar", "mde": None: McNemar tests the pooled difference); None unless
+    every group has pairs in every seed."""
+    parts = [_group_pairs(episodes_a, episodes_b, g) for g in groups]
+    if not parts or any(len(p) != len(episodes_a) or not p for p in parts):
+        return None
+    deltas, reps, fixed = [], [], []
+    for i, pairs in enumerate(parts):
+        tasks = sorted({int(t) for task, _, _ in pairs for t in task})
+        n, plus, minus = _cluster_counts(pairs, tasks)
+        deltas.append((int(plus.sum()) - int(minus.sum())) / int(n.sum()))
+        reps.append(bootstrap(n, plus, minus, samples, seed + i))
+        fixed.append(bootstrap(n, plus, minus, samples, seed + i, resample_tasks=False))
+    per_seed = [float(np.mean([np.mean(p[s][1].astype(float) - p[s][2]) for p in parts]))
+                for s in range(len(episodes_a))]
+    total = sum(len(task) for p in parts for task, _, _ in p)
+    n_a = sum(int((a & ~b).sum()) for p in parts for _, a, b in p)
+    n_b = sum(int((b & ~a).sum()) for p in parts for _, a, b in p)
+    return {"delta": float(np.mean(deltas)),
+            **_spread(per_seed, np.mean(reps, axis=0), np.mean(fixed, axis=0)),
+            "interval": "paired bootstrap, suite mean", "discordant": [n_a, n_b],
+            "p_mcnemar": None, "pairs": total, "groups": len(parts),
+            "tasks": len({int(t) for p in parts for task, _, _ in p for t in task}),
+            "seeds": len(episodes_a), "discordant_rate": (n_a + n_b) / total, "mde": None}

@@ -208,9 +208,32 @@ def write_videos(out_dir: str, rollouts, image_size: int = VIDEO_IMAGE_SIZE,
 # --- comparison tables over training seeds (scripts/paper_tables.py) --------------------------
 # The inputs are metrics.summarize summaries (or the same read back from results.json, where nan
 # became None), one per training seed of one evaluation.
+AVG = "avg"  # the group of LIBERO's average: the mean of the suites' success rates
+
+
 def group_row(summary: dict, group: str):
-    """The row of `group` ("overall" or a suite name) of a summary; None if absent."""
+    """The row of `group` ("overall", AVG or a suite name) of a summary; None if absent. AVG's:
+    {"success_rate": the mean of the suites' rates, "successes" / "episodes": pooled, "suites":
+    their number, "ci95": metrics.mean_rate_interval's} (no jerk: LIBERO averages success);
+    it equals "overall"'s rate when every suite has as many episodes."""
+    if group == AVG:
+        rows = list(summary["suites"].values())
+        if not rows:
+            return None
+        rate, low, high = metrics.mean_rate_interval([r["successes"] for r in rows],
+                                                     [r["episodes"] for r in rows])
+        return {"success_rate": rate, "successes": sum(r["successes"] for r in rows),
+                "episodes": sum(r["episodes"] for r in rows), "suites": len(rows),
+                "ci95": [low, high]}
     return summary["overall"] if group == "overall" else summary["suites"].get(group)
+
+
+def _suite_counts(summaries):
+    """([successes], [episodes]) per suite pooled over the summaries (one per training seed), in
+    the first summary's suite order: AVG's strata."""
+    suites = list(summaries[0]["suites"])
+    return ([sum(s["suites"][g]["successes"] for s in summaries) for g in suites],
+            [sum(s["suites"][g]["episodes"] for s in summaries) for g in suites])
 
 
 def _finite(x):
@@ -229,18 +252,22 @@ def _mean_sd(values):
 def seed_stats(summaries, group: str):
     """One evaluation of several training seeds -> {"success_rate": mean over seeds, "sd": sample
     sd over seeds (None for one seed), "per_seed": [rates], "successes" / "episodes": pooled
-    counts, "ci95": Wilson interval of the pooled counts, "seeds", and per jerk measure m
+    counts, "ci95": Wilson interval of the pooled counts (AVG: metrics.mean_rate_interval of
+    each suite's pooled counts), "seeds", and per jerk measure m
     (metrics.JERK_MEASURES) "mean_jerk_<m>" (mean over seeds), "jerk_<m>_sd",
     "per_seed_jerk_<m>"}; None if no summary has the group."""
-    rows = [group_row(s, group) for s in summaries]
-    rows = [r for r in rows if r is not None]
-    if not rows:
+    present = [(s, r) for s in summaries if (r := group_row(s, group)) is not None]
+    if not present:
         return None
+    rows = [r for _, r in present]
     rates = [r["success_rate"] for r in rows]
     k, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+    if group == AVG:  # the mean of the suites' rates, each suite's counts pooled over seeds
+        ci = metrics.mean_rate_interval(*_suite_counts([s for s, _ in present]))[1:]
+    else:
+        ci = metrics.wilson_interval(k, n)
     out = {"success_rate": sum(rates) / len(rates), "sd": _mean_sd(rates)[1], "per_seed": rates,
-           "successes": k, "episodes": n, "ci95": list(metrics.wilson_interval(k, n)),
-           "seeds": len(rows)}
+           "successes": k, "episodes": n, "ci95": list(ci), "seeds": len(rows)}
     for m in metrics.JERK_MEASURES:
         jerks = [row_jerk(r, m) for r in rows]
         out[f"mean_jerk_{m}"], out[f"jerk_{m}_sd"] = _mean_sd(jerks)
@@ -251,16 +278,21 @@ def seed_stats(summaries, group: str):
 def paired_delta(summaries_a, summaries_b, group: str):
     """a - b in success rate, paired seed by seed (equal-length lists, same seed order):
     {"delta": mean of the per-seed differences, "sd" (None for one seed), "per_seed",
-    "ci95": Newcombe interval of the pooled counts (metrics.difference_interval)}; None if a pair
-    lacks the group."""
+    "ci95": Newcombe interval of the pooled counts (metrics.difference_interval; AVG: of the
+    suites' pooled counts, metrics.mean_rate_difference_interval)}; None if a pair lacks the
+    group."""
     pairs = [(group_row(a, group), group_row(b, group)) for a, b in zip(summaries_a, summaries_b)]
     if not pairs or any(a is None or b is None for a, b in pairs):
         return None
     diffs = [a["success_rate"] - b["success_rate"] for a, b in pairs]
-    ci = metrics.difference_interval(sum(a["successes"] for a, _ in pairs),
-                                     sum(a["episodes"] for a, _ in pairs),
-                                     sum(b["successes"] for _, b in pairs),
-                                     sum(b["episodes"] for _, b in pairs))
+    if group == AVG:
+        ci = metrics.mean_rate_difference_interval(*_suite_counts(summaries_a),
+                                                   *_suite_counts(summaries_b))
+    else:
+        ci = metrics.difference_interval(sum(a["successes"] for a, _ in pairs),
+                                         sum(a["episodes"] for a, _ in pairs),
+                                         sum(b["successes"] for _, b in pairs),
+                                         sum(b["episodes"] for _, b in pairs))
     return {"delta": sum(diffs) / len(diffs), "sd": _mean_sd(diffs)[1], "per_seed": diffs,
             "ci95": list(ci)}
 

@@ -6,7 +6,7 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
         [--backbones pi0,pi05] [--seeds 0,1] [--steps 2000] [--episodes 50] \\
         [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4] \\
         [--sweep] [--jerk_study] [--lambda0s 0,0.25,0.5,1,2,3] [--betas 0.25,0.5,1,2,4] \\
-        [--tables_only]
+        [--perturb all [--perturb_episodes 10]] [--tables_only]
 
 For every (variant, backbone, seed) the run trains with `freqfm_jax.experiment.run` into
 OUT/runs/<variant>_<backbone>_s<seed>/ (checkpoints, export/, metrics.jsonl) and evaluates the
@@ -22,17 +22,25 @@ With --jerk_study the freqfm policy is also evaluated over the grids themselves,
 evaluation split (standard CFG at every lambda0, STB-CFG at every lambda0 > 0 and finite beta,
 lambda0 = 0 once: paper.plan.study_points) into jerk_study/<point>/, and the scripted experts
 on the same initial states into OUT/expert/: the floors of jerk.md's study.
+With --perturb SPEC (eval.py's: FAMILY[:LEVEL] or all) the temporal and freqfm policies are
+also evaluated under LIBERO-Plus-style perturbations (freqfm_jax/evaluation/robustness.py, each
+at its main evaluation's guidance and scales) into robustness/, on --perturb_episodes per task
+(default --episodes); the image families are left out of state policies' "all".
 A run is done when its result.json exists: a rerun of the same command skips finished runs,
 resumes a killed training from its last checkpoint and re-evaluates only missing evaluations.
 Training settings that differ from a run already on disk fail before anything is trained;
 changed sampling.* / eval.* / selection settings re-evaluate the trained policies (replacing
 their eval_<guidance>/).
 
-Writes OUT/main.md (temporal vs FreqFM per backbone, success per suite and overall, delta over
-the paired temporal baseline), OUT/ablations.md, OUT/jerk.md (standard CFG vs STB-CFG at equal
+Writes OUT/main.md (temporal vs FreqFM per backbone, success per suite in LIBERO's order,
+Spatial, Object, Goal, Long, with several suites LIBERO's average Avg (the mean of the suites'
+rates), and overall (the pooled episodes), delta over the paired temporal baseline), OUT/ablations.md, OUT/jerk.md (standard CFG vs STB-CFG at equal
 lambda0 for the FreqFM policy: jerk of the actions and of the joints, the clip rate; with
 --jerk_study the grid, its rows of comparable success and the floors), with --sweep
-OUT/sweep.md and OUT/sweep.png (validation success over the grids), and OUT/results.json
+OUT/sweep.md and OUT/sweep.png (validation success over the grids), with --perturb
+OUT/robustness.md (success per family and in total, temporal vs FreqFM per backbone paired on
+identical perturbed instances, the correlation of the gain with the baseline's success) and
+OUT/robustness.png (success against level per family, a line per policy), and OUT/results.json
 (every raw number, the command, the commit, seeds, steps, date); the tables are rewritten after
 every finished run. --tables_only writes them from the
 finished runs of the plan (e.g. made by several commands) and trains nothing.
@@ -66,7 +74,8 @@ def parse_args(argv):
     p.add_argument("--steps", type=int, default=None, help="train steps (default: the config's)")
     p.add_argument("--episodes", type=int, default=50, help="episodes (initial states) per task")
     p.add_argument("--suites", default=None,
-                   help="suites evaluated, comma list (default: the config's eval.suites)")
+                   help="suites evaluated, comma list (default: the config's eval.suites; "
+                        "configs/libero.py's: LIBERO's four)")
     p.add_argument("--tasks", default=None,
                    help="task ids evaluated instead of whole suites (default: eval.tasks)")
     p.add_argument("--split", default="test", choices=("test", "validation"),
@@ -92,6 +101,12 @@ def parse_args(argv):
                         f"{','.join(f'{x:g}' for x in DEFAULT_LAMBDA0S)})")
     p.add_argument("--betas", default=None, help="beta grid of --sweep and --jerk_study "
                    f"(default: {','.join(f'{x:g}' for x in DEFAULT_BETAS)})")
+    p.add_argument("--perturb", default=None, metavar="FAMILY[:LEVEL]",
+                   help="also evaluate the temporal and freqfm policies under robustness "
+                        "perturbations (eval.py --perturb: a family of freqfm_jax/sim/perturb.py "
+                        "or all, levels 1-5 unless one is given): robustness.md")
+    p.add_argument("--perturb_episodes", type=int, default=None,
+                   help="episodes per task of the robustness evaluation (default: --episodes)")
     p.add_argument("--tables_only", action="store_true",
                    help="write the tables from the runs already finished under OUT/runs (of "
                         "this plan, e.g. made by several calls); train and evaluate nothing")
@@ -165,8 +180,9 @@ def main(argv=None) -> dict:
         return record
     t_start = time.perf_counter()
     runner.execute(todo, record, out, args.eval_workers, log)
-    outputs = ", ".join(os.path.join(out, n)
-                        for n in ("main.md", "ablations.md", "jerk.md", "results.json"))
+    names = ("main.md", "ablations.md", "jerk.md") + (
+        ("robustness.md",) if plan["perturb"] else ()) + ("results.json",)
+    outputs = ", ".join(os.path.join(out, n) for n in names)
     log(f"all {len(runs)} runs finished in "
         f"{runner.format_duration(time.perf_counter() - t_start)}: {outputs}")
     return record

@@ -13,10 +13,12 @@ REFERENCE, METHOD = MAIN_VARIANTS
 JERK_GUIDANCES = ("cfg", "stb")  # jerk.md: the METHOD policy under both, at the same lambda0
 STUDY_DIR = "jerk_study"  # a METHOD run's jerk-study evaluations: <run>/jerk_study/<point>/
 EXPERT_DIR = "expert"  # the scripted experts' evaluation (the jerk floor): OUT/expert/
+ROBUSTNESS_DIR = "robustness"  # a main run's robustness evaluation (--perturb): <run>/robustness/
 # Set by the command's own flags; --set may not touch them.
 RESERVED = {"variant": "--variants", "model.backbone": "--backbones", "seed": "--seeds",
             "train.steps": "--steps", "train.workdir": "--out", "resume": "(resumed when killed)",
             "eval.final_episodes": "--episodes (this script runs the evaluations)"}
+PERTURBED = MAIN_VARIANTS  # --perturb evaluates the robustness of the main pair's policies
 
 
 class UsageError(ValueError):
@@ -77,10 +79,12 @@ def expert_settings(selection):
 
 class Run:
     def __init__(self, variant, backbone, seed, cfg, directory, selection, sweep=None,
-                 study=None):
+                 study=None, perturb=None):
         self.variant, self.backbone, self.seed, self.cfg = variant, backbone, seed, cfg
         self.sweep = sweep  # None, or {"lambda0s", "betas"}: guidance scales chosen on validation
         self.study = study  # None, or {"lambda0s", "betas"}: the jerk study's grids (METHOD)
+        # None, or {"spec": a --perturb spec, "episodes_per_task"}: its robustness evaluation
+        self.perturb = perturb
         self.name = f"{variant}_{backbone}_s{seed}"
         self.dir = directory
         self.main_guidance = cfg.sampling.guidance
@@ -119,6 +123,24 @@ class Run:
         return round_trip({**self.selection, "guidance": guidance,
                            "num_steps": int(self.cfg.sampling.num_steps), "lambda0": lam,
                            "beta": beta})
+
+    def robustness_settings(self):
+        """The settings its robustness evaluation must have: the main guidance at the main
+        evaluation's scales (under --sweep the selected ones; None before the sweep ran) on the
+        plan's selection at --perturb_episodes, and the spec; None without --perturb."""
+        if self.perturb is None:
+            return None
+        g, s = self.main_guidance, self.cfg.sampling
+        scales = {"lambda0": float(s.lambda0), "beta": float(s.beta)}
+        if self.sweep is not None and g != "none":
+            selected = self.selected_scales()
+            if selected is None:
+                return None
+            scales = {"lambda0": selected["lambda0"],
+                      "beta": selected["beta"] if g == "stb" else float(s.beta)}
+        return round_trip({**self.selection, "guidance": g, "num_steps": int(s.num_steps),
+                           **scales, "perturb": self.perturb["spec"],
+                           "episodes_per_task": self.perturb["episodes_per_task"]})
 
     def selected_scales(self):
         """{"lambda0", "beta"} the sweep of this run's policy selected, or None before it ran."""
@@ -224,6 +246,12 @@ def make_plan(args):
     if args.eval_workers < 0:
         raise UsageError(f"--eval_workers must be >= 0, got {args.eval_workers}")
     sweep, study = _grids(args)
+    if args.perturb is None and args.perturb_episodes is not None:
+        raise UsageError("--perturb_episodes sets the robustness evaluation's episodes; add "
+                         "--perturb")
+    if args.perturb is not None and METHOD not in variants and REFERENCE not in variants:
+        raise UsageError(f"--perturb evaluates the {REFERENCE} and {METHOD} policies: add one "
+                         "of them to --variants")
     from freqfm_jax.evaluation import pipeline
     from freqfm_jax.evaluation import rollout as rollout_lib
     from freqfm_jax.sim import libero_states
@@ -248,6 +276,7 @@ def make_plan(args):
             if not cfg.train.export:
                 raise ValueError("config field 'train.export': the evaluations read "
                                  "the exported bundle; keep it True")
+            perturb = _perturb(args, cfg, task_ids)
         except ValueError as e:
             raise UsageError(str(e)) from None
         sel = {"task_ids": task_ids, "episodes_per_task": args.episodes,
@@ -260,7 +289,8 @@ def make_plan(args):
                              f"{selection}); give --tasks / --suites explicitly")
         selection = sel
         return Run(variant, backbone, seed, cfg, run_dir, sel, round_trip(sweep),
-                   round_trip(study) if variant == METHOD else None)
+                   round_trip(study) if variant == METHOD else None,
+                   perturb if variant in PERTURBED else None)
 
     if study is not None and METHOD not in variants:
         raise UsageError(f"--jerk_study studies the {METHOD} policy: add {METHOD} to --variants")
@@ -270,9 +300,34 @@ def make_plan(args):
     runs.sort(key=lambda r: (r.variant not in MAIN_VARIANTS, seeds.index(r.seed),
                              backbones.index(r.backbone), order[r.variant]))
     runs.sort(key=lambda r: r.trained_by is not None)  # stable: shared runs after their source
+    perturbed = [r.perturb for r in runs if r.perturb is not None]
     return runs, {"variants": variants, "backbones": backbones, "seeds": seeds,
                   "selection": selection, "sweep": round_trip(sweep),
-                  "jerk_study": round_trip(study)}
+                  "jerk_study": round_trip(study),
+                  "perturb": round_trip(perturbed[0]) if perturbed else None}
+
+
+def _perturb(args, cfg, task_ids):
+    """--perturb / --perturb_episodes -> None or {"spec", "episodes_per_task"}, checked against
+    the selection and the config's observation (an image family needs a pixel policy; "all"
+    leaves them out of a state policy's evaluation); ValueError otherwise."""
+    if args.perturb is None:
+        return None
+    from freqfm_jax.evaluation import pipeline
+    from freqfm_jax.sim import libero_states
+    from freqfm_jax.sim import tasks as tasks_lib
+
+    episodes = args.episodes if args.perturb_episodes is None else args.perturb_episodes
+    try:
+        tasks_lib.check_selection(task_ids, episodes, args.split)
+        libero_states.check_episodes(cfg.eval.init_states, episodes)
+    except ValueError as e:
+        raise ValueError(f"--perturb_episodes: {e}") from None
+    try:
+        pipeline.check_perturb(args.perturb, task_ids, observation=cfg.model.observation)
+    except ValueError as e:
+        raise ValueError(f"--perturb: {e}") from None
+    return {"spec": args.perturb.strip(), "episodes_per_task": int(episodes)}
 
 
 def _share_training(runs, build):

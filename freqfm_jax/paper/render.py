@@ -1,11 +1,15 @@
-"""The tables as markdown (main.md, ablations.md, jerk.md, sweep.md), the sweep as a figure
-(sweep.png), and results.json: every output file of a record, rewritten after each finished run."""
+"""The tables as markdown (main.md, ablations.md, jerk.md, sweep.md, robustness.md), the sweep
+and the robustness levels as figures (sweep.png, robustness.png), and results.json: every output
+file of a record, rewritten after each finished run."""
 import json
 import os
+
+import numpy as np
 
 from freqfm_jax import files
 from freqfm_jax.evaluation import report
 from freqfm_jax.paper.plan import METHOD, REFERENCE
+from freqfm_jax.paper import tables as tables_lib
 from freqfm_jax.paper.tables import compute_tables
 
 BACKBONE_LABELS = {"pi0": "π0", "pi05": "π0.5"}
@@ -53,7 +57,16 @@ def _header(record, title):
 
 
 def _group_label(g):
-    return "Overall" if g == "overall" else g.capitalize()
+    return {"overall": "Overall", report.AVG: "Avg"}.get(g, g.capitalize())
+
+
+GROUPS_TEXT = (
+    "Columns: LIBERO's suites in its order (Long: LIBERO-10); Avg: LIBERO's average, the mean of "
+    "the suites' success rates, as LIBERO's tables report it (its interval: Wilson's at the "
+    "stratified mean's effective sample size, metrics.mean_rate_interval); Overall: the pooled "
+    "episodes, i.e. the suites weighted by their episode counts. The two are the same number when "
+    "every suite has as many episodes (whole suites of ten tasks) and differ when the counts "
+    "differ (a --tasks selection covering part of a suite).")
 
 
 MAIN_LEGEND = (
@@ -72,6 +85,11 @@ PAIRED_TEXT = (
     "seeds). MDE: the smallest difference detectable at two-sided α = 0.05 with power 0.8 "
     "(evaluation/paired.py: McNemar's approximation at the observed discordant rate; in "
     "parentheses the same from the clustered bootstrap's standard error).")
+SUITE_MEAN_TEXT = (
+    "Avg's Δ: the mean of the suites' paired differences, its interval a stratified paired "
+    "bootstrap (each suite's tasks resampled within the suite, then its episodes; the suites' "
+    "replicates averaged), with no McNemar test or MDE (those test the pooled difference: "
+    "Overall's).")
 UNPAIRED_TEXT = (
     "‡ [95% Newcombe interval of the pooled episodes, unpaired]: these evaluations stored no "
     "per-episode outcomes, so they cannot be paired by initial state; no McNemar test, and the "
@@ -83,6 +101,7 @@ def _interval_text(deltas):
     """The legend's sentences for the interval kinds among `deltas`."""
     kinds = {d["interval"] for d in deltas if d is not None}
     text = [PAIRED_TEXT] if "paired bootstrap" in kinds else []
+    text += [SUITE_MEAN_TEXT] if "paired bootstrap, suite mean" in kinds else []
     text += [UNPAIRED_TEXT] if "newcombe" in kinds else []
     return " ".join(text) or "[no comparison finished yet]."
 
@@ -152,7 +171,12 @@ def main_markdown(record, tables):
     deltas = [tables["main"][bb]["delta"][g] for bb in record["plan"]["backbones"]
               for g in groups]
     return text + MAIN_LEGEND.format(method=METHOD, ref=REFERENCE, scales=_scales_legend(record),
-                                     interval=_interval_text(deltas))
+                                     interval=_interval_text(deltas)) + _groups_text(groups)
+
+
+def _groups_text(groups):
+    """The legend's sentence on the columns when there is an Avg column."""
+    return ("\n" + GROUPS_TEXT + "\n") if report.AVG in groups else ""
 
 
 def ablations_markdown(record, tables):
@@ -190,7 +214,8 @@ def ablations_markdown(record, tables):
         "Time-Domain Components: time coordinates with the per-timestep counterparts of all "
         "three stages; each w/o variant removes one component from FreqFM "
         "(config.VARIANT_SWITCHES);"
-        " w/o Transport Budget is standard CFG, the β → ∞ limit of STB-CFG at the same λ0.\n")
+        " w/o Transport Budget is standard CFG, the β → ∞ limit of STB-CFG at the same λ0.\n"
+        + _groups_text(groups))
 
 
 def _rel_cell(x):
@@ -267,7 +292,7 @@ def jerk_markdown(record, tables):
     return text + (
         "One trained FreqFM policy per seed, evaluated on the same initial states under each "
         "guidance. " + JERK_LEGEND + _interval_text(deltas) + "\n"
-        + (STUDY_LEGEND if study else ""))
+        + (STUDY_LEGEND if study else "") + _groups_text(groups))
 
 
 STUDY_LEGEND = (
@@ -440,6 +465,116 @@ def sweep_figure(record, path):
     return fig
 
 
+ROBUSTNESS_LEGEND = (
+    "LIBERO-Plus-style robustness (freqfm_jax/sim/perturb.py, evaluation/robustness.py), "
+    "zero-shot: success % [95% Wilson interval] over a family's perturbed episodes, its levels "
+    "pooled (1-5, or the one --perturb names: its tasks x {episodes} episodes x its levels); "
+    "**Total**: every family's perturbed episodes pooled; Unperturbed: level 0, the plain evaluation (every task). Mean ± sd over "
+    "seeds when several. Each policy at its main evaluation's guidance and scales (in "
+    "parentheses). Δ: FreqFM − temporal in percentage points, paired on identical instances: "
+    "the same task, test seed, family and level, from which sim/perturb.py alone draws the "
+    "perturbed initial state, camera, light or noise (the tables refuse records whose instances "
+    "differ); {interval} r: Pearson's correlation over the families of Δ against the temporal "
+    "baseline's success (n families; none below 3), the paper's gain-vs-baseline correlation "
+    "(it reports −0.81 and −0.95).\n")
+
+
+def _policy_label(variant, backbone, guidance):
+    label = BACKBONE_LABELS[backbone]
+    return (f"{label}† temporal ({guidance})" if variant == REFERENCE
+            else f"FreqFM ({label}, {guidance})")
+
+
+def robustness_markdown(record, tables):
+    """robustness.md: the LIBERO-Plus table, a row per family (and the unperturbed, total and
+    correlation rows), per backbone temporal, FreqFM, their paired Δ and McNemar p."""
+    rob = tables["robustness"]
+    text = _header(record, "Robustness (LIBERO-Plus style): temporal Flow Matching vs FreqFM")
+    backbones = record["plan"]["backbones"]
+    head = ["Family"]
+    for bb in backbones:
+        head += [_policy_label(v, bb, record["guidance_of"].get(v, "?")) for v in
+                 (REFERENCE, METHOD)] + [f"Δ ({BACKBONE_LABELS[bb]})",
+                                          f"McNemar p ({BACKBONE_LABELS[bb]})"]
+    names = ([("Unperturbed (level 0)", tables_lib.UNPERTURBED)] + [(f, f) for f in rob["families"]]
+             + [("**Total** (perturbed)", tables_lib.TOTAL)])
+    rows, deltas = [], []
+    for label, key in names:
+        cells = [label]
+        for bb in backbones:
+            row = rob["backbones"][bb]["rows"][key]
+            cells += [report.rate_cell(row[REFERENCE]), report.rate_cell(row[METHOD]),
+                      delta_cell(row["delta"]), p_cell(row["delta"])]
+            deltas.append(row["delta"])
+        rows.append(cells)
+    corr = ["r (Δ vs temporal success, over families)"]
+    for bb in backbones:
+        c = rob["backbones"][bb]["correlation"]
+        corr += ["—", "—", ("-" if c["r"] is None else f"{c['r']:+.2f}") + f" (n = {c['n']})",
+                 "—"]
+    rows.append(corr)
+    text += report.markdown_table(head, rows) + "\n"
+    for bb in backbones:
+        total = rob["backbones"][bb]["rows"][tables_lib.TOTAL]["delta"]
+        text += mde_line(total, f"{BACKBONE_LABELS[bb]}, total, FreqFM vs temporal")
+    notes = []
+    if rob["left_out"]:
+        notes.append(f"Left out: {', '.join(rob['left_out'])} (image families: these policies "
+                     "read no camera image; sim/perturb.py IMAGE_FAMILIES).")
+    notes += [f"{f} leaves out tasks {', '.join(map(str, t))} (no free target on the table: "
+              "perturb.layout_target)." for f, t in rob["tasks_left_out"].items()]
+    text += "\n" + "".join(f"- {n}\n" for n in notes) + ("\n" if notes else "")
+    return text + ROBUSTNESS_LEGEND.format(episodes=rob["spec"]["episodes_per_task"],
+                                           interval=_interval_text(deltas))
+
+
+FIGURE_DODGE = 0.06  # levels, between the policies' points at one level
+
+
+def robustness_figure(record, path):
+    """robustness.md's levels as a PNG: success (%, 95% Wilson interval of the pooled seeds)
+    against level (0: unperturbed) per family, one panel each, a line per policy (variant x
+    backbone; temporal dashed), the policies' points dodged FIGURE_DODGE apart. Returns the
+    Figure, or None before any robustness result."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    rob = record["tables"]["robustness"]
+    if not rob or not rob["families"]:
+        return None
+    families = rob["families"]
+    cols = min(4, len(families))
+    nrows = -(-len(families) // cols)
+    fig = Figure(figsize=(3.6 * cols, 3.2 * nrows))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, cols, squeeze=False).ravel()
+    policies = [(bb, v) for bb in record["plan"]["backbones"] for v in (REFERENCE, METHOD)]
+    for ax, family in zip(axes, families):
+        for i, (bb, v) in enumerate(policies):
+            points = [(lv, st) for lv, st in rob["levels"][bb][v].get(family, []) if st]
+            if not points:
+                continue
+            dodge = FIGURE_DODGE * (i - (len(policies) - 1) / 2)  # overlapping intervals apart
+            x = np.array([lv for lv, _ in points]) + dodge
+            y = np.array([100 * st["success_rate"] for _, st in points])
+            ci = np.array([st["ci95"] for _, st in points]).T * 100
+            yerr = np.maximum(0.0, [y - ci[0], ci[1] - y])  # no negative bar at 0% / 100%
+            ax.errorbar(x, y, yerr=yerr, marker="o", ms=4, capsize=2, color=f"C{i % 10}",
+                        linestyle="--" if v == REFERENCE else "-",
+                        label=_policy_label(v, bb, record["guidance_of"].get(v, "?")))
+        ax.set(title=family, xlabel="level (0: none)", ylabel="success %", ylim=(-2, 102))
+        ax.set_xticks(range(6))
+        ax.grid(alpha=0.3)
+    for ax in axes[len(families):]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"Robustness per family ({rob['spec']['episodes_per_task']} episodes per task "
+                 "and level)")
+    fig.tight_layout()
+    fig.savefig(os.fspath(path), format="png", dpi=100)
+    return fig
+
+
 def write_outputs(out, record):
     record["tables"] = compute_tables(record)
     os.makedirs(out, exist_ok=True)
@@ -447,9 +582,13 @@ def write_outputs(out, record):
                ("jerk.md", jerk_markdown)]
     if record["plan"].get("sweep"):
         writers.append(("sweep.md", sweep_markdown))
+    if record["plan"].get("perturb"):
+        writers.append(("robustness.md", robustness_markdown))
     for name, fn in writers:
         with open(os.path.join(out, name), "w") as f:
             f.write(fn(record, record["tables"]))
     if record["plan"].get("sweep"):
         sweep_figure(record, os.path.join(out, "sweep.png"))
+    if record["plan"].get("perturb"):
+        robustness_figure(record, os.path.join(out, "robustness.png"))
     files.write_atomic(os.path.join(out, "results.json"), report.dumps(record))

@@ -1,6 +1,7 @@
 """Running the plan: each run trains (or resumes a killed training, or reuses a finished one),
-then its evaluations run, in this thread or in a pool while the next runs train. A run is done
-when its result.json exists; evaluations whose saved settings match are not repeated."""
+then its evaluations run (with --perturb the main pair's robustness evaluation too), in this
+thread or in a pool while the next runs train. A run is done when its result.json exists;
+evaluations whose saved settings match are not repeated."""
 import concurrent.futures
 import json
 import os
@@ -27,6 +28,9 @@ def finished_result(run):
         study = result.get("study") or []
         if [p["settings"] for p in study] != [run.study_settings(p) for p in points]:
             return None
+    if run.perturb is not None and (result.get("robustness") or {}).get(
+            "settings") != run.robustness_settings():
+        return None
     return result
 
 
@@ -141,6 +145,40 @@ def evaluate_study(run, log):
     return records
 
 
+def evaluate_robustness(run, log):
+    """The robustness evaluation of the run's policy (--perturb: evaluation/robustness.py via
+    pipeline.run) at its main guidance and scales, into <run>/robustness/; reused when its
+    settings match. -> {"dir", "settings", "summary" and "episodes" (level 0's), "robustness"
+    {family: {"task_ids", "left_out", "levels"}}, "families_left_out", "wall_s"}, as read
+    back."""
+    source = run.trained_by or run  # the policy's own bundle
+    if run.sweep is not None and run.main_guidance != "none":
+        evaluate_run(run, run.main_guidance, log)  # its sweep selects the scales
+    out = run.path(plan_lib.ROBUSTNESS_DIR)
+    wanted = run.robustness_settings()
+    result = _saved(out, wanted)
+    if result is None:
+        from freqfm_jax.evaluation import pipeline
+
+        sel = run.selection
+        log(f"{run.name}: robustness evaluation {run.perturb['spec']}")
+        pipeline.run(source.dir, tasks=sel["task_ids"], episodes=wanted["episodes_per_task"],
+                     guidance=wanted["guidance"], lambda0=float(wanted["lambda0"]),
+                     beta=float(wanted["beta"]), num_steps=wanted["num_steps"],
+                     split=sel["split"], max_steps=sel["max_steps"],
+                     deterministic=sel["deterministic"], out=out,
+                     init_states=sel.get("init_states", "registry"), perturb=wanted["perturb"],
+                     log=lambda m: log(f"{run.name} [robustness] {m}"))
+        result = _saved(out, wanted)
+        if result is None:
+            raise RuntimeError(f"{out}: the robustness evaluation left no results.json with its "
+                               "settings")
+    return {"dir": out, "settings": wanted, "summary": result["summary"],
+            "episodes": result["episodes"], "robustness": result["robustness"],
+            "families_left_out": result.get("families_left_out", []),
+            "wall_s": result["settings"].get("wall_s")}
+
+
 def expert_floor(selection, out, log, evaluate=True):
     """The scripted experts on the plan's selection (OUT/expert/): {"dir", "settings",
     "summary", "episodes"}, evaluated now unless done with these settings (or `evaluate` is
@@ -165,28 +203,39 @@ def expert_floor(selection, out, log, evaluate=True):
 
 
 STUDY = "study"  # submit_evaluations' key of the jerk study (no guidance is named so)
+ROBUSTNESS = "robustness"  # and of the robustness evaluation
 
 
 def submit_evaluations(pool, run, log):
     """[future of {guidance: evaluation}]: one per guidance, or under --sweep one for all of
-    them in turn (standard CFG waits for STB-CFG's sweep; no two writers of one eval dir); and
-    with a jerk study one more, {STUDY: evaluate_study's records}."""
+    them in turn (standard CFG waits for STB-CFG's sweep; no two writers of one eval dir), the
+    robustness evaluation (its scales are the sweep's) last in it; with a jerk study one more,
+    {STUDY: evaluate_study's records}, and without --sweep one more for the robustness
+    evaluation, {ROBUSTNESS: evaluate_robustness's record}."""
+    robust = run.perturb is not None
     if run.sweep is None:
         futures = [pool.submit(lambda g=g: {g: evaluate_run(run, g, log)})
                    for g in run.guidances]
+        if robust:
+            futures.append(pool.submit(lambda: {ROBUSTNESS: evaluate_robustness(run, log)}))
     else:
-        futures = [pool.submit(lambda: {g: evaluate_run(run, g, log) for g in run.guidances})]
+        def in_turn():
+            done = {g: evaluate_run(run, g, log) for g in run.guidances}
+            return {**done, ROBUSTNESS: evaluate_robustness(run, log)} if robust else done
+        futures = [pool.submit(in_turn)]
     if run.study is not None:
         futures.append(pool.submit(lambda: {STUDY: evaluate_study(run, log)}))
     return futures
 
 
-def run_record(run, train, evals, made_by, study=None):
+def run_record(run, train, evals, made_by, study=None, robustness=None):
     record = {"name": run.name, "variant": run.variant, "backbone": run.backbone,
               "seed": run.seed, "dir": run.dir, "main_guidance": run.main_guidance,
               "spec": run.spec, "train": train, "evals": evals, "made_by": made_by}
     if study is not None:
         record["study"] = study
+    if robustness is not None:
+        record["robustness"] = robustness
     return record
 
 
@@ -201,8 +250,8 @@ def execute(todo, record, out, eval_workers, log):
     pending = {}  # name -> (run, train record, [future of {guidance: evaluation}], t0)
     t_start, done = time.perf_counter(), 0
 
-    def finish(run, train, evals, t0, study=None):
-        result = run_record(run, train, evals, made_by, study)
+    def finish(run, train, evals, t0, study=None, robustness=None):
+        result = run_record(run, train, evals, made_by, study, robustness)
         result["wall_s"] = time.perf_counter() - t0
         with open(run.path("result.json"), "w") as f:
             f.write(report.dumps(result))
@@ -217,19 +266,20 @@ def execute(todo, record, out, eval_workers, log):
                 evals = {}
                 for f in futures:
                     evals.update(f.result())  # re-raises a failure
-                study = evals.get(STUDY)
+                study, robustness = evals.get(STUDY), evals.get(ROBUSTNESS)
                 evals = {g: evals[g] for g in run.guidances}
                 del pending[name]
-                finish(run, train, evals, t0, study)
+                finish(run, train, evals, t0, study, robustness)
 
     try:
         for i, run in enumerate(todo):
             elapsed = time.perf_counter() - t_start
             eta = (f"ETA ~{format_duration(elapsed / done * (len(todo) - done))}" if done
                    else "ETA after the first run")
+            robust = f", robustness {run.perturb['spec']}" if run.perturb else ""
             log(f"run {i + 1}/{len(todo)} {run.name}: train {run.cfg.train.steps} steps, "
-                f"evaluate {', '.join(run.guidances)} | elapsed {format_duration(elapsed)} | "
-                f"{eta}")
+                f"evaluate {', '.join(run.guidances)}{robust} | elapsed "
+                f"{format_duration(elapsed)} | {eta}")
             t0 = time.perf_counter()
             if run.trained_by is not None:  # its source's evaluations first (no two writers)
                 collect(wait=True)
@@ -238,7 +288,8 @@ def execute(todo, record, out, eval_workers, log):
             if pool is None or run.trained_by is not None:
                 evals = {g: evaluate_run(run, g, log) for g in run.guidances}
                 study = evaluate_study(run, log) if run.study is not None else None
-                finish(run, train, evals, t0, study)
+                robustness = evaluate_robustness(run, log) if run.perturb is not None else None
+                finish(run, train, evals, t0, study, robustness)
             else:
                 pending[run.name] = (run, train, submit_evaluations(pool, run, log), t0)
                 collect()
