@@ -15,6 +15,7 @@ from freqfm_jax.paper import cli, plan, render, runner, tables
 from freqfm_jax.sim import perturb
 from freqfm_jax.train import loop
 from tests.test_paper_suites import evaluation, record_of, run_of
+from tests.test_paper_tables import _row
 
 TASKS = [0, 3]  # 2 episodes each; layout leaves task 3 out (its target starts on a fixture)
 STATE = ["robot_init", "layout", "state_noise", "language"]
@@ -62,14 +63,6 @@ def fake_record():
         runs[f"{variant}_pi0_s0"] = run_of(variant, evals, robustness=robustness_result(
             outcomes, {"perturb": "all"}))
     return record_of(runs, TASKS, 2, perturb=spec)
-
-
-def _row(text, first_cell):
-    for line in text.splitlines():
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if line.startswith("|") and cells[0].startswith(first_cell):
-            return cells
-    raise AssertionError(f"no row {first_cell!r} in\n{text}")
 
 
 def test_libero_plus_table_numbers_and_figure(tmp_path):

@@ -12,6 +12,7 @@ from freqfm_jax.evaluation import metrics, paired, report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.paper import cli, plan, render, tables
 from freqfm_jax.sim import tasks
+from tests.test_paper_tables import _row
 
 STEPS = 8  # agent steps of a synthetic episode
 
@@ -57,14 +58,6 @@ def run_of(variant, evals, **extra):
 TEMPORAL = {0: [1, 1], 1: [1, 0], 20: [0, 0], 10: [1, 0], 30: [0, 0]}  # 3/4, 0/2, 1/2, 0/2
 FREQFM = {0: [1, 1], 1: [1, 1], 20: [1, 0], 10: [1, 1], 30: [0, 1]}  # 4/4, 1/2, 2/2, 1/2
 COLUMNS = ["Spatial", "Object", "Goal", "Long", "Avg", "Overall"]
-
-
-def _row(text, first_cell):
-    for line in text.splitlines():
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
-        if line.startswith("|") and cells[0].startswith(first_cell):
-            return cells
-    raise AssertionError(f"no row {first_cell!r} in\n{text}")
 
 
 def test_four_suites_avg_and_overall_columns(tmp_path):

@@ -524,3 +524,31 @@ def test_committed_results_from_before_the_action_jerk_still_render(tmp_path):
     assert cfg[header.index("Joint jerk (rad/s³)")] == f"{old:.4g}"
     assert cfg[header.index("Action jerk")] == "-" and "Jerk study" not in text
     assert _row(text, "STB-CFG")[header.index("Clip rate %")] == "-"
+
+
+# --- the LIBERO-Plus table through the real robustness evaluation ------------------------------
+@pytest.mark.slow
+def test_perturb_evaluates_the_policy_and_reuses_it(produced, tmp_path, monkeypatch):
+    # The runner's call of the real evaluation and the settings it is matched on again, for the
+    # FreqFM policy (STB-CFG at its scales; the temporal one takes the same path, unguided). The
+    # table's numbers and pairing: tests/test_paper_robustness.py, on synthetic records.
+    out, data, _, saved = produced
+    copy = copy_results(out, tmp_path)
+    monkeypatch.setattr(loop, "train", lambda *a, **k: pytest.fail("trained a finished run"))
+    perturb_argv = argv(copy, data, variants="freqfm", extra=("--perturb", "robot_init:1"))
+    record = paper.main(perturb_argv)
+    rob = record["runs"]["freqfm_pi0_s0"]["robustness"]
+    assert rob["dir"] == os.path.join(copy, "runs", "freqfm_pi0_s0", plan.ROBUSTNESS_DIR)
+    stb = saved["runs"]["freqfm_pi0_s0"]["evals"]["stb"]
+    assert rob["settings"]["guidance"] == "stb" and rob["families_left_out"] == []
+    assert {k: rob["settings"][k] for k in ("lambda0", "beta")} == stb["scales"]
+    levels = rob["robustness"]["robot_init"]["levels"]
+    assert sorted(levels) == ["0", "1"] and levels["1"]["episodes"]["task_id"] == [0, 0]
+    assert levels["1"]["magnitude"] == {"joint_l2_rad": 0.1}
+    # Level 0 is the plain evaluation: the main evaluation's episodes.
+    assert rob["episodes"]["success"] == stb["episodes"]["success"]
+    row = record["tables"]["robustness"]["backbones"]["pi0"]["rows"]["robot_init"]
+    assert row["freqfm"]["episodes"] == 2 and row["temporal"] is None and row["delta"] is None
+    assert os.path.exists(os.path.join(copy, "robustness.png"))
+    refuse_work(monkeypatch)
+    assert paper.main(perturb_argv)["skipped"] == ["freqfm_pi0_s0"]

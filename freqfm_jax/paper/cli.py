@@ -32,18 +32,18 @@ Training settings that differ from a run already on disk fail before anything is
 changed sampling.* / eval.* / selection settings re-evaluate the trained policies (replacing
 their eval_<guidance>/).
 
-Writes OUT/main.md (temporal vs FreqFM per backbone, success per suite in LIBERO's order,
-Spatial, Object, Goal, Long, with several suites LIBERO's average Avg (the mean of the suites'
-rates), and overall (the pooled episodes), delta over the paired temporal baseline), OUT/ablations.md, OUT/jerk.md (standard CFG vs STB-CFG at equal
-lambda0 for the FreqFM policy: jerk of the actions and of the joints, the clip rate; with
---jerk_study the grid, its rows of comparable success and the floors), with --sweep
-OUT/sweep.md and OUT/sweep.png (validation success over the grids), with --perturb
-OUT/robustness.md (success per family and in total, temporal vs FreqFM per backbone paired on
-identical perturbed instances, the correlation of the gain with the baseline's success) and
-OUT/robustness.png (success against level per family, a line per policy), and OUT/results.json
+Writes OUT/main.md (temporal vs FreqFM per backbone, success per suite in LIBERO's order, Spatial,
+Object, Goal, Long, with several suites LIBERO's average Avg (the mean of the suites' rates), and
+overall (the pooled episodes), delta over the paired temporal baseline), OUT/ablations.md,
+OUT/jerk.md (standard CFG vs STB-CFG at equal lambda0 for the FreqFM policy: jerk of the actions
+and of the joints, the clip rate; with --jerk_study the grid, its rows of comparable success and
+the floors), with --sweep OUT/sweep.md and OUT/sweep.png (validation success over the grids), with
+--perturb OUT/robustness.md (success per family and in total, temporal vs FreqFM per backbone
+paired on identical perturbed instances, the correlation of the gain with the baseline's success)
+and OUT/robustness.png (success against level per family, a line per policy), and OUT/results.json
 (every raw number, the command, the commit, seeds, steps, date); the tables are rewritten after
-every finished run. --tables_only writes them from the
-finished runs of the plan (e.g. made by several commands) and trains nothing.
+every finished run. --tables_only writes them from the finished runs of the plan (e.g. made by
+several commands) and trains nothing.
 """
 import argparse
 import datetime

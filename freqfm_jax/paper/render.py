@@ -469,14 +469,14 @@ ROBUSTNESS_LEGEND = (
     "LIBERO-Plus-style robustness (freqfm_jax/sim/perturb.py, evaluation/robustness.py), "
     "zero-shot: success % [95% Wilson interval] over a family's perturbed episodes, its levels "
     "pooled (1-5, or the one --perturb names: its tasks x {episodes} episodes x its levels); "
-    "**Total**: every family's perturbed episodes pooled; Unperturbed: level 0, the plain evaluation (every task). Mean ± sd over "
-    "seeds when several. Each policy at its main evaluation's guidance and scales (in "
-    "parentheses). Δ: FreqFM − temporal in percentage points, paired on identical instances: "
-    "the same task, test seed, family and level, from which sim/perturb.py alone draws the "
-    "perturbed initial state, camera, light or noise (the tables refuse records whose instances "
-    "differ); {interval} r: Pearson's correlation over the families of Δ against the temporal "
-    "baseline's success (n families; none below 3), the paper's gain-vs-baseline correlation "
-    "(it reports −0.81 and −0.95).\n")
+    "**Total**: every family's perturbed episodes pooled; Unperturbed: level 0, the plain "
+    "evaluation (every task). Mean ± sd over seeds when several. Each policy at its main "
+    "evaluation's guidance and scales (in parentheses). Δ: FreqFM − temporal in percentage "
+    "points, paired on identical instances: the same task, test seed, family and level, from "
+    "which sim/perturb.py alone draws the perturbed initial state, camera, light or noise (the "
+    "tables refuse records whose instances differ); {interval} r: Pearson's correlation over "
+    "the families of Δ against the temporal baseline's success (n families; none below 3), the "
+    "paper's gain-vs-baseline correlation (it reports −0.81 and −0.95).\n")
 
 
 def _policy_label(variant, backbone, guidance):
