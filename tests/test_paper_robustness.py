@@ -184,7 +184,8 @@ def test_runner_reuses_robustness_results_on_disk(tmp_path, monkeypatch):
         raise AssertionError("trained or evaluated although nothing was to do")
     monkeypatch.setattr(loop, "train", boom)
     monkeypatch.setattr(pipeline, "run", boom)
-    record = paper.main(argv(out))
+    # In the evaluation pool (nothing compiles here: every result is on disk).
+    record = paper.main(argv(out) + ["--eval_workers", "2"])
     assert record["skipped"] == []  # no result.json yet: each run is finished from its files
     assert record["plan"]["perturb"] == {"spec": "all", "episodes_per_task": 2}
     saved = record["runs"]["freqfm_pi0_s0"]["robustness"]
@@ -220,3 +221,17 @@ def test_bad_perturb_options_fail_before_training(tmp_path):
         with pytest.raises(paper.UsageError, match=message):
             paper.main(base + extra)
     assert not os.path.exists(out)
+
+
+def test_robustness_runs_at_the_scales_the_sweep_selected(tmp_path):
+    out = str(tmp_path / "results")
+    runs, _ = plan.make_plan(cli.parse_args(argv(out) + ["--sweep", "--lambda0s", "1,2",
+                                                         "--betas", "0.5,inf"]))
+    freqfm, temporal = (next(r for r in runs if r.variant == v) for v in ("freqfm", "temporal"))
+    assert freqfm.robustness_settings() is None  # before its sweep: not known yet
+    _write(freqfm.path("eval_stb"), {"settings": freqfm.eval_settings("stb"),
+                                     "sweep": {"selected": {"lambda0": 2.0, "beta": 0.5}}})
+    wanted = freqfm.robustness_settings()
+    assert (wanted["guidance"], wanted["lambda0"], wanted["beta"]) == ("stb", 2.0, 0.5)
+    assert wanted["perturb"] == "all" and wanted["episodes_per_task"] == 2
+    assert temporal.robustness_settings()["guidance"] == "none"  # unguided: nothing swept
