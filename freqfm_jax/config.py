@@ -70,7 +70,8 @@ MODEL_PRESETS = {
     # 8 query heads, one KV head of 256) and the Gemma-300M action expert (width 1024, GeGLU
     # 4096). 2.19B parameters (no 257k vocabulary, no SigLIP) and, with no image tokens in our
     # prefix, 426 GFLOP. Pixel observations add PaliGemma's SigLIP So400m/14 tower (width 1152,
-    # 27 layers, MLP 4304, 16 heads; 256 tokens per 224 x 224 camera).
+    # 27 layers, MLP 4304, 16 heads; 256 tokens per 224 x 224 camera). openpi's pi0 / pi05
+    # checkpoints import into it (model.init_from, with PaliGemma's tokenizer).
     "paper": {"depth": 18, "num_heads": 8, "num_kv_heads": 1, "head_dim": 256,
               "width": 2048, "mlp_dim": 16384, "expert_width": 1024, "expert_mlp_dim": 4096,
               "vision_width": 1152, "vision_depth": 27, "vision_mlp_dim": 4304,
@@ -147,6 +148,12 @@ def default_config() -> ml_collections.ConfigDict:
     # activations); "full" (keep layer inputs only, ~1/3 more compute). Same function, same
     # parameters; MFU counts model FLOPs, so recomputation shows as lower MFU.
     c.model.remat = "none"
+    # An openpi checkpoint whose π0 / π0.5 parameters a new run starts from ("": none): its
+    # params dir (e.g. pi0_base/params) or the dir holding it. The shapes must be the
+    # checkpoint's (the `paper` preset and PaliGemma's tokenizer, data.tokenizer_path, for
+    # openpi's released ones); what is imported, kept and unused is printed at the start and
+    # written to workdir/assets/init_from.json (model/openpi_import.py). Read only by a new run.
+    c.model.init_from = ""
 
     c.flow = ml_collections.ConfigDict()
     # The switches of docs/design.md §3; `variant` fills them in (VARIANT_SWITCHES).
@@ -324,6 +331,9 @@ def validate(cfg) -> None:
     _one_of(cfg, "data.tokenizer", tuple(tokenizer_lib.KINDS))
     if cfg.data.tokenizer_path and not os.path.isfile(cfg.data.tokenizer_path):
         _fail("data.tokenizer_path", f"{cfg.data.tokenizer_path!r} is not a file")
+    if cfg.model.get("init_from") and not os.path.isdir(cfg.model.init_from):
+        _fail("model.init_from", f"{cfg.model.init_from!r} is not a directory (an openpi "
+              "checkpoint's params dir, or the dir holding it)")
     _one_of(cfg, "model.backbone", action_expert.BACKBONES)
     _one_of(cfg, "model.observation", observation_lib.MODES)
     _one_of(cfg, "model.compute_dtype", action_expert.COMPUTE_DTYPES)

@@ -92,6 +92,7 @@ def test_variant_table():
     ("eval.final_episodes", 251, "eval.final_episodes"),
     ("data.tokenizer", "bpe", "data.tokenizer"),
     ("data.tokenizer_path", "/no/such/tokenizer.model", "data.tokenizer_path"),
+    ("model.init_from", "/no/such/pi0_base/params", "model.init_from"),
 ])
 def test_invalid_values_name_the_field(field, value, needle):
     cfg = libero.get_config("freqfm")

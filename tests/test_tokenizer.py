@@ -1,7 +1,9 @@
 """The instruction tokenizers: the word-level one over the packaged LIBERO vocabulary, and the
 subword one (SentencePiece, byte fallback) that loses no word."""
+import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
@@ -141,8 +143,9 @@ def test_any_sentencepiece_model_file_loads(tmp_path):
             vocab_size=20, num_threads=1, minloglevel=2)
     tok = SentencePieceTokenizer.load(str(path))
     assert tok.vocab_size == 20 and tok.files == {"tokenizer.model": str(path)}
-    ids, mask = tok.encode("open the stove", 16)
-    assert 0 < mask.sum() < 16 and (ids[~mask] == PAD_ID).all()
+    ids, mask = tok.encode("open the stove", 24)
+    assert 0 < mask.sum() < 24 and (ids[~mask] == PAD_ID).all()
+    assert ids[0] == tok.processor.bos_id() == 1  # the model's BOS first, as openpi's prompts
     assert tok.decode(ids, mask) == "open the stove"
     bad = tmp_path / "bad.model"
     bad.write_bytes(b"not a model")
@@ -152,3 +155,55 @@ def test_any_sentencepiece_model_file_loads(tmp_path):
         SentencePieceTokenizer.load(str(tmp_path / "missing.model"))
     with pytest.raises(ValueError, match="unknown tokenizer 'bpe'"):
         tokenizer_lib.load("bpe")
+
+
+def test_a_sentencepiece_file_from_the_config_travels_in_the_bundle(tmp_path):
+    # A tokenizer.model as PaliGemma's is made (pad 0, eos 1, bos 2, unk 3, byte fallback),
+    # trained here, named by data.tokenizer_path: the run's tokenizer, copied into the bundle
+    # and read back from it by the policy; words it never saw are spelt, never dropped.
+    import sentencepiece
+    from flax import nnx
+
+    from configs import debug
+    from freqfm_jax import bundle, config as config_lib, embodiment, policy as policy_lib
+    from freqfm_jax import spectrum
+    from freqfm_jax.model import ActionExpert, ModelConfig
+
+    def train(path, byte_fallback):
+        with open(path, "wb") as f:
+            sentencepiece.SentencePieceTrainer.Train(
+                sentence_iterator=iter(language.training_texts()), model_writer=f,
+                vocab_size=300 if byte_fallback else 200, byte_fallback=byte_fallback,
+                pad_id=0, eos_id=1, bos_id=2, unk_id=3, num_threads=1, minloglevel=2)
+        return str(path)
+
+    cfg = debug.get_config()
+    cfg.data.tokenizer_path = train(tmp_path / "paligemma_like.model", byte_fallback=True)
+    config_lib.validate(cfg)
+    tok = tokenizer_lib.from_config(cfg)
+    assert isinstance(tok, SentencePieceTokenizer) and tok.vocab_size == 300
+    text = "put the zebra in the Kühlschrank 😀"
+    ids, mask = tok.encode(text, 48)
+    assert ids[0] == 2 and 3 not in ids[mask]  # BOS first; no <unk>: bytes for the unseen
+    assert mask.sum() > len(text.split()) and tok.decode(ids, mask) == text
+    # Without byte fallback an unseen character is <unk>, a real token, not a dropped one.
+    plain = SentencePieceTokenizer.load(train(tmp_path / "plain.model", byte_fallback=False))
+    plain_ids, plain_mask = plain.encode("put the 😀 on the plate", 48)
+    assert 3 in plain_ids[plain_mask] and plain_mask.sum() >= 6
+
+    model_cfg = ModelConfig.from_config(cfg, tok.vocab_size)
+    abstract = nnx.split(nnx.eval_shape(lambda: ActionExpert(model_cfg, rngs=nnx.Rngs(0))))[1]
+    state = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), abstract)
+    rng = np.random.default_rng(0)
+    stats = spectrum.compute_stats(
+        iter([{"actions": rng.normal(size=(16, cfg.data.horizon, embodiment.ACTION_DIM)),
+               "state": rng.normal(size=(16, embodiment.STATE_DIM))}]),
+        embodiment.SMOOTH_DIMS, cfg.data.normalization, cfg.data.horizon)
+    written = bundle.write(tmp_path / "export", state, json.loads(cfg.to_json()), stats,
+                           tok.files)
+    loaded = policy_lib.load(written).tokenizer
+    assert loaded.path == os.path.join(written, bundle.TOKENIZER_DIR, "tokenizer.model")
+    with open(loaded.path, "rb") as a, open(cfg.data.tokenizer_path, "rb") as b:
+        assert a.read() == b.read()
+    np.testing.assert_array_equal(loaded.encode(text, 48)[0], ids)
+

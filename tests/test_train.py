@@ -7,6 +7,7 @@ import sys
 
 import jax
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 from flax import nnx
 
@@ -16,7 +17,9 @@ from freqfm_jax import data as data_lib
 from freqfm_jax import embodiment
 from freqfm_jax import policy as policy_lib
 from freqfm_jax import sampling
-from freqfm_jax.model import make_velocity_fn
+from freqfm_jax.model import ModelConfig, make_velocity_fn, openpi_import
+from freqfm_jax.model import tokenizer as tokenizer_lib
+from freqfm_jax.model.vision import VisionConfig
 from freqfm_jax.observation import Observation
 from freqfm_jax.train import logging as log_lib
 from freqfm_jax.train import loop
@@ -278,3 +281,38 @@ def test_the_bundle_carries_the_subword_tokenizer(trained):
                                         "object_state": ep.object_state[:2]},
                                        jax.random.key(0)))
     assert actions.shape == (2, cfg.data.horizon, 7) and np.all(np.isfinite(actions))
+
+
+def test_a_run_starts_from_imported_openpi_weights(trained, tmp_path):
+    # A random tree of openpi's names and layout at the debug run's shapes (multi-head
+    # attention: qkv_einsum), saved as openpi saves it, then model.init_from: the new run's
+    # train state holds the imported weights and its first compiled call trains on them.
+    cfg, _ = trained
+    cfg = cfg.copy_and_resolve_references()
+    model_cfg = ModelConfig.from_config(cfg, tokenizer_lib.from_config(cfg).vocab_size)
+    tiny_tower = VisionConfig(image_size=16, patch=8, width=16, depth=1, mlp_dim=16,
+                              num_heads=2)  # unused by a state policy; openpi's tree has one
+    rng = np.random.default_rng(0)
+    tree = jax.tree.map(lambda s: (0.2 * rng.normal(size=s.shape)).astype(np.float32),
+                        openpi_import.tree_shapes(model_cfg, vision=tiny_tower))
+    with ocp.PyTreeCheckpointer() as ckptr:
+        ckptr.save(tmp_path / "pi0_debug" / "params", {"params": tree})
+    cfg.model.init_from = str(tmp_path / "pi0_debug")
+    cfg.train.workdir = str(tmp_path / "from_openpi")
+    run = loop.prepare_run(cfg)
+    assert run["import_report"].kept == ["null_prefix", "object_in_proj/bias",
+                                         "object_in_proj/kernel", "object_slot_embed"]
+    params = run["state"].params["model"]
+    embedding = tree["PaliGemma"]["llm"]["embedder"]["input_embedding"]
+    np.testing.assert_allclose(params["token_embed"]["embedding"][...],
+                               embedding * np.sqrt(cfg.model.width), rtol=1e-6)
+    qkv = tree["PaliGemma"]["llm"]["layers"]["attn"]["qkv_einsum_1"]["w"]  # [L, 3, N, D, H]
+    np.testing.assert_array_equal(params["layers"][1]["expert"]["q_proj"]["kernel"][...],
+                                  qkv[1, 0].transpose(1, 0, 2).reshape(cfg.model.expert_width, -1))
+    np.testing.assert_array_equal(run["state"].ema["model"]["final_norm"]["scale"][...],
+                                  tree["PaliGemma"]["llm"]["final_norm_1"]["scale"])
+    batches = jax.device_put(run["data"].sampler.next_batches(loop.steps_in_call(0, cfg)),
+                             sharding_lib.batch_sharding(run["mesh"]))
+    _, metrics = run["step_fn"](run["state"], batches, run["power"])
+    assert np.isfinite(float(metrics["loss"])) and np.isfinite(float(metrics["grad_norm"]))
+

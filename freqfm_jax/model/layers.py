@@ -133,14 +133,35 @@ def fused_projection(x, linears):
     return tuple(jnp.split(y, splits, axis=-1))
 
 
-def sinusoidal_time_embedding(t, width: int):
-    """openpi's `posemb_sincos`: t [B] -> float32 [B, width]."""
+def _time_frequencies(width: int, xp=jnp):
+    """The angular frequencies [width // 2] of the sinusoidal time embedding (xp: jnp or np)."""
     if width % 2:
         raise ValueError(f"time-embedding width must be even, got {width}")
-    fraction = jnp.linspace(0.0, 1.0, width // 2)
+    fraction = xp.linspace(0.0, 1.0, width // 2)
     period = TIME_MIN_PERIOD * (TIME_MAX_PERIOD / TIME_MIN_PERIOD) ** fraction
-    angles = t.astype(jnp.float32)[:, None] * (2 * math.pi / period)[None, :]
+    return 2 * math.pi / period
+
+
+def sinusoidal_time_embedding(t, width: int):
+    """openpi's `posemb_sincos`: t [B] -> float32 [B, width] (the sines, then the cosines)."""
+    angles = t.astype(jnp.float32)[:, None] * _time_frequencies(width)[None, :]
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)], axis=-1)
+
+
+def flip_time_rows(kernel):
+    """kernel [width, out] of a layer that reads `sinusoidal_time_embedding(t, width)` -> the
+    kernel that gives the same output from the embedding of 1 - t, i.e. from the flipped time of
+    openpi's convention (t = 1 noise, docs/design.md §2). Exact: per frequency w, (sin, cos) of
+    w (1 - t) is a reflection of (sin, cos) of w t, [[-cos w, sin w], [sin w, cos w]], so the
+    rows mix pairwise; the map is its own inverse. Works on numpy arrays and traced values."""
+    width = kernel.shape[0]
+    freq = _time_frequencies(width, np)[:, None]  # float64: exact coefficients at w ~ 1.6e3
+    cos, sin = np.cos(freq).astype(np.float32), np.sin(freq).astype(np.float32)
+    first, second = kernel[:width // 2], kernel[width // 2:]
+    flipped = (-cos * first + sin * second, sin * first + cos * second)
+    if isinstance(kernel, np.ndarray):
+        return np.concatenate(flipped, axis=0)
+    return jnp.concatenate(flipped, axis=0)
 
 
 def attention(q, k, v, mask):

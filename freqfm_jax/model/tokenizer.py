@@ -147,9 +147,13 @@ class SentencePieceTokenizer:
         return list(self.processor.EncodeAsPieces(text))
 
     def encode(self, text: str, max_len: int):
-        """-> ids int32 [max_len], mask bool [max_len] (True on real tokens)."""
+        """-> ids int32 [max_len], mask bool [max_len] (True on real tokens). A model that
+        defines a BOS piece (PaliGemma's) gets it first, as openpi's PaligemmaTokenizer feeds
+        the π0 backbone; the packaged model has none."""
         _check_encode_args(text, max_len)
-        return _pad(list(self.processor.EncodeAsIds(text)), int(max_len))
+        bos = int(self.processor.bos_id())
+        ids = ([bos] if bos >= 0 else []) + list(self.processor.EncodeAsIds(text))
+        return _pad(ids, int(max_len))
 
     encode_batch = Tokenizer.encode_batch
 

@@ -10,6 +10,7 @@ with NonFiniteError naming the step, before anything of that step is saved, so t
 disk stay those of the last good step.
 """
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -27,6 +28,7 @@ from freqfm_jax import flow
 from freqfm_jax import spectrum
 from freqfm_jax.train import data as data_lib
 from freqfm_jax.model import ActionExpert, ModelConfig
+from freqfm_jax.model import openpi_import
 from freqfm_jax.model import tokenizer as tokenizer_lib
 from freqfm_jax.model.tokenizer import Tokenizer
 from freqfm_jax.train import checkpoint as ckpt_lib
@@ -37,6 +39,7 @@ from freqfm_jax.train import step as step_lib
 from freqfm_jax.train import workdir as workdir_lib
 
 CHECKED_METRICS = ("loss", "grad_norm")  # scalars the run stops on when not finite
+INIT_FROM_FILE = "init_from.json"  # under workdir/assets: what model.init_from imported
 
 
 class NonFiniteError(workdir_lib.RunError, FloatingPointError):
@@ -48,15 +51,30 @@ def build_model(cfg, tokenizer: Tokenizer, seed: int) -> ActionExpert:
                         rngs=nnx.Rngs(params=seed))
 
 
+def import_openpi(model: ActionExpert, path) -> openpi_import.ImportReport:
+    """Replaces the model's parameters by the openpi checkpoint's at `path` (in place; the
+    mapping and what it leaves: model/openpi_import.py) and prints what it did."""
+    _, state = nnx.split(model)
+    state, report = openpi_import.import_params(openpi_import.restore(path), state, model.config)
+    nnx.update(model, state)
+    print(f"model.init_from {os.path.abspath(path)}:\n{report.summary()}")
+    return report
+
+
 def prepare_run(cfg):
     """Everything a run needs before its first step; fails fast on bad config or data."""
     config_lib.validate(cfg)
     tokenizer = tokenizer_lib.from_config(cfg)
+    init_from = "" if cfg.resume else cfg.model.get("init_from", "")  # a resume has its weights
+    if init_from:  # the checkpoint's shapes, from its metadata, before any data is read
+        openpi_import.check(openpi_import.restore_shapes(init_from),
+                            ModelConfig.from_config(cfg, tokenizer.vocab_size))
     train_data = data_lib.load_train_data(cfg, tokenizer)
     mesh = sharding_lib.make_mesh(cfg.train)
     sharding_lib.check_batch_size(cfg.data.batch_size, mesh)
     spec = flow.FlowSpec.from_config(cfg.flow)
     model = build_model(cfg, tokenizer, cfg.seed)
+    import_report = import_openpi(model, init_from) if init_from else None
     graphdef, _ = nnx.split(model)
     optimizer = optimizer_lib.make_optimizer(cfg.optim, cfg.train.steps)
     state = step_lib.init_train_state(model, optimizer, cfg.data.horizon,
@@ -68,7 +86,7 @@ def prepare_run(cfg):
         images_fn=data_lib.image_fn(cfg, train_data.scenes, train_data.sampler.scene_counts))
     state = jax.device_put(state, step_lib.state_shardings(mesh, state))
     return dict(tokenizer=tokenizer, data=train_data, mesh=mesh, spec=spec, graphdef=graphdef,
-                state=state, power=power, step_fn=step_fn)
+                state=state, power=power, step_fn=step_fn, import_report=import_report)
 
 
 def steps_in_call(step: int, cfg) -> int:
@@ -202,6 +220,9 @@ def _train(cfg, make_evaluator) -> dict:
         workdir_lib.record_resume(workdir, int(state.step), changes)
     else:  # a new run: its own record, none of an earlier one's
         workdir_lib.write_json(os.path.join(assets, "config.json"), cfg_dict)
+        if run["import_report"] is not None:
+            workdir_lib.write_json(os.path.join(assets, INIT_FROM_FILE),
+                                   dataclasses.asdict(run["import_report"]))
         if os.path.exists(os.path.join(assets, workdir_lib.RESUMES_FILE)):
             os.remove(os.path.join(assets, workdir_lib.RESUMES_FILE))
     start = int(state.step)

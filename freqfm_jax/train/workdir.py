@@ -55,6 +55,7 @@ RESUMABLE = (
     #                                                         (up to floating-point reduction order)
     "data.dir",  # the dataset may have moved; its statistics must equal the recorded ones
     "data.generate_if_missing",  # read only when the dataset is absent
+    "model.init_from",  # read only by a new run: a resume restores its own weights
     "eval",  # evaluation only: never changes the trained weights
     "sampling",  # inference defaults only; the exported bundle carries the given values
 )
