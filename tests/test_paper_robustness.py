@@ -108,6 +108,9 @@ def test_libero_plus_table_numbers_and_figure(tmp_path):
     assert _row(text, "r (Δ vs temporal success")[3] == f"{corr['r']:+.2f} (n = 4)"
     assert "Left out: camera, light, background, sensor_noise (image families" in text
     assert "layout leaves out tasks 3" in text
+    # "all" on tasks that park nothing: distractors left out for that reason, not as an image one
+    assert rob["inapplicable"] == ["distractors"]
+    assert "Left out: distractors (perturbs none of these tasks" in text
     # The figure: a panel per family, success against level, a line per policy.
     with open(tmp_path / "robustness.png", "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"

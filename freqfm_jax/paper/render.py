@@ -7,7 +7,7 @@ import os
 import numpy as np
 
 from freqfm_jax import files
-from freqfm_jax.evaluation import report
+from freqfm_jax.evaluation import report, robustness
 from freqfm_jax.paper.plan import METHOD, REFERENCE
 from freqfm_jax.paper import tables as tables_lib
 from freqfm_jax.paper.tables import compute_tables
@@ -521,8 +521,11 @@ def robustness_markdown(record, tables):
     if rob["left_out"]:
         notes.append(f"Left out: {', '.join(rob['left_out'])} (image families: these policies "
                      "read no camera image; sim/perturb.py IMAGE_FAMILIES).")
-    notes += [f"{f} leaves out tasks {', '.join(map(str, t))} (no free target on the table: "
-              "perturb.layout_target)." for f, t in rob["tasks_left_out"].items()]
+    if rob.get("inapplicable"):
+        notes.append(f"Left out: {', '.join(rob['inapplicable'])} (perturbs none of these "
+                     "tasks: perturb.applies).")
+    notes += [f"{f} leaves out tasks {', '.join(map(str, t))} "
+              f"({robustness.LEFT_OUT_REASON[f]})." for f, t in rob["tasks_left_out"].items()]
     text += "\n" + "".join(f"- {n}\n" for n in notes) + ("\n" if notes else "")
     return text + ROBUSTNESS_LEGEND.format(episodes=rob["spec"]["episodes_per_task"],
                                            interval=_interval_text(deltas))

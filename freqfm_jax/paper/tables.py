@@ -13,7 +13,7 @@ import numpy as np
 
 from freqfm_jax.evaluation import metrics
 from freqfm_jax.evaluation import paired as paired_lib
-from freqfm_jax.evaluation import report
+from freqfm_jax.evaluation import report, robustness
 from freqfm_jax.paper import plan as plan_lib
 from freqfm_jax.paper.plan import JERK_GUIDANCES, MAIN_VARIANTS, METHOD, REFERENCE
 from freqfm_jax.sim import perturb as perturb_lib
@@ -340,7 +340,9 @@ def _robustness_of(record, variant, backbone, seed):
 def robustness_table(record):
     """The LIBERO-Plus table of a --perturb plan, or None without one: {"families" (evaluated,
     perturb.FAMILIES order), "left_out" (the spec's families no policy met: the image families
-    of state policies), "tasks_left_out" {family: [task ids]}, "backbones": {bb: {"seeds" (both
+    of state policies), "inapplicable" (the spec's families that perturb none of the plan's
+    tasks: robustness.inapplicable_families), "tasks_left_out" {family: [task ids]},
+    "backbones": {bb: {"seeds" (both
     policies finished), "rows": {UNPERTURBED | family | TOTAL: {REFERENCE, METHOD: seed_stats
     of the pooled perturbed episodes, "delta": METHOD - REFERENCE paired on identical
     instances}}, "correlation": {"r": Pearson's r over the families of the delta against
@@ -355,8 +357,11 @@ def robustness_table(record):
     evaluated = {f for rec in recs for f in rec["robustness"]}
     families = [f for f in perturb_lib.FAMILIES if f in evaluated]
     asked = dict.fromkeys(f for f, _ in perturb_lib.check_spec(spec["spec"]))
+    inapplicable = robustness.inapplicable_families(perturb_lib.check_spec(spec["spec"]),
+                                                    plan["selection"]["task_ids"])
     out = {"spec": spec, "families": families,
-           "left_out": [f for f in asked if f not in evaluated],
+           "left_out": [f for f in asked if f not in evaluated and f not in inapplicable],
+           "inapplicable": inapplicable,
            "tasks_left_out": {f: rec["robustness"][f]["left_out"] for rec in recs
                               for f in rec["robustness"] if rec["robustness"][f]["left_out"]},
            "backbones": {}, "levels": {}}
