@@ -1,5 +1,6 @@
 """The JAX ray caster (sim/render.py) against mujoco.Renderer, its determinism and per-env
 parameters, and the wrist camera's neutrality for physics."""
+import functools
 import os
 import subprocess
 import sys
@@ -10,9 +11,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from freqfm_jax.sim import render, robot, world
+from freqfm_jax.sim import perturb, render, robot, world
 
 SCENES = ("kitchen_table", "kitchen_goal", "living_room_floor")
+CULLED_SCENES = ("kitchen_table",)  # the default (culled) render against the unculled one
 SIZE = 128
 SEGMENTATION_AGREEMENT = 0.95  # fraction of pixels with mujoco.Renderer's geom id
 # Mean absolute RGB difference (0-255): Lambert shading against MuJoCo's OpenGL lighting, which
@@ -65,30 +67,61 @@ def _mujoco_reference(tmp_path, qpos_by_scene):
     return np.load(outputs)
 
 
-def _ours(scene, qpos_seq):
+def _poses_and_params(scene, qpos_seq):
+    """Poses [E, ...] of the states, then the first moved state again seen from a moved
+    agentview camera (the robustness suite's farthest) under a turned overhead light; params
+    [E, ...] to match."""
     model = world.build_model(scene)
     rscene = render.RenderScene.from_model(model, width=SIZE, height=SIZE)
     params = render.default_params(model, rscene)
     data = mujoco.MjData(model)
     poses = []
-    for qpos in qpos_seq:
+    for qpos in list(qpos_seq) + [qpos_seq[1]]:
         data.qpos[:] = qpos
         mujoco.mj_forward(model, data)
         poses.append(render.Poses.of(data))
+    pos, mat = perturb.camera_pose(scene, np.random.default_rng(0), level=5)
+    agentview = rscene.camera_ids[render.DEFAULT_CAMERAS.index(world.AGENTVIEW_CAMERA)]
+    poses[-1].cam_xpos[agentview], poses[-1].cam_xmat[agentview] = pos, mat
     poses = jax.tree_util.tree_map(lambda *x: np.stack(x), *poses)
-    frames = jax.jit(jax.vmap(render.render, in_axes=(None, None, 0)))(params, rscene, poses)
-    return np.asarray(frames.rgb), np.asarray(frames.segmentation)
+    params = jax.tree_util.tree_map(lambda x: jnp.stack([x] * len(poses.geom_xpos)), params)
+    turned = jnp.array([0.0, -np.sin(np.pi / 4), -np.cos(np.pi / 4)], jnp.float32)
+    params = params.replace(light_dir=params.light_dir.at[-1, 0].set(turned))
+    return rscene, params, poses
 
 
-def test_images_agree_with_mujoco_renderer(tmp_path):
+@pytest.fixture(scope="module")
+def renders():
+    """Per scene: the states' qpos [3, nq] (`_states`) and, for those and one more view
+    (`_poses_and_params`), the unculled render's rgb and segmentation; for CULLED_SCENES also
+    the default (culled) render's, its overflow [E, C] and its tiles' over-limit flags [E, C,
+    tiles]."""
     rng = np.random.default_rng(0)
-    qpos = {scene: _states(scene, rng) for scene in SCENES}
-    reference = _mujoco_reference(tmp_path, qpos)
+    out = {}
+    for scene in SCENES:
+        qpos = _states(scene, rng)
+        rscene, params, poses = _poses_and_params(scene, qpos)
+        exact = jax.jit(jax.vmap(lambda p, d: render.render(p, rscene.replace(cull=False), d)))(
+            params, poses)
+        out[scene] = dict(qpos=qpos, exact_rgb=np.asarray(exact.rgb),
+                          exact_seg=np.asarray(exact.segmentation))
+        if scene in CULLED_SCENES:
+            # One program for the images, overflow and the tiles' candidate counts.
+            rgb, seg, over, camera, shadow = jax.jit(jax.vmap(
+                lambda p, d: render._render_all(p, rscene, d)))(params, poses)
+            out[scene].update(rgb=np.asarray(rgb), seg=np.asarray(seg), overflow=np.asarray(over),
+                              over_limits=np.asarray(jax.vmap(jax.vmap(functools.partial(
+                                  render._over, rscene)))(camera, shadow)))
+    return out
+
+
+def test_images_agree_with_mujoco_renderer(tmp_path, renders):
+    reference = _mujoco_reference(tmp_path, {scene: renders[scene]["qpos"] for scene in SCENES})
     failures = []
     for scene in SCENES:
-        rgb, seg = _ours(scene, qpos[scene])
+        rgb, seg = renders[scene]["exact_rgb"], renders[scene]["exact_seg"]
         ref_rgb, ref_seg = reference[scene + "/rgb"], reference[scene + "/seg"]
-        for state in range(len(qpos[scene])):
+        for state in range(len(renders[scene]["qpos"])):
             for c, camera in enumerate(render.DEFAULT_CAMERAS):
                 agree = float(np.mean(seg[state, c] == ref_seg[state, c]))
                 error = float(np.abs(rgb[state, c].astype(int) - ref_rgb[state, c]).mean())
@@ -97,6 +130,52 @@ def test_images_agree_with_mujoco_renderer(tmp_path):
                 if agree < SEGMENTATION_AGREEMENT or error > COLOUR_TOLERANCE:
                     failures.append((scene, state, camera, agree, error))
     assert not failures, failures
+
+
+def test_culled_images_are_the_unculled_ones(renders):
+    """Home, two moved arms and a moved camera under a turned light, both cameras: every tile
+    within its limits or in the pool (which some take), the same geom at every pixel, colours
+    within 1 of 255."""
+    pooled = 0
+    for scene in CULLED_SCENES:
+        r = renders[scene]
+        assert r["rgb"].shape == (4, 2, SIZE, SIZE, 3)
+        assert np.all(r["overflow"] == 0), (scene, r["overflow"])
+        mismatch = r["seg"] != r["exact_seg"]
+        assert not mismatch.any(), (scene, np.argwhere(mismatch)[:5])
+        colour = np.abs(r["rgb"].astype(int) - r["exact_rgb"]).max()
+        assert colour <= 1, (scene, colour)
+        assert len(np.unique(r["seg"][-1, 0])) > 10  # the moved camera sees the scene
+        pooled += r["over_limits"].sum()
+    assert pooled > 0
+
+
+def test_tiles_within_the_limits_are_exact_and_overflow_counts_the_others():
+    """A second scene at 32 x 32 under limits of two geoms per type and no pool: every tile
+    that candidate_counts keeps within them draws the unculled pixels, and overflow counts the
+    others (a few, some drawn wrong)."""
+    scene_name, size, tile = "living_room_floor", 32, render.TILE
+    model = world.build_model(scene_name)
+    data = mujoco.MjData(model)
+    data.qpos[:] = _states(scene_name, np.random.default_rng(1))[1]
+    mujoco.mj_forward(model, data)
+    poses = render.Poses.of(data)
+    scene = render.RenderScene.from_model(model, width=size, height=size, rows_per_chunk=size,
+                                          cull=True, candidates=2, shadow_candidates=2, pool=0)
+    params = render.default_params(model, scene)
+    camera, shadow = jax.jit(render.candidate_counts)(params, scene, poses)
+    assert camera.shape == (2, 16, 2) and shadow.shape == (2, 1, 16, 2)  # capsules, boxes
+    over = (np.asarray(camera) > 2).any(-1) | (np.asarray(shadow) > 2).any((1, 3))  # [C, tiles]
+    frames, overflow = jax.jit(lambda p, d: (render.render(p, scene, d),
+                                             render.overflow(p, scene, d)))(params, poses)
+    np.testing.assert_array_equal(np.asarray(overflow), over.sum(-1))
+    exact = jax.jit(render.render)(params, scene.replace(cull=False), poses)
+    in_tiles = lambda x: np.asarray(x).reshape(2, size // tile, tile, size // tile, tile, -1  # noqa
+                                               ).swapaxes(2, 3).reshape(2, over.shape[1], -1)
+    differs = np.any(in_tiles(frames.segmentation) != in_tiles(exact.segmentation), axis=-1)
+    colour = np.abs(in_tiles(frames.rgb).astype(int) - in_tiles(exact.rgb)).max(-1)  # [C, tiles]
+    assert 0 < over.sum() < over.size and differs.any()
+    assert not differs[~over].any() and colour[~over].max() <= 1
 
 
 def test_same_state_gives_bit_identical_images_and_params_vary_per_env():
@@ -157,6 +236,13 @@ def test_unsupported_geoms_and_bad_sizes_are_refused():
         render.RenderScene.from_model(model, height=100, rows_per_chunk=16)
     with pytest.raises(ValueError, match="no camera"):
         render.RenderScene.from_model(model, cameras=("nope",))
+    with pytest.raises(ValueError, match="tile 8 must divide width 100"):
+        render.RenderScene.from_model(model, width=100, cull=True)
+    assert not render.RenderScene.from_model(model, width=100).cull  # the default: where it fits
+    assert not render.RenderScene.from_model(model, width=32, height=32).cull  # too small
+    for bad in (0, (8, 8)):
+        with pytest.raises(ValueError, match="candidates must be"):
+            render.RenderScene.from_model(model, candidates=bad)
     cylinder = mujoco.MjModel.from_xml_string(
         '<mujoco><worldbody><geom type="cylinder" size="0.1 0.1"/>'
         '<camera name="c" pos="0 0 1"/></worldbody></mujoco>')
