@@ -131,8 +131,11 @@ env_opts|experts_opts) # MuJoCo solver options (ENV_OPTS as COMPILE_OPTS; defaul
         --seeds 16 "${args[@]}"
     fi
   done ;;
-render) # the JAX ray caster's frames/s, both cameras at 128 x 128, with and without the shadow ray
-  TAILN=12 run render 200 python bench/render.py --envs 256 1024 --shadow-lights 0 1 ;;
+render) # the JAX ray caster's frames/s, both cameras at 128 x 128, with and without the shadow ray,
+  # culled (the default) and not; then culled with 4 x 4 tiles (its limits hold too: --limits)
+  TAILN=16 run render 300 python bench/render.py --envs 256 1024 --shadow-lights 0 1
+  TAILN=6 run render_tile4 150 python bench/render.py --envs 1024 --shadow-lights 0 1 \
+    --cull on --tile 4 ;;
 env1024) TAILN=8 run env1024 140 python bench/env.py --envs 1024 --steps 30 ;;
 profile_env) TAILN=40 run profile_env 150 python bench/profile_env.py --envs 4096 ;;
 step) TAILN=8 run step_k1 100 python bench/train_step.py --batch 256 --variants freqfm \

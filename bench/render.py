@@ -69,7 +69,7 @@ def _arm_states(scene_name, model, states, rng):
     return np.stack(out)
 
 
-def limits(size, states, shadow_lights):
+def limits(size, states, shadow_lights, tile):
     """The culling limits on every registry scene (see the module docstring)."""
     rows = []
     for scene_name, shadows in itertools.product(scenes.SCENES, shadow_lights):
@@ -80,7 +80,7 @@ def limits(size, states, shadow_lights):
                                                     for i in ids]),
             _arm_states(scene_name, model, states, np.random.default_rng(0))])
         rscene = render.RenderScene.from_model(model, width=size, height=size,
-                                               shadow_lights=shadows)
+                                               shadow_lights=shadows, tile=tile)
         data = mujoco.MjData(model)
         poses = []
         for q in qpos:
@@ -115,7 +115,7 @@ def limits(size, states, shadow_lights):
                      int((over > rscene.pool).sum())))
     common.print_table(
         f"Culling limits at {size}x{size}: camera {render.CANDIDATES}, shadow "
-        f"{render.SHADOW_CANDIDATES} candidates (sphere/capsule/box), tile {render.TILE}",
+        f"{render.SHADOW_CANDIDATES} candidates (sphere/capsule/box), tile {tile}",
         ["scene", "shadow lights", "cases", "types", "most camera candidates", "most shadow candidates",
          "most tiles over the limits", "pool", "images with overflow"], rows)
 
@@ -126,6 +126,7 @@ def main():
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 4, 16])
     parser.add_argument("--size", type=int, default=128)
     parser.add_argument("--rows-per-chunk", type=int, default=16)
+    parser.add_argument("--tile", type=int, default=render.TILE, help="culling tile, pixels")
     parser.add_argument("--shadow-lights", type=int, nargs="+", default=[1])
     parser.add_argument("--cull", nargs="+", choices=("on", "off"), default=["on", "off"])
     parser.add_argument("--repeats", type=int, default=5)
@@ -137,7 +138,7 @@ def main():
         side_by_side(args.scene, args.size, args.side_by_side)
         return
     if args.limits:
-        limits(args.size, args.states, args.shadow_lights)
+        limits(args.size, args.states, args.shadow_lights, args.tile)
         return
 
     model = world.build_model(args.scene)
@@ -147,7 +148,8 @@ def main():
         for cull in args.cull:
             scene = render.RenderScene.from_model(model, width=args.size, height=args.size,
                                                   rows_per_chunk=args.rows_per_chunk,
-                                                  shadow_lights=shadows, cull=cull == "on")
+                                                  shadow_lights=shadows, cull=cull == "on",
+                                                  tile=args.tile)
             params = render.default_params(model, scene)
             step = jax.jit(jax.vmap(render.render, in_axes=(None, None, 0)))
             for n in args.envs:

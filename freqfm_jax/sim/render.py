@@ -409,9 +409,11 @@ def _first(mask, k):
     """The indices of the first k True entries along the last axis of mask [..., G] ([..., k],
     in increasing order, padded with 0) and how many entries are True ([...])."""
     rank = jnp.cumsum(mask, axis=-1) - 1
-    slot = jnp.where(mask, rank, k)[..., :, None] == jnp.arange(k)  # [..., G, k]
-    index = jnp.sum(jnp.where(slot, jnp.arange(mask.shape[-1])[:, None], 0), axis=-2)
-    return index.astype(jnp.int32), jnp.sum(mask, axis=-1)
+    slot = jnp.where(mask & (rank < k), rank, k)  # the rest to a slot past the end, dropped
+    flat = slot.reshape(-1, mask.shape[-1])
+    index = jnp.zeros((flat.shape[0], k + 1), jnp.int32).at[
+        jnp.arange(flat.shape[0])[:, None], flat].set(jnp.arange(mask.shape[-1], dtype=jnp.int32))
+    return index[:, :k].reshape(mask.shape[:-1] + (k,)), jnp.sum(mask, axis=-1)
 
 
 def _select(groups, masks, limits):
