@@ -54,14 +54,19 @@ def side_by_side(scene_name, size, path):
     print(f"wrote {path}: left ours, right mujoco.Renderer; rows {render.DEFAULT_CAMERAS}")
 
 
-def _arm_states(scene_name, model, states, rng):
-    """qpos [states, nq]: the home pose, then poses after 0.4 s of random joint targets each
-    (up to 1 rad off home) and random finger openings."""
+def arm_states(scene_name, states, rng, amplitude=1.0):
+    """qpos [states, nq]: the home pose, then poses after 0.4 s of random joint targets each (up
+    to `amplitude` rad off home) and random finger openings (tests/test_render.py's too)."""
+    model = world.build_model(scene_name)
     idx = world.robot_indices(scene_name)
-    data = _home(model)
+    data = mujoco.MjData(model)
+    data.qpos[:] = world.home_qpos(model)
+    data.ctrl[idx.arm_actuators] = robot.HOME_QPOS
+    data.ctrl[idx.finger_actuators] = robot.GRIPPER_OPEN
+    mujoco.mj_forward(model, data)
     out = [data.qpos.copy()]
     for _ in range(states - 1):
-        data.ctrl[idx.arm_actuators] = robot.HOME_QPOS + rng.uniform(-1.0, 1.0, 7)
+        data.ctrl[idx.arm_actuators] = robot.HOME_QPOS + rng.uniform(-amplitude, amplitude, 7)
         data.ctrl[idx.finger_actuators] = robot.GRIPPER_OPEN * rng.uniform(0.0, 1.0)
         for _ in range(40):
             mujoco.mj_step(model, data)
@@ -78,7 +83,7 @@ def limits(size, states, shadow_lights, tile):
         qpos = np.concatenate([
             perturb.registry_qpos(scene_name, ids, [int(tasks.seeds(i, "test", 1)[0])
                                                     for i in ids]),
-            _arm_states(scene_name, model, states, np.random.default_rng(0))])
+            arm_states(scene_name, states, np.random.default_rng(0))])
         rscene = render.RenderScene.from_model(model, width=size, height=size,
                                                shadow_lights=shadows, tile=tile)
         data = mujoco.MjData(model)

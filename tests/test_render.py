@@ -11,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from bench import render as render_bench
 from freqfm_jax.sim import perturb, render, robot, world
 
 SCENES = ("kitchen_table", "kitchen_goal", "living_room_floor")
@@ -26,21 +27,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _states(scene, rng):
     """qpos [3, nq]: the home pose, then two states after 0.4 s of random joint targets each."""
-    model = world.build_model(scene)
-    idx = world.robot_indices(scene)
-    data = mujoco.MjData(model)
-    data.qpos[:] = world.home_qpos(model)
-    data.ctrl[idx.arm_actuators] = robot.HOME_QPOS
-    data.ctrl[idx.finger_actuators] = robot.GRIPPER_OPEN
-    mujoco.mj_forward(model, data)
-    states = [data.qpos.copy()]
-    for _ in range(2):
-        data.ctrl[idx.arm_actuators] = robot.HOME_QPOS + rng.uniform(-0.4, 0.4, 7)
-        data.ctrl[idx.finger_actuators] = robot.GRIPPER_OPEN * rng.uniform(0.0, 1.0)
-        for _ in range(40):
-            mujoco.mj_step(model, data)
-        states.append(data.qpos.copy())
-    return np.stack(states)
+    return render_bench.arm_states(scene, 3, rng, amplitude=0.4)
 
 
 def _mujoco_reference(tmp_path, qpos_by_scene):
