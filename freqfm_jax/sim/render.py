@@ -386,7 +386,7 @@ def _cast(scene, geom_xpos, geom_xmat, origin, direction, with_planes=True, cand
 
 # --- Culling: which geoms a tile's rays can hit. Every test is conservative (a geom a ray of
 # the tile could hit is never dropped), so the nearest hit over the candidates is the nearest
-# hit over all geoms, bit for bit.
+# hit over all geoms (up to float rounding: XLA fuses the tiled program differently).
 
 def _extent(kind, size, rot, normal):
     """How far geoms reach from their centres along unit vectors normal [..., 3]: [..., G]
