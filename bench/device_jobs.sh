@@ -107,7 +107,8 @@ step_pixels) # the pixel mode's train step against the state mode's at batch 256
       --set model.observation=pixels ;;
 eval_cold_none) TAILN=10 run "$job" 200 \
     python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval_none --option none ;;
-data) # the 1000-demonstration dataset: expert success per task before filtering, wall time
+data) # the 2000-demonstration dataset of the four suites (their nine scenes in threads): expert
+  # success per task before filtering, per-scene and total wall time
   TAILN=48 run data 450 python -c "import sys, runpy; sys.path.insert(0, '.'); \
 import bench.jax_compat; runpy.run_module('freqfm_jax.data.generate', run_name='__main__')" \
     --data_dir /tmp/fq/data --demos_per_task 50

@@ -84,3 +84,48 @@ def test_bad_arguments(tmp_path):
         generate.generate_dataset(str(tmp_path), "x", suites=("libero_10",))  # ours: "long"
     with pytest.raises(ValueError, match="task_ids"):
         generate.generate_dataset(str(tmp_path), "x", suites=("spatial",), task_ids=[15])
+    with pytest.raises(ValueError, match="scene_workers must be a positive int, got 0"):
+        generate.generate_dataset(str(tmp_path), "x", suites=("spatial",), task_ids=[0],
+                                  scene_workers=0)
+    assert not os.listdir(tmp_path)
+
+
+def test_scenes_in_threads_give_the_same_dataset(tmp_path, monkeypatch):
+    """Two scenes (kitchen_table, kitchen_goal) generated at once: the episodes, their order and
+    the success table equal the one-scene-at-a-time dataset's."""
+    monkeypatch.setattr(experts, "rollout_demos", _fake_rollout)
+    out = {}
+    for workers in (1, 2):
+        generate.generate_dataset(str(tmp_path / str(workers)), "demo_test", demos_per_task=2,
+                                  suites=("spatial", "goal"), task_ids=[0, 3, 12],
+                                  progress=False, scene_workers=workers)
+        eps = load_episodes(str(tmp_path / str(workers)), "demo_test")
+        table = json.load(open(tmp_path / str(workers) / "demo_test" / "expert_success.json"))
+        out[workers] = ([(e.task_id, e.seed) for e in eps], [e.actions for e in eps], table)
+    assert [t for t, _ in out[2][0]] == [0, 0, 3, 3, 12, 12]
+    assert out[2][0] == out[1][0] and out[2][2] == out[1][2]
+    for a, b in zip(out[1][1], out[2][1]):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_a_failing_scene_in_a_thread_fails_the_dataset_naming_its_task(tmp_path, monkeypatch):
+    def goal_never(runner, task_ids, seeds, max_steps, expert=None):
+        d = _fake_rollout(runner, task_ids, seeds, max_steps)
+        if runner.env.scene == "kitchen_goal":
+            d = d._replace(success=np.zeros_like(d.success))
+        return d
+    monkeypatch.setattr(experts, "rollout_demos", goal_never)
+    with pytest.raises(RuntimeError, match="task 19 'put_the_wine_bottle_on_the_rack'"):
+        generate.generate_dataset(str(tmp_path), "x", suites=("spatial", "goal"),
+                                  demos_per_task=1, task_ids=[0, 19], max_attempts=3,
+                                  progress=False, scene_workers=2)
+    assert not os.path.exists(tmp_path / "x")  # nothing written
+
+
+def test_accelerator_batches_fit_the_first_round():
+    # 50 demos a task: 77 jobs each in the first round
+    assert generate.scene_batch(1, 77, True) == 128  # a one-task LIBERO-10 scene
+    assert generate.scene_batch(10, 77, True) == 832
+    assert generate.scene_batch(13, 77, True) == generate.ACCELERATOR_BATCH  # capped
+    assert generate.scene_batch(2, 4, True) == generate.BATCH_STEP
+    assert generate.scene_batch(3, 77, False) == 30

@@ -4,7 +4,9 @@
     python -m freqfm_jax.data.generate --data_dir data --demos_per_task 50 [--suites spatial,goal]
 
 Per scene, batches of (task, demo seed) run through one compiled episode program
-(`freqfm_jax.sim.experts.rollout_demos`); successful episodes are trimmed at their first success,
+(`freqfm_jax.sim.experts.rollout_demos`), the scenes in threads on an accelerator (each scene's
+compile, most of its wall time, overlaps the others'; the dataset is the same whatever the
+number of threads); successful episodes are trimmed at their first success,
 no-op steps are dropped as OpenVLA did for LIBERO (|translation, rotation| ~ 0 and the same
 gripper command as the previous kept step), and failed seeds are replaced by fresh demo seeds
 until every task has `demos_per_task` demonstrations. The expert's success rate per task before
@@ -15,8 +17,11 @@ quality.json, the versions and device that produced it to provenance.json beside
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import json
+import math
 import os
+import threading
 import time
 
 import numpy as np
@@ -24,8 +29,10 @@ import numpy as np
 from freqfm_jax import files, provenance
 from freqfm_jax.data import builder, quality, schema
 
-ACCELERATOR_BATCH = 1024  # envs per expert rollout on a GPU: a scene's first round (10 tasks x 77
-#                          jobs for 50 demos each) fits in one
+ACCELERATOR_BATCH = 1024  # at most, envs per expert rollout on a GPU: a scene's first round (10
+#                          tasks x 77 jobs for 50 demos each) fits in one
+BATCH_STEP = 64  # a GPU batch is the scene's first round rounded up to this (a one-task scene of
+#                  LIBERO-10 runs 128 envs, not 1024)
 NOOP_EPS = 1e-3  # |a[:6]| below this (action units) is a no-op (OpenVLA's LIBERO filter)
 
 
@@ -57,19 +64,31 @@ def _batches(items, size):
         yield items[i:i + size]
 
 
+def scene_batch(num_tasks: int, jobs_per_task: int, accelerator: bool) -> int:
+    """Episodes per compiled expert rollout of a scene of `num_tasks` tasks whose first round asks
+    `jobs_per_task` each: 10 a task on the CPU; on an accelerator the first round in one batch,
+    rounded up to BATCH_STEP and at most ACCELERATOR_BATCH."""
+    if not accelerator:
+        return 10 * num_tasks
+    return min(ACCELERATOR_BATCH, BATCH_STEP * math.ceil(num_tasks * jobs_per_task / BATCH_STEP))
+
+
 def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
                      suites=None, demos_per_task: int = 50, seed: int = 0,
                      batch_size: int | None = None, max_attempts: int | None = None,
-                     task_ids=None, overwrite: bool = False, progress: bool = True) -> str:
+                     task_ids=None, overwrite: bool = False, progress: bool = True,
+                     scene_workers: int | None = None) -> str:
     """Generate and write the dataset; returns its path (builder.dataset_path).
 
-    suites: registry suites to include (None: all four); task_ids: optional subset of their task ids (tests);
+    suites: registry suites to include (None: all four); task_ids: optional subset of their task
+    ids (tests);
     seed: offsets which demo seeds are used (seed k starts each task's block at k *
     demos_per_task, wrapping inside the task's SEEDS_PER_TASK); batch_size: episodes per
-    compiled rollout (default: 10 per task of the scene on CPU; ACCELERATOR_BATCH on an
-    accelerator);
+    compiled rollout (default: 10 per task of the scene on CPU; on an accelerator the scene's
+    first round of jobs rounded up to BATCH_STEP, at most ACCELERATOR_BATCH);
     max_attempts: episodes tried per task before giving up (default 4 * demos_per_task, at most
-    the task's SEEDS_PER_TASK demo seeds).
+    the task's SEEDS_PER_TASK demo seeds); scene_workers: scenes generated at once in threads
+    (default: sim.rollout.default_scene_workers, every scene on an accelerator, one on CPU).
     """
     import jax
 
@@ -110,22 +129,35 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
     succeeded = {t.id: 0 for t in chosen}
     bar = (tqdm(total=demos_per_task * len(chosen), desc="demos", unit="ep")
            if (progress and tqdm is not None) else None)
+    scenes = list(dict.fromkeys(t.scene for t in chosen))
+    workers = (rollout_lib.default_scene_workers(len(scenes)) if scene_workers is None
+               else scene_workers)
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"scene_workers must be a positive int, got {workers!r}")
+    first_round = min(int(np.ceil(1.5 * demos_per_task)) + 1, max_attempts)  # jobs per task
+    bar_lock, failed = threading.Lock(), threading.Event()
+    scene_seconds = {}
     start = time.time()
-    for scene in dict.fromkeys(t.scene for t in chosen):
+
+    def generate_scene(scene):
+        """Every demonstration of `scene`'s tasks into kept (its tasks' keys only: the scenes'
+        threads share no entry)."""
+        t0 = time.time()
         scene_tasks = [t for t in chosen if t.scene == scene]
         runner = rollout_lib.Runner(env_lib.Env(scene))  # its compiled program, reused below
         expert = experts.Expert(runner.env)
         max_steps = max(t.max_steps for t in scene_tasks)
-        size = batch_size or (10 * len(scene_tasks) if on_cpu else ACCELERATOR_BATCH)
+        size = batch_size or scene_batch(len(scene_tasks), first_round, not on_cpu)
         all_seeds = {t.id: np.roll(tasks.seeds(t.id, "demo", tasks.SEEDS_PER_TASK),
                                    -(seed * demos_per_task) % tasks.SEEDS_PER_TASK)
                      for t in scene_tasks}
-        while True:
+        while not failed.is_set():  # another scene's failure ends this one too
             need = [t for t in scene_tasks if len(kept[t.id]) < demos_per_task]
             if not need:
                 break
             for t in need:
                 if tried[t.id] >= max_attempts:
+                    failed.set()
                     raise RuntimeError(
                         f"task {t.id} {t.name!r}: only {len(kept[t.id])}/{demos_per_task} "
                         f"successful demonstrations after {tried[t.id]} attempts "
@@ -154,13 +186,25 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
                         kept[t.id].append(episode_dict(demos, b, t, s))
                         kept_targets[t.id].append(demos.joint_target[b, :int(demos.length[b])])
                         if bar is not None:
-                            bar.update(1)
+                            with bar_lock:
+                                bar.update(1)
+        scene_seconds[scene] = time.time() - t0
+
+    if workers == 1 or len(scenes) == 1:
+        for scene in scenes:
+            generate_scene(scene)
+    else:
+        with concurrent.futures.ThreadPoolExecutor(min(workers, len(scenes))) as pool:
+            futures = [pool.submit(generate_scene, scene) for scene in scenes]
+        for future in futures:  # the first failed scene's error, in scene order
+            future.result()
     if bar is not None:
         bar.close()
     table = {t.id: {"task": t.name, "suite": t.suite, "attempts": tried[t.id],
                     "successes": succeeded[t.id],
                     "success_rate": succeeded[t.id] / max(tried[t.id], 1)} for t in chosen}
-    print(f"expert success before filtering ({time.time() - start:.0f} s):")
+    print(f"expert success before filtering ({time.time() - start:.0f} s; per scene, compile "
+          "included: " + ", ".join(f"{k} {scene_seconds[k]:.0f} s" for k in scenes) + "):")
     print(f"{'id':>3} {'suite':8} {'rate':>6} {'succ/tries':>10}  task")
     for tid, row in table.items():
         print(f"{tid:>3} {row['suite']:8} {row['success_rate']:6.0%} "
@@ -199,13 +243,16 @@ def main(argv=None):
     p.add_argument("--max_attempts", type=int, default=None)
     p.add_argument("--task_ids", default=None, help="comma-separated subset of task ids")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--scene_workers", type=int, default=None,
+                   help="scenes generated at once (default: all on an accelerator, 1 on CPU)")
     args = p.parse_args(argv)
     task_ids = None if not args.task_ids else [int(x) for x in args.task_ids.split(",")]
     suites = tuple(args.suites.split(",")) if args.suites else None
     path = generate_dataset(args.data_dir, args.name, suites=suites,
                             demos_per_task=args.demos_per_task, seed=args.seed,
                             batch_size=args.batch_size, max_attempts=args.max_attempts,
-                            task_ids=task_ids, overwrite=args.overwrite)
+                            task_ids=task_ids, overwrite=args.overwrite,
+                            scene_workers=args.scene_workers)
     print(path)
 
 

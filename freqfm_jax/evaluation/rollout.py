@@ -34,7 +34,6 @@ its own trace is done instead of after both.
 """
 import concurrent.futures
 import dataclasses
-import threading
 import time
 from typing import NamedTuple, Optional
 
@@ -106,9 +105,6 @@ class EnvCache:
         if scene not in self._envs:
             self._envs[scene] = env_lib.Env(scene)
         return self._envs[scene]
-
-
-_TRACE_LOCK = threading.Lock()  # one scene traces at a time (see the module docstring)
 
 
 def check_deterministic(deterministic) -> bool:
@@ -226,7 +222,7 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
 
         def build():
             t = time.perf_counter()
-            with _TRACE_LOCK:
+            with sim_rollout.TRACE_LOCK:
                 split["wait"], t = time.perf_counter() - t, time.perf_counter()
                 lowered = fn.lower(agent.params, abstract, ids, rngs, limits)
             split["lower"], t = time.perf_counter() - t, time.perf_counter()
@@ -307,13 +303,6 @@ def select(rollouts: Rollouts, keep) -> Rollouts:
         action=None if rollouts.action is None else rollouts.action[keep], sampler=sampler)
 
 
-def default_scene_workers(num_scenes: int) -> int:
-    """Scenes evaluated at once: all of them on an accelerator, where each scene's compile (most
-    of an evaluation's wall time, CPU-bound) overlaps the others' compiles and rollouts; one on
-    the CPU, where XLA:CPU runs the rollouts on the same cores the compiles need."""
-    return num_scenes if jax.default_backend() != "cpu" else 1
-
-
 def check_perturbation(perturbation, task_ids) -> tuple:
     """perturbation None or (family, level) -> (family or None, level); ValueError for an
     unknown family or level, or a family that does not apply to one of task_ids."""
@@ -334,8 +323,8 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
              perturbation=None) -> Rollouts:
     """Evaluate `make_agent(env) -> Agent` on `episodes` fixed initial states of each task in
     `task_ids` (split "test" or "validation"), one program per scene, `scene_workers` scenes at
-    once in threads (default_scene_workers). videos: record qpos of the first episode of the
-    first `videos` tasks. deterministic: compile with DETERMINISTIC_OPTIONS (see
+    once in threads (sim.rollout.default_scene_workers). videos: record qpos of the first episode
+    of the first `videos` tasks. deterministic: compile with DETERMINISTIC_OPTIONS (see
     compiler_options). init_states: "registry" (the split's seeded layouts) or "libero"
     (LIBERO's own states, sim/libero_states.py; episodes <= 50; the split's seeds key the
     agents). perturbation: (family, level) of sim/perturb.py, None for none: robot_init,
@@ -375,7 +364,8 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         views = (perturb.image_views(scene, family, level, seeds)
                  if family in perturb.IMAGE_FAMILIES else None)
         jobs.append((scene, tids, seeds, video, qpos, present, views))
-    workers = default_scene_workers(len(jobs)) if scene_workers is None else int(scene_workers)
+    workers = (sim_rollout.default_scene_workers(len(jobs)) if scene_workers is None
+               else int(scene_workers))
     if workers < 1:
         raise ValueError(f"scene_workers must be >= 1, got {workers}")
 

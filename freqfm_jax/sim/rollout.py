@@ -12,6 +12,7 @@ control step the agent acts (or a wait step applies the protocol's wait action),
 and `record(Step)` is stored: what a caller keeps of an episode is its own choice
 (demonstrations: observations and actions; evaluation: joint targets and video frames).
 """
+import threading
 from typing import Any, NamedTuple
 
 import jax
@@ -31,6 +32,17 @@ STEP_KEYS = ("split", "fold_in")
 # the same episodes up to rounding, and XLA's rounding follows the compiled program: each loop
 # keeps the bit-exact episodes made with it (the dataset's, the evaluation results').
 LOOPS = ("episodes", "steps")
+# Scenes run in threads (evaluation, demonstration generation): a scene's XLA compile runs outside
+# the GIL, its tracing under it, so the scenes trace in turns and the first compile starts as soon
+# as its own trace is done instead of after every scene's.
+TRACE_LOCK = threading.Lock()
+
+
+def default_scene_workers(num_scenes: int) -> int:
+    """Scenes run at once: all of them on an accelerator, where each scene's compile (most of its
+    wall time, CPU-bound) overlaps the others' compiles and rollouts; one on the CPU, where XLA:CPU
+    runs the rollouts on the same cores the compiles need."""
+    return num_scenes if jax.default_backend() != "cpu" else 1
 
 
 class Protocol(NamedTuple):
@@ -186,10 +198,10 @@ def _steps_loop(env, agent, horizon, protocol, record):
 
 class Runner:
     """One scene's env with its compiled programs, owned by the caller and kept as long as it is
-    used: the batched resets (from keys, or to given qpos), the episode programs (one per agent key, horizon, protocol and
-    record; `record` must hash by value, e.g. a function or a frozen dataclass, for reuse) and
-    `executables`, programs compiled ahead of time ({(program, batch, compile options):
-    compiled}; the caller's keys)."""
+    used: the batched resets (from keys, or to given qpos), the episode programs (one per agent
+    key, horizon, protocol and record; `record` must hash by value, e.g. a function or a frozen
+    dataclass, for reuse) and `executables`, programs compiled ahead of time (the callers' keys:
+    evaluation's (program, batch, compile options), demonstrations' (program, batch))."""
 
     def __init__(self, env):
         self.env = env

@@ -60,8 +60,14 @@ def rollout_demos(runner: rollout.Runner, task_ids, seeds, max_steps: int,
                              f"{init_qpos.shape}")
         states = runner.reset_to(jnp.asarray(init_qpos), ids)
     fn = runner.program(agent, max_steps, PROTOCOL, record)
-    _, (obs, action, success, done, phase, qpos, joint_target) = fn(agent.params, states, ids,
-                                                                     keys)
+    args = (agent.params, states, ids, keys)
+    compiled_key = (fn, len(task_ids))
+    if compiled_key not in runner.executables:  # scenes in threads trace in turns
+        with rollout.TRACE_LOCK:
+            lowered = fn.lower(*args)
+        runner.executables[compiled_key] = lowered.compile()
+    _, (obs, action, success, done, phase, qpos, joint_target) = runner.executables[
+        compiled_key](*args)
     length = jnp.where(jnp.any(success, axis=1), jnp.argmax(success, axis=1) + 1,
                        max_steps).astype(jnp.int32)
     return Demos(obs, action, success, done, length, phase, qpos, joint_target)
