@@ -121,7 +121,8 @@ compile_opts) # XLA options for the evaluation program: compile saving vs run ti
     TAILN=9 run "compile_eval_${opts//[=+]/_}" 150 python bench/compile.py --program eval \
         --scene kitchen_goal --envs 500 --top 6 --run "${args[@]}"
   done ;;
-env) TAILN=8 run env 200 python bench/env.py --envs 4096 --steps 30 ;;
+env) # every scene at 4096 envs, their programs compiled at once
+  TAILN=14 run env 300 python bench/env.py --envs 4096 --steps 30 ;;
 env_opts|experts_opts) # MuJoCo solver options (ENV_OPTS as COMPILE_OPTS; default none and
   # jacobian=1): env throughput at 4096 envs on kitchen_table, or the experts' success
   for opts in ${ENV_OPTS:-none jacobian=1}; do
