@@ -7,6 +7,7 @@ import os
 import re
 import subprocess
 import sys
+import types
 import tomllib
 
 import jax
@@ -56,8 +57,15 @@ def test_pyproject_pins_agree_with_constraints():
     assert "freqfm-jax" not in pins  # the package itself is installed editable, not pinned
 
 
-def test_record_names_the_real_versions_device_and_commit():
-    before = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)  # ISO seconds
+def test_record_names_the_real_versions_device_and_commit(monkeypatch):
+    made = datetime.datetime(2026, 12, 24, 9, 30, 15, 123456, tzinfo=datetime.timezone.utc)
+
+    class Clock(datetime.datetime):  # the moment record() is made, fixed
+        @classmethod
+        def now(cls, tz=None):
+            return made.astimezone(tz)
+    monkeypatch.setattr(provenance, "datetime", types.SimpleNamespace(
+        datetime=Clock, timezone=datetime.timezone))
     rec = provenance.record()
     assert set(rec) == {"versions", "device", "git_commit", "git_dirty", "date"}
     v = rec["versions"]
@@ -73,9 +81,7 @@ def test_record_names_the_real_versions_device_and_commit():
         assert rec["git_commit"] == head.stdout.strip() and isinstance(rec["git_dirty"], bool)
     else:
         assert rec["git_commit"] is None and rec["git_dirty"] is None
-    date = datetime.datetime.fromisoformat(rec["date"])
-    assert date.tzinfo is not None
-    assert before <= date <= datetime.datetime.now(datetime.timezone.utc)  # the date it was made
+    assert rec["date"] == "2026-12-24T09:30:15+00:00"  # UTC, ISO 8601 to the second
     line = provenance.describe(rec)
     assert f"mujoco {v['mujoco']}" in line and f"mujoco-mjx {v['mujoco-mjx']}" in line
     assert rec["device"]["kind"] in line
