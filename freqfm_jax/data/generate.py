@@ -64,6 +64,12 @@ def _batches(items, size):
         yield items[i:i + size]
 
 
+def attempts(missing: int, left: int) -> int:
+    """Episodes a round tries for a task `missing` demonstrations, with `left` attempts left:
+    x1.5 for the expected failures, plus one."""
+    return min(int(np.ceil(1.5 * missing)) + 1, left)
+
+
 def scene_batch(num_tasks: int, jobs_per_task: int, accelerator: bool) -> int:
     """Episodes per compiled expert rollout of a scene of `num_tasks` tasks whose first round asks
     `jobs_per_task` each: 10 a task on the CPU; on an accelerator the first round in one batch,
@@ -134,7 +140,7 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
                else scene_workers)
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"scene_workers must be a positive int, got {workers!r}")
-    first_round = min(int(np.ceil(1.5 * demos_per_task)) + 1, max_attempts)  # jobs per task
+    first_round = attempts(demos_per_task, max_attempts)  # jobs per task
     bar_lock, failed = threading.Lock(), threading.Event()
     scene_seconds = {}
     start = time.time()
@@ -162,13 +168,12 @@ def generate_dataset(data_dir: str, name: str = schema.DATASET_NAME,
                         f"task {t.id} {t.name!r}: only {len(kept[t.id])}/{demos_per_task} "
                         f"successful demonstrations after {tried[t.id]} attempts "
                         f"(expert success {succeeded[t.id] / max(tried[t.id], 1):.0%})")
-            # Fill a batch with the tasks still short, each asking for what it misses (x1.5 for
-            # the expected failures), round-robin; the batch is padded to its fixed size so the
-            # one compiled rollout is reused.
+            # Fill a batch with the tasks still short, each asking for what it misses
+            # (attempts), round-robin; the batch is padded to its fixed size so the one compiled
+            # rollout is reused.
             jobs = []
             for t in need:
-                want = int(np.ceil(1.5 * (demos_per_task - len(kept[t.id])))) + 1
-                n = min(want, max_attempts - tried[t.id])
+                n = attempts(demos_per_task - len(kept[t.id]), max_attempts - tried[t.id])
                 jobs += [(t, int(all_seeds[t.id][tried[t.id] + i])) for i in range(n)]
                 tried[t.id] += n
             for chunk in _batches(jobs, size):
