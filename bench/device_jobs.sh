@@ -82,11 +82,11 @@ runpy.run_path('train.py', run_name='__main__')" --config configs/libero.py \
   find /tmp/fq/data \( -name expert_success.json -o -name quality.json \) -exec cp {} "$OUT/main/" \; ;;
 paper) paper /tmp/fq/paper ;;
 paper_sweep) paper /tmp/fq/paper_sweep --sweep ;;
-study) # the study of record on the human-like dataset (results/study_h100/README.md): the
+study) # the study of record on the human-like dataset (results/study/README.md): the
   # finished runs committed there are restored first, so calls on fresh machines add up (a run
   # cut off mid-way is lost with its machine: its checkpoints do not come back)
   mkdir -p /tmp/fq/paper_study
-  [ -d results/study_h100/runs ] && cp -rn results/study_h100/runs /tmp/fq/paper_study/
+  [ -d results/study/runs ] && cp -rn results/study/runs /tmp/fq/paper_study/
   paper /tmp/fq/paper_study --sweep --seeds 0,1,2 --variants temporal,freqfm --backbones pi0,pi05 \
       --episodes 50 ;;
 eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 400 \
