@@ -5,10 +5,11 @@ included.
         [--set model.observation=pixels ...] [--perturb all] [--compile_cache DIR]
         [--option NAME=VALUE ... | --option none] [--nondeterministic]
 
-Without --bundle, the default model of configs/libero.py (with --set) is trained for 2 steps on
-the synthetic dataset and exported, so the figure is the evaluation's, not a policy's: an untrained policy
-succeeds nowhere, every episode runs its full horizon (the slowest case). `--perturb` adds the robustness levels (eval.py's option) after the plain
-evaluation, as eval.py runs them. Reports per scene the
+Without --bundle, the default model of configs/libero.py (with --set) is exported at its
+initialisation with the synthetic dataset's statistics, so the figure is the evaluation's, not a
+policy's: an untrained policy succeeds nowhere, every episode runs its full horizon (the slowest
+case). `--perturb` adds the robustness levels (eval.py's option) after the plain evaluation, as
+eval.py runs them. Reports per scene the
 reset + compile time and the rollout time, and control steps per second with the policy sampling
 a 10-step chunk every 5 steps (executed env steps / rollout seconds). Without --compile_cache
 every program compiles (the cold figure); run twice with the same --compile_cache DIR for the
@@ -34,18 +35,21 @@ from freqfm_jax import sampling
 
 
 def untrained_bundle(workdir: str, overrides=()) -> str:
-    from freqfm_jax.train import loop
+    """The default model at its initialisation, exported with the synthetic dataset's statistics:
+    no train step is compiled (for the pixel model, most of a minute on the GPU)."""
+    from freqfm_jax import bundle
+    from freqfm_jax.train import checkpoint, loop
 
     cfg = config_lib.load("configs/libero.py", "freqfm", overrides)
     cfg.data.dir = os.path.join(workdir, "data")
     cfg.data.generator = "synthetic"
     cfg.data.name = "libero_mjx_synthetic"
     cfg.data.batch_size = 8
-    cfg.train.workdir = os.path.join(workdir, "run")
-    cfg.train.steps, cfg.train.log_every, cfg.train.ckpt_every = 2, 1, 2
-    cfg.optim.warmup_steps = 0  # the warmup ends within training
     cfg.eval.final_episodes = 0
-    return loop.train(cfg)["export"]
+    run = loop.prepare_run(cfg)
+    return bundle.write(os.path.join(workdir, "export"), run["state"].ema["model"],
+                        checkpoint.config_to_json(cfg), run["data"].stats,
+                        run["tokenizer"].files)
 
 
 def main():

@@ -1,7 +1,9 @@
 """Evaluation: metric identities, the LIBERO protocol on fake envs / samplers, and (slow) real MJX
 rollouts of a random agent, the scripted expert and a trained debug policy through one code path."""
+import concurrent.futures
 import json
 import os
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -495,6 +497,33 @@ def test_trained_policy_end_to_end_and_reruns_bit_for_bit(trained_with_eval, tmp
             np.testing.assert_array_equal(outcomes[column], saved["episodes"][column],
                                           err_msg=column)
     np.testing.assert_array_equal(runs[1].joint_target, runs[0].joint_target)
+
+
+@pytest.mark.slow
+def test_bundles_of_one_architecture_share_an_env_caches_programs(trained_with_eval, tmp_path):
+    """The paper tables' runs of one architecture evaluate in one EnvCache: another bundle
+    (here a copy) compiles nothing, and two evaluations at once in threads compile once."""
+    _, result = trained_with_eval
+    copy = str(shutil.copytree(result["export"], tmp_path / "copy"))
+    envs, lines = rollout_lib.EnvCache(), {}
+    runs = {}
+    for name, bundle in (("first", result["export"]), ("copy", copy)):
+        lines[name] = []
+        runs[name] = pipeline.run(bundle, tasks=["0"], episodes=2, split="validation",
+                                  max_steps=10, log=lines[name].append, envs=envs)
+    compiled = {k: [m for m in v if "compiling rollout" in m] for k, v in lines.items()}
+    assert len(compiled["first"]) == 1 and compiled["copy"] == []
+    assert runs["copy"]["episodes"] == runs["first"]["episodes"]
+    # Two policies of that architecture at once in a fresh cache: one compile, the same episodes
+    fresh, log = rollout_lib.EnvCache(), []
+    policies = [policy_lib.load(b) for b in (result["export"], copy)]
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        both = list(pool.map(lambda p: pipeline.evaluate_policy(
+            p, [0], 2, "validation", max_steps=10, envs=fresh, log=log.append)[1], policies))
+    assert sum("compiling rollout" in m for m in log) == 1
+    np.testing.assert_array_equal(both[0].joint_target, both[1].joint_target)
+    np.testing.assert_array_equal(
+        metrics.episode_outcomes(both[0])["success"], runs["first"]["episodes"]["success"])
 
 
 def test_sweep_ties_go_to_the_smaller_value_in_any_grid_order():

@@ -50,12 +50,20 @@ def refuse_work(monkeypatch):
 
 @pytest.fixture(scope="module")
 def produced(tmp_path_factory):
+    """The command's outputs, and the EnvCache each of its evaluations ran in."""
     tmp = tmp_path_factory.mktemp("paper_tables")
     out, data = str(tmp / "results"), str(tmp / "data")
-    record = paper.main(argv(out, data))
+    caches, evaluate = [], pipeline.run
+
+    def recorded(*args, **kwargs):
+        caches.append(kwargs["envs"])
+        return evaluate(*args, **kwargs)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(pipeline, "run", recorded)
+        record = paper.main(argv(out, data))
     with open(os.path.join(out, "results.json")) as f:
         saved = json.load(f)
-    return out, data, record, saved
+    return out, data, record, saved, caches
 
 
 def _md(out, name):
@@ -74,7 +82,7 @@ def _row(text, first_cell):
 
 @pytest.mark.slow
 def test_tables_exist_and_record_the_run(produced):
-    out, _, record, saved = produced
+    out, _, record, saved, _ = produced
     for name in ("main.md", "ablations.md", "jerk.md"):
         assert _md(out, name).splitlines()[0] == f"`{saved['command']}`"
     assert saved["command"].startswith("python scripts/paper_tables.py --config configs/debug.py")
@@ -106,11 +114,15 @@ def test_tables_exist_and_record_the_run(produced):
     assert freqfm["main_guidance"] == "stb" and sorted(freqfm["evals"]) == ["cfg", "stb"]
     cfg_s, stb_s = freqfm["evals"]["cfg"]["settings"], freqfm["evals"]["stb"]["settings"]
     assert cfg_s["lambda0"] == stb_s["lambda0"]
+    # Every evaluation ran in one EnvCache: runs of one architecture share compiled programs.
+    caches = produced[4]
+    assert len(caches) == 3 and all(c is caches[0] for c in caches)
+    assert isinstance(caches[0], rollout_lib.EnvCache)
 
 
 @pytest.mark.slow
 def test_deltas_are_recomputed_from_results_json(produced):
-    out, _, _, saved = produced
+    out, _, _, saved, _ = produced
     temporal_eval = saved["runs"]["temporal_pi0_s0"]["evals"]["none"]
     freqfm_eval = saved["runs"]["freqfm_pi0_s0"]["evals"]["stb"]
     temporal, freqfm = temporal_eval["summary"], freqfm_eval["summary"]
@@ -178,7 +190,7 @@ def test_deltas_are_recomputed_from_results_json(produced):
 
 @pytest.mark.slow
 def test_rerun_skips_finished_runs(produced, monkeypatch):
-    out, data, _, saved = produced
+    out, data, _, saved, _ = produced
     stamps = {n: os.path.getmtime(os.path.join(out, "runs", n, "result.json")) for n in RUNS}
     refuse_work(monkeypatch)
     again = paper.main(argv(out, data))
@@ -191,7 +203,7 @@ def test_rerun_skips_finished_runs(produced, monkeypatch):
 
 @pytest.mark.slow
 def test_no_budget_reuses_the_freqfm_policy_and_its_cfg_evaluation(produced, monkeypatch):
-    out, data, _, saved = produced
+    out, data, _, saved, _ = produced
     refuse_work(monkeypatch)  # no_budget trains as freqfm; freqfm's CFG run is already on disk
     again = paper.main(argv(out, data, variants="temporal,freqfm,no_budget"))
     run = again["runs"]["no_budget_pi0_s0"]
@@ -203,7 +215,7 @@ def test_no_budget_reuses_the_freqfm_policy_and_its_cfg_evaluation(produced, mon
 @pytest.mark.slow
 def test_a_plan_without_freqfm_still_reuses_its_policy_for_no_budget(produced, tmp_path,
                                                                      monkeypatch):
-    out, data, _, saved = produced
+    out, data, _, saved, _ = produced
     copy = copy_results(out, tmp_path)
     shutil.rmtree(os.path.join(copy, "runs", "no_budget_pi0_s0"), ignore_errors=True)
     refuse_work(monkeypatch)  # freqfm's policy and its CFG evaluation are on disk under its name
@@ -218,7 +230,7 @@ def test_a_plan_without_freqfm_still_reuses_its_policy_for_no_budget(produced, t
 @pytest.mark.slow
 def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_path,
                                                                  monkeypatch):
-    out, data, _, saved = produced
+    out, data, _, saved, _ = produced
     copy = copy_results(out, tmp_path)
     refuse_work(monkeypatch)  # no_source is planned but not finished: left out, not trained
     again = paper.main(argv(copy, data, variants="temporal,freqfm,no_source",
@@ -236,7 +248,7 @@ def test_tables_only_writes_the_finished_runs_and_trains_nothing(produced, tmp_p
 @pytest.mark.slow
 def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
         produced, tmp_path, monkeypatch):
-    out, data, _, saved = produced
+    out, data, _, saved, _ = produced
     copy = copy_results(out, tmp_path)
     monkeypatch.setattr(loop, "train", lambda *a, **k: pytest.fail("trained a finished run"))
     sweep_argv = argv(copy, data, extra=("--sweep", "--lambda0s", "1,0", "--betas", "0.5,inf"))
@@ -288,7 +300,7 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
 
 @pytest.mark.slow
 def test_jerk_study_evaluates_the_grid_and_the_expert_floor(produced, tmp_path, monkeypatch):
-    out, data, _, saved = produced
+    out, data, _, saved, _ = produced
     copy = copy_results(out, tmp_path)
     monkeypatch.setattr(loop, "train", lambda *a, **k: pytest.fail("trained a finished run"))
     # The experts' evaluation itself is tests/test_evaluation.py's (an MJX program of its own
@@ -349,7 +361,7 @@ def test_jerk_study_evaluates_the_grid_and_the_expert_floor(produced, tmp_path, 
 
 @pytest.mark.slow
 def test_changed_training_settings_fail_before_training(produced, monkeypatch):
-    out, data, _, _ = produced
+    out, data, _, _, _ = produced
     refuse_work(monkeypatch)
     with pytest.raises(paper.UsageError, match=r"train\.steps: on disk 30, now 31"):
         paper.main(argv(out, data, steps=STEPS + 1))
@@ -532,7 +544,7 @@ def test_perturb_evaluates_the_policy_and_reuses_it(produced, tmp_path, monkeypa
     # The runner's call of the real evaluation and the settings it is matched on again, for the
     # FreqFM policy (STB-CFG at its scales; the temporal one takes the same path, unguided). The
     # table's numbers and pairing: tests/test_paper_robustness.py, on synthetic records.
-    out, data, _, saved = produced
+    out, data, _, saved, _ = produced
     copy = copy_results(out, tmp_path)
     monkeypatch.setattr(loop, "train", lambda *a, **k: pytest.fail("trained a finished run"))
     perturb_argv = argv(copy, data, variants="freqfm", extra=("--perturb", "robot_init:1"))

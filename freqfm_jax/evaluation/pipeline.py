@@ -170,13 +170,15 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
         num_steps=None, split="test", do_sweep=False, videos=0, out=None, max_steps=None,
         replan_every=rollout_lib.REPLAN_EVERY, lambda0s=sweep_lib.DEFAULT_LAMBDA0S,
         betas=sweep_lib.DEFAULT_BETAS, log=print, deterministic=True,
-        init_states="registry", perturb=None) -> dict:
+        init_states="registry", perturb=None, envs=None) -> dict:
     """Everything is checked before JAX compiles anything. Returns the result dict (summary,
     settings, optional sweep, sampler diagnostics of guided kinds, paths) and writes it to `out`
     as JSON + markdown (+ GIFs). deterministic: compile with XLA's deterministic options
     (rollout.compiler_options). init_states: the test evaluation's initial states, "registry"
     or "libero" (rollout.evaluate); a sweep selects on the validation split's registry states.
-    perturb: a robustness spec "FAMILY[:LEVEL]" (evaluation/robustness.py; None: none)."""
+    perturb: a robustness spec "FAMILY[:LEVEL]" (evaluation/robustness.py; None: none).
+    envs: the rollout.EnvCache to evaluate in (None: a new one); a cache kept across calls
+    reuses its compiled programs for every bundle of the same architecture."""
     bundle, task_ids = check_request(checkpoint, suites, tasks, episodes, guidance, lambda0,
                                      beta, num_steps, split, do_sweep, videos, max_steps,
                                      replan_every, deterministic, init_states, perturb)
@@ -187,7 +189,7 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
         check_perturb(perturb, task_ids, observation=observation_mode(policy))
     except ValueError as e:
         raise RequestError(str(e)) from None
-    envs = rollout_lib.EnvCache()
+    envs = envs or rollout_lib.EnvCache()
     result = {}
     if do_sweep:
         guidance = "stb"
@@ -204,11 +206,12 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
 
 def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split="test",
              max_steps=None, replan_every=rollout_lib.REPLAN_EVERY, log=print,
-             deterministic=True, init_states="registry") -> list:
+             deterministic=True, init_states="registry", envs=None) -> list:
     """run() at several guidance settings of one bundle: points [(guidance, lambda0, beta,
     out)], each written to its `out` as run() writes it (a result per point, in order, so a
     killed grid keeps its finished points). All points are checked first; the bundle is loaded
-    once and the rollouts compile once per guidance kind (lambda0 and beta are traced)."""
+    once and the rollouts compile once per guidance kind (lambda0 and beta are traced) in
+    `envs` (run()'s)."""
     points = [(g, lam, beta, out) for g, lam, beta, out in points]
     if not points:
         raise ValueError("run_grid needs at least one (guidance, lambda0, beta, out) point")
@@ -223,7 +226,7 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
             raise ValueError(f"point ({g}, {lam}, {beta}) has no output directory")
     policy = policy_lib.load(bundle)
     log(f"[eval] loaded {bundle} (variant {policy.config.variant}): {len(points)} settings")
-    envs = rollout_lib.EnvCache()
+    envs = envs or rollout_lib.EnvCache()
     results = []
     for g, lam, beta, out in points:
         log(f"[eval] {g} lambda0={lam:g} beta={beta:g}")

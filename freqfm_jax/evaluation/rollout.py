@@ -34,6 +34,7 @@ its own trace is done instead of after both.
 """
 import concurrent.futures
 import dataclasses
+import threading
 import time
 from typing import NamedTuple, Optional
 
@@ -90,21 +91,26 @@ class Rollouts(NamedTuple):
 
 class EnvCache:
     """Per scene, its Env and compiled programs (a sim.rollout.Runner), built on first use and
-    kept as long as the cache: repeated evaluations (training's, a sweep's) reuse them."""
+    kept as long as the cache: repeated evaluations (training's, a sweep's, the paper tables'
+    policies of one architecture) reuse them, from several threads at once."""
 
     def __init__(self):
         self._envs = {}
         self._runners = {}
+        # scenes build at once, each once (runner() builds its env through get())
+        self._scene_lock = sim_rollout.KeyedLocks(threading.RLock)
 
     def runner(self, scene) -> sim_rollout.Runner:
-        if scene not in self._runners:
-            self._runners[scene] = sim_rollout.Runner(self.get(scene))
-        return self._runners[scene]
+        with self._scene_lock(scene):
+            if scene not in self._runners:
+                self._runners[scene] = sim_rollout.Runner(self.get(scene))
+            return self._runners[scene]
 
     def get(self, scene):
-        if scene not in self._envs:
-            self._envs[scene] = env_lib.Env(scene)
-        return self._envs[scene]
+        with self._scene_lock(scene):
+            if scene not in self._envs:
+                self._envs[scene] = env_lib.Env(scene)
+            return self._envs[scene]
 
 
 def check_deterministic(deterministic) -> bool:
@@ -155,6 +161,35 @@ def episode_limits(task_ids, max_steps, num_wait: int) -> np.ndarray:
     wait steps (openpi's `max_steps + num_steps_wait`)."""
     return np.array([int(max_steps) if max_steps else tasks_lib.get(int(t)).max_steps
                      for t in np.asarray(task_ids)], np.int32) + num_wait
+
+
+def _compile_alongside_reset(runner, fn, key, compile_reset, reset, reset_args, options,
+                             params, ids, rngs, limits):
+    """Compiles the rollout `fn` into runner.executables[key] from the reset's output shapes in
+    a thread while the reset compiles and runs here: both compiles are XLA work outside the GIL,
+    and the reset's (seconds) then no longer adds to the scene's critical path. -> (the reset
+    states, where the seconds went as the log line's detail)."""
+    abstract = jax.eval_shape(reset, *reset_args)
+    split = {}  # Python tracing + lowering vs XLA
+
+    def build():
+        t = time.perf_counter()
+        with sim_rollout.TRACE_LOCK:
+            split["wait"], t = time.perf_counter() - t, time.perf_counter()
+            lowered = fn.lower(params, abstract, ids, rngs, limits)
+        split["lower"], t = time.perf_counter() - t, time.perf_counter()
+        compiled = lowered.compile(compiler_options=options or None)
+        split["compile"] = time.perf_counter() - t
+        return compiled
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        job = pool.submit(build)
+        t = time.perf_counter()
+        states = jax.block_until_ready(compile_reset()(*reset_args))
+        split["reset"] = time.perf_counter() - t
+        runner.executables[key] = job.result()
+    return states, (f": waited {split['wait']:.1f} s to trace, trace + lower "
+                    f"{split['lower']:.1f} s, XLA compile {split['compile']:.1f} s (persistent "
+                    f"cache hits included), reset {split['reset']:.1f} s alongside")
 
 
 def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=None,
@@ -208,38 +243,21 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
     reset_key = (reset, len(task_ids), options_key, len(reset_args))
 
     def compile_reset():
-        if reset_key not in runner.executables:
-            runner.executables[reset_key] = reset.lower(*reset_args).compile(
-                compiler_options=options or None)
+        with runner.compiling(reset_key):
+            if reset_key not in runner.executables:
+                runner.executables[reset_key] = reset.lower(*reset_args).compile(
+                    compiler_options=options or None)
         return runner.executables[reset_key]
-    if compiled_key not in runner.executables:
-        log(f"[eval] {env.scene}: compiling rollout ({len(task_ids)} episodes x {horizon} steps)")
-        # The rollout compiles from the reset's output shapes in a thread while the reset compiles
-        # and runs here: both compiles are XLA work outside the GIL, and the reset's (seconds)
-        # then no longer adds to the scene's critical path.
-        abstract = jax.eval_shape(reset, *reset_args)
-        split = {}  # where the compile's seconds go: Python tracing + lowering vs XLA
-
-        def build():
-            t = time.perf_counter()
-            with sim_rollout.TRACE_LOCK:
-                split["wait"], t = time.perf_counter() - t, time.perf_counter()
-                lowered = fn.lower(agent.params, abstract, ids, rngs, limits)
-            split["lower"], t = time.perf_counter() - t, time.perf_counter()
-            compiled = lowered.compile(compiler_options=options or None)
-            split["compile"] = time.perf_counter() - t
-            return compiled
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            job = pool.submit(build)
-            t = time.perf_counter()
-            states = jax.block_until_ready(compile_reset()(*reset_args))
-            split["reset"] = time.perf_counter() - t
-            runner.executables[compiled_key] = job.result()
-        detail = (f": waited {split['wait']:.1f} s to trace, trace + lower {split['lower']:.1f} s, "
-                  f"XLA compile {split['compile']:.1f} s "
-                  f"(persistent cache hits included), reset {split['reset']:.1f} s alongside")
-    else:
-        states, detail = compile_reset()(*reset_args), ""
+    states, detail = None, ""
+    with runner.compiling(compiled_key):  # another thread's evaluation may be compiling it
+        if compiled_key not in runner.executables:
+            log(f"[eval] {env.scene}: compiling rollout ({len(task_ids)} episodes x {horizon} "
+                "steps)")
+            states, detail = _compile_alongside_reset(runner, fn, compiled_key, compile_reset,
+                                                      reset, reset_args, options, agent.params,
+                                                      ids, rngs, limits)
+    if states is None:
+        states = compile_reset()(*reset_args)
     compiled = runner.executables[compiled_key]
     args = (agent.params, states, ids, rngs, limits)
     log(f"[eval] {env.scene}: ready (reset + compile {time.perf_counter() - t0:.1f} s{detail})")

@@ -72,13 +72,15 @@ def train_run(run, log):
     return record
 
 
-def evaluate_run(run, guidance, log):
-    """One evaluation of the run's exported policy through pipeline.run; reuses eval_<g>/ when
-    its settings match. -> {"dir", "settings", "summary", "wall_s"} as read back from JSON."""
+def evaluate_run(run, guidance, log, envs=None):
+    """One evaluation of the run's exported policy through pipeline.run (in `envs`, an
+    evaluation.rollout.EnvCache: the runs of one architecture share its compiled programs; None:
+    a new one); reuses eval_<g>/ when its settings match. -> {"dir", "settings", "summary",
+    "wall_s"} as read back from JSON."""
     if run.trained_by is not None:  # the source's policy; its eval_<g>/ if already there
-        return evaluate_run(run.trained_by, guidance, log)
+        return evaluate_run(run.trained_by, guidance, log, envs)
     if run.sweep is not None and guidance == "cfg":
-        evaluate_run(run, "stb", log)  # its sweep selects the lambda0 standard CFG runs at
+        evaluate_run(run, "stb", log, envs)  # its sweep selects the lambda0 standard CFG runs at
     out = run.path(f"eval_{guidance}")
     wanted = run.eval_settings(guidance)
     saved = os.path.join(out, "results.json")
@@ -98,7 +100,7 @@ def evaluate_run(run, guidance, log):
                  guidance=guidance, num_steps=int(s.num_steps), split=sel["split"],
                  max_steps=sel["max_steps"], deterministic=sel["deterministic"], out=out,
                  init_states=sel.get("init_states", "registry"),
-                 log=lambda m: log(f"{run.name} [{guidance}] {m}"), **scales)
+                 log=lambda m: log(f"{run.name} [{guidance}] {m}"), envs=envs, **scales)
     return _record(out, wanted, read_json(saved))  # as written (nan -> None), as read back
 
 
@@ -112,10 +114,11 @@ def _saved(out, wanted):
     return None
 
 
-def evaluate_study(run, log):
+def evaluate_study(run, log, envs=None):
     """The jerk study of the run's policy (plan.study_points of run.study) on the plan's
     selection, one evaluation per point under <run>/jerk_study/<point>/ (a killed study keeps
-    its finished points; those whose settings match are not repeated). -> [{"guidance",
+    its finished points; those whose settings match are not repeated), in `envs` as
+    evaluate_run. -> [{"guidance",
     "lambda0", "beta", **evaluation record}] in point order."""
     source = run.trained_by or run  # the policy's own directory
     points = plan_lib.study_points(run.study)
@@ -132,7 +135,7 @@ def evaluate_study(run, log):
                           split=sel["split"], max_steps=sel["max_steps"],
                           log=lambda m: log(f"{run.name} [study] {m}"),
                           deterministic=sel["deterministic"],
-                          init_states=sel.get("init_states", "registry"))
+                          init_states=sel.get("init_states", "registry"), envs=envs)
     records = []
     for p, out in zip(points, outs):
         wanted = run.study_settings(p)
@@ -145,15 +148,16 @@ def evaluate_study(run, log):
     return records
 
 
-def evaluate_robustness(run, log):
+def evaluate_robustness(run, log, envs=None):
     """The robustness evaluation of the run's policy (--perturb: evaluation/robustness.py via
-    pipeline.run) at its main guidance and scales, into <run>/robustness/; reused when its
+    pipeline.run, in `envs` as evaluate_run) at its main guidance and scales, into
+    <run>/robustness/; reused when its
     settings match. -> {"dir", "settings", "summary" and "episodes" (level 0's), "robustness"
     {family: {"task_ids", "left_out", "levels"}}, "families_left_out", "wall_s"}, as read
     back."""
     source = run.trained_by or run  # the policy's own bundle
     if run.sweep is not None and run.main_guidance != "none":
-        evaluate_run(run, run.main_guidance, log)  # its sweep selects the scales
+        evaluate_run(run, run.main_guidance, log, envs)  # its sweep selects the scales
     out = run.path(plan_lib.ROBUSTNESS_DIR)
     wanted = run.robustness_settings()
     result = _saved(out, wanted)
@@ -168,7 +172,7 @@ def evaluate_robustness(run, log):
                      split=sel["split"], max_steps=sel["max_steps"],
                      deterministic=sel["deterministic"], out=out,
                      init_states=sel.get("init_states", "registry"), perturb=wanted["perturb"],
-                     log=lambda m: log(f"{run.name} [robustness] {m}"))
+                     log=lambda m: log(f"{run.name} [robustness] {m}"), envs=envs)
         result = _saved(out, wanted)
         if result is None:
             raise RuntimeError(f"{out}: the robustness evaluation left no results.json with its "
@@ -206,7 +210,7 @@ STUDY = "study"  # submit_evaluations' key of the jerk study (no guidance is nam
 ROBUSTNESS = "robustness"  # and of the robustness evaluation
 
 
-def submit_evaluations(pool, run, log):
+def submit_evaluations(pool, run, log, envs=None):
     """[future of {guidance: evaluation}]: one per guidance, or under --sweep one for all of
     them in turn (standard CFG waits for STB-CFG's sweep; no two writers of one eval dir), the
     robustness evaluation (its scales are the sweep's) last in it; with a jerk study one more,
@@ -214,17 +218,18 @@ def submit_evaluations(pool, run, log):
     evaluation, {ROBUSTNESS: evaluate_robustness's record}."""
     robust = run.perturb is not None
     if run.sweep is None:
-        futures = [pool.submit(lambda g=g: {g: evaluate_run(run, g, log)})
+        futures = [pool.submit(lambda g=g: {g: evaluate_run(run, g, log, envs)})
                    for g in run.guidances]
         if robust:
-            futures.append(pool.submit(lambda: {ROBUSTNESS: evaluate_robustness(run, log)}))
+            futures.append(pool.submit(lambda: {ROBUSTNESS: evaluate_robustness(run, log, envs)}))
     else:
         def in_turn():
-            done = {g: evaluate_run(run, g, log) for g in run.guidances}
-            return {**done, ROBUSTNESS: evaluate_robustness(run, log)} if robust else done
+            done = {g: evaluate_run(run, g, log, envs) for g in run.guidances}
+            return ({**done, ROBUSTNESS: evaluate_robustness(run, log, envs)} if robust
+                    else done)
         futures = [pool.submit(in_turn)]
     if run.study is not None:
-        futures.append(pool.submit(lambda: {STUDY: evaluate_study(run, log)}))
+        futures.append(pool.submit(lambda: {STUDY: evaluate_study(run, log, envs)}))
     return futures
 
 
@@ -239,12 +244,17 @@ def run_record(run, train, evals, made_by, study=None, robustness=None):
     return record
 
 
-def execute(todo, record, out, eval_workers, log):
+def execute(todo, record, out, eval_workers, log, envs=None):
     """Trains and evaluates the runs of `todo` in order, adding each finished one to
     record["runs"] and rewriting the outputs; with eval_workers, evaluations run in that many
-    threads while the next runs train."""
+    threads while the next runs train; all of them in one evaluation.rollout.EnvCache, `envs`
+    (None: a new one), so that the runs of one architecture compile their programs once."""
     made_by = {"command": record["command"], "commit": record["git"]["commit"],
                "date": record["date"]}
+    if envs is None and todo:
+        from freqfm_jax.evaluation import rollout as rollout_lib
+
+        envs = rollout_lib.EnvCache()
     pool = (concurrent.futures.ThreadPoolExecutor(eval_workers)
             if eval_workers and todo else None)
     pending = {}  # name -> (run, train record, [future of {guidance: evaluation}], t0)
@@ -286,12 +296,13 @@ def execute(todo, record, out, eval_workers, log):
             os.makedirs(run.dir, exist_ok=True)
             train = train_run(run, log)
             if pool is None or run.trained_by is not None:
-                evals = {g: evaluate_run(run, g, log) for g in run.guidances}
-                study = evaluate_study(run, log) if run.study is not None else None
-                robustness = evaluate_robustness(run, log) if run.perturb is not None else None
+                evals = {g: evaluate_run(run, g, log, envs) for g in run.guidances}
+                study = evaluate_study(run, log, envs) if run.study is not None else None
+                robustness = (evaluate_robustness(run, log, envs) if run.perturb is not None
+                              else None)
                 finish(run, train, evals, t0, study, robustness)
             else:
-                pending[run.name] = (run, train, submit_evaluations(pool, run, log), t0)
+                pending[run.name] = (run, train, submit_evaluations(pool, run, log, envs), t0)
                 collect()
             done += 1
         collect(wait=True)

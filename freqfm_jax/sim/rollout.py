@@ -196,12 +196,28 @@ def _steps_loop(env, agent, horizon, protocol, record):
     return program
 
 
+class KeyedLocks:
+    """locks(key) -> the lock of `key`, made on first use: work that threads must do once per
+    key (build a scene's env, compile a program) is done by the first under it."""
+
+    def __init__(self, factory=threading.Lock):
+        self._factory, self._locks, self._lock = factory, {}, threading.Lock()
+
+    def __call__(self, key):
+        with self._lock:
+            if key not in self._locks:
+                self._locks[key] = self._factory()
+            return self._locks[key]
+
+
 class Runner:
     """One scene's env with its compiled programs, owned by the caller and kept as long as it is
     used: the batched resets (from keys, or to given qpos), the episode programs (one per agent
     key, horizon, protocol and record; `record` must hash by value, e.g. a function or a frozen
     dataclass, for reuse) and `executables`, programs compiled ahead of time (the callers' keys:
-    evaluation's (program, batch, compile options), demonstrations' (program, batch))."""
+    evaluation's (program, batch, compile options), demonstrations' (program, batch)). Threads
+    may share it (evaluations of several policies at once): `compiling(key)` is the lock under
+    which a caller compiles the executable of `key` once."""
 
     def __init__(self, env):
         self.env = env
@@ -212,6 +228,10 @@ class Runner:
                          else None)
         self.executables = {}
         self._programs = {}
+        self._lock = threading.Lock()
+        # compiling(key): the lock held while executables[key] is compiled, so that threads
+        # evaluating at once compile it once (the second finds it in `executables`)
+        self.compiling = KeyedLocks()
 
     def check_tasks(self, task_ids) -> np.ndarray:
         """task_ids as int32 [B], refusing tasks of another scene."""
@@ -227,6 +247,7 @@ class Runner:
         if agent.key is None:
             return make_program(self.env, agent, horizon, protocol, record)
         key = (agent.key, int(horizon), protocol, record)
-        if key not in self._programs:
-            self._programs[key] = make_program(self.env, agent, horizon, protocol, record)
-        return self._programs[key]
+        with self._lock:
+            if key not in self._programs:
+                self._programs[key] = make_program(self.env, agent, horizon, protocol, record)
+            return self._programs[key]
