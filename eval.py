@@ -34,6 +34,9 @@ _NUM_STEPS = flags.DEFINE_integer("num_steps", None, "Euler steps (default: the 
 _SPLIT = flags.DEFINE_enum("split", "test", list(tasks_lib.SPLITS), "initial-state split")
 _SWEEP = flags.DEFINE_bool("sweep", False, "select lambda0 then beta on the validation split "
                            "(STB-CFG), then evaluate on --split with them")
+_SWEEP_EPISODES = flags.DEFINE_integer(
+    "sweep_episodes", None, "validation episodes per task of --sweep's evaluations (default: "
+    "--episodes)")
 _VIDEOS = flags.DEFINE_integer("videos", 0, "render the first episode of this many tasks to GIF")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", None, "override the registry's max steps")
 _OUT = flags.DEFINE_string("out", None, "directory for results.json / results.md / videos")
@@ -66,7 +69,8 @@ def main(argv):
         guidance=_GUIDANCE.value, lambda0=_LAMBDA0.value, beta=_BETA.value,
         num_steps=_NUM_STEPS.value, split=_SPLIT.value, do_sweep=_SWEEP.value,
         videos=_VIDEOS.value, max_steps=_MAX_STEPS.value, deterministic=_DETERMINISTIC.value,
-        init_states=_INIT_STATES.value, perturb=_PERTURB.value)
+        init_states=_INIT_STATES.value, perturb=_PERTURB.value,
+        sweep_episodes=_SWEEP_EPISODES.value)
     try:  # a bad flag is one line, as absl reports its own
         pipeline.check_request(_CHECKPOINT.value, **request)
     except ValueError as e:

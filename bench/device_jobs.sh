@@ -88,7 +88,7 @@ study) # the study of record on the human-like dataset (results/study/README.md)
   mkdir -p /tmp/fq/paper_study
   [ -d results/study/runs ] && cp -rn results/study/runs /tmp/fq/paper_study/
   paper /tmp/fq/paper_study --sweep --seeds 0,1,2 --variants temporal,freqfm --backbones pi0,pi05 \
-      --episodes 50 ;;
+      --episodes 50 --sweep_episodes 10 ;;
 eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 400 \
     python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval
   grep -i "jit_program" "$OUT/logs/$job.log" | cut -c1-200 | head -6 ;;

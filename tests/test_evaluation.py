@@ -551,6 +551,19 @@ def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
         assert "validation sweep" in f.read()
     with pytest.raises(ValueError, match="sweep"):
         pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, guidance="cfg", do_sweep=True)
+    # The sweep at its own episodes per task (fewer than the test's), recorded with its grids
+    fewer = pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, split="validation",
+                         max_steps=10, do_sweep=True, lambda0s=(1.0,), betas=(2.0,),
+                         sweep_episodes=1, log=lambda m: None)
+    rows = fewer["sweep"]["lambda0"] + fewer["sweep"]["beta"]
+    assert [r["summary"]["overall"]["episodes"] for r in rows] == [1, 1]
+    assert fewer["summary"]["overall"]["episodes"] == 2
+    assert fewer["settings"]["sweep"] == {"lambda0s": [1.0], "betas": [2.0],
+                                          "episodes_per_task": 1}
+    with pytest.raises(ValueError, match="add --sweep"):
+        pipeline.check_request(cfg.train.workdir, tasks=["0"], sweep_episodes=1)
+    with pytest.raises(ValueError, match="episodes per task must be an integer in"):
+        pipeline.check_request(cfg.train.workdir, tasks=["0"], do_sweep=True, sweep_episodes=0)
 
 
 def test_eval_py_bad_flags_are_one_line(tmp_path):

@@ -292,6 +292,10 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
     runs, _ = plan.make_plan(cli.parse_args(argv(copy, data)))
     freqfm = next(r for r in runs if r.name == "freqfm_pi0_s0")
     assert runner.finished_result(freqfm) is None
+    # nor at other validation episodes: --sweep_episodes is recorded with the grids
+    runs, _ = plan.make_plan(cli.parse_args([*sweep_argv, "--sweep_episodes", "1"]))
+    freqfm = next(r for r in runs if r.name == "freqfm_pi0_s0")
+    assert freqfm.sweep["episodes_per_task"] == 1 and runner.finished_result(freqfm) is None
     with pytest.raises(paper.UsageError, match="grids of --sweep and --jerk_study"):
         paper.main(argv(copy, data, extra=("--lambda0s", "1")))
     with pytest.raises(paper.UsageError, match="lambda0 must be a finite number"):
@@ -380,6 +384,8 @@ def test_bad_names_fail_before_training(tmp_path, monkeypatch):
         ({"extra": ("--set", "flow.rho=2")}, "flow.rho"),
         ({"extra": ("--tasks", "99")}, "99"),
         ({"extra": ("--seeds", "0,x")}, "--seeds"),
+        ({"extra": ("--sweep_episodes", "5")}, "add --sweep"),
+        ({"extra": ("--sweep", "--sweep_episodes", "0")}, "episodes per task must be an integer"),
     ]
     for kwargs, message in cases:
         with pytest.raises(paper.UsageError, match=message):

@@ -45,10 +45,15 @@ def check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan
 def check_request(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0=None,
                   beta=None, num_steps=None, split="test", do_sweep=False, videos=0,
                   max_steps=None, replan_every=rollout_lib.REPLAN_EVERY, deterministic=True,
-                  init_states="registry", perturb=None):
+                  init_states="registry", perturb=None, sweep_episodes=None):
     """run's checks, without JAX: -> (the bundle dir, the task ids); ValueError otherwise."""
     task_ids = tasks_lib.select_tasks(suites, tasks)
     tasks_lib.check_selection(task_ids, episodes, split)
+    if sweep_episodes is not None:
+        if not do_sweep:
+            raise ValueError("--sweep_episodes sets the validation sweep's episodes per task: "
+                             "add --sweep")
+        tasks_lib.check_selection(task_ids, sweep_episodes, "validation")
     check_settings(guidance, lambda0, beta, num_steps, max_steps, videos, replan_every,
                    deterministic, init_states)
     libero_states.check_episodes(init_states, episodes)
@@ -170,7 +175,7 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
         num_steps=None, split="test", do_sweep=False, videos=0, out=None, max_steps=None,
         replan_every=rollout_lib.REPLAN_EVERY, lambda0s=sweep_lib.DEFAULT_LAMBDA0S,
         betas=sweep_lib.DEFAULT_BETAS, log=print, deterministic=True,
-        init_states="registry", perturb=None, envs=None) -> dict:
+        init_states="registry", perturb=None, envs=None, sweep_episodes=None) -> dict:
     """Everything is checked before JAX compiles anything. Returns the result dict (summary,
     settings, optional sweep, sampler diagnostics of guided kinds, paths) and writes it to `out`
     as JSON + markdown (+ GIFs). deterministic: compile with XLA's deterministic options
@@ -178,10 +183,12 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
     or "libero" (rollout.evaluate); a sweep selects on the validation split's registry states.
     perturb: a robustness spec "FAMILY[:LEVEL]" (evaluation/robustness.py; None: none).
     envs: the rollout.EnvCache to evaluate in (None: a new one); a cache kept across calls
-    reuses its compiled programs for every bundle of the same architecture."""
+    reuses its compiled programs for every bundle of the same architecture. sweep_episodes:
+    the validation sweep's episodes per task (None: `episodes`), recorded with its grids."""
     bundle, task_ids = check_request(checkpoint, suites, tasks, episodes, guidance, lambda0,
                                      beta, num_steps, split, do_sweep, videos, max_steps,
-                                     replan_every, deterministic, init_states, perturb)
+                                     replan_every, deterministic, init_states, perturb,
+                                     sweep_episodes)
     t0 = time.perf_counter()
     policy = policy_lib.load(bundle)
     log(f"[eval] loaded {bundle} (variant {policy.config.variant})")
@@ -193,12 +200,15 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
     result = {}
     if do_sweep:
         guidance = "stb"
-        result["sweep"] = sweep_lib.sweep(policy, task_ids, episodes, lambda0s, betas,
-                                          num_steps, max_steps, envs, log, deterministic)
+        result["sweep"] = sweep_lib.sweep(policy, task_ids, sweep_episodes or episodes,
+                                          lambda0s, betas, num_steps, max_steps, envs, log,
+                                          deterministic)
         lambda0 = result["sweep"]["selected"]["lambda0"]
         beta = result["sweep"]["selected"]["beta"]
     grids = ({"lambda0s": [float(x) for x in lambda0s], "betas": [float(x) for x in betas]}
              if do_sweep else None)
+    if grids is not None and sweep_episodes is not None:
+        grids["episodes_per_task"] = int(sweep_episodes)
     return _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lambda0, beta,
                                num_steps, max_steps, videos, replan_every, envs, out, log, t0,
                                result, grids, deterministic, init_states, perturb)

@@ -5,7 +5,8 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
         [--variants temporal,freqfm,time_components,no_source,no_objective,no_budget] \\
         [--backbones pi0,pi05] [--seeds 0,1] [--steps 2000] [--episodes 50] \\
         [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4] \\
-        [--sweep] [--jerk_study] [--lambda0s 0,0.25,0.5,1,2,3] [--betas 0.25,0.5,1,2,4] \\
+        [--sweep [--sweep_episodes 10]] [--jerk_study] [--lambda0s 0,0.25,0.5,1,2,3] \\
+        [--betas 0.25,0.5,1,2,4] \\
         [--perturb all [--perturb_episodes 10]] [--tables_only]
 
 For every (variant, backbone, seed) the run trains with `freqfm_jax.experiment.run` into
@@ -92,6 +93,9 @@ def parse_args(argv):
                    help="the paper's protocol: for each guided policy select lambda0, then beta, "
                         "on the validation split (eval.py --sweep) before its test evaluations; "
                         "standard CFG uses the lambda0 STB-CFG's sweep selected")
+    p.add_argument("--sweep_episodes", type=int, default=None,
+                   help="validation episodes per task of --sweep's evaluations (default: "
+                        "--episodes)")
     p.add_argument("--jerk_study", action="store_true",
                    help="evaluate the freqfm policy over the lambda0 x beta grids (standard CFG "
                         "and STB-CFG at each lambda0) and the scripted experts on the same "

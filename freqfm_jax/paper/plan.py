@@ -81,7 +81,9 @@ class Run:
     def __init__(self, variant, backbone, seed, cfg, directory, selection, sweep=None,
                  study=None, perturb=None):
         self.variant, self.backbone, self.seed, self.cfg = variant, backbone, seed, cfg
-        self.sweep = sweep  # None, or {"lambda0s", "betas"}: guidance scales chosen on validation
+        # None, or {"lambda0s", "betas"[, "episodes_per_task"]}: guidance scales chosen on
+        # validation (at that many episodes per task; absent: the selection's)
+        self.sweep = sweep
         self.study = study  # None, or {"lambda0s", "betas"}: the jerk study's grids (METHOD)
         # None, or {"spec": a --perturb spec, "episodes_per_task"}: its robustness evaluation
         self.perturb = perturb
@@ -198,6 +200,9 @@ def _grids(args):
     if not (args.sweep or study) and (args.lambda0s is not None or args.betas is not None):
         raise UsageError("--lambda0s / --betas are the grids of --sweep and --jerk_study; add "
                          "one of them")
+    if args.sweep_episodes is not None and not args.sweep:
+        raise UsageError("--sweep_episodes sets the validation sweep's episodes per task; add "
+                         "--sweep")
     if not (args.sweep or study):
         return None, None
     grids = {"lambda0s": _scales("--lambda0s", args.lambda0s, DEFAULT_LAMBDA0S),
@@ -214,7 +219,10 @@ def _grids(args):
     if study and not any(lam > 0 for lam in grids["lambda0s"]):
         raise UsageError("--jerk_study needs a lambda0 > 0 in --lambda0s (lambda0 = 0 is "
                          "unguided)")
-    return (grids if args.sweep else None), (grids if study else None)
+    sweep = grids if args.sweep else None
+    if sweep is not None and args.sweep_episodes is not None:
+        sweep = {**grids, "episodes_per_task": args.sweep_episodes}  # recorded with its grids
+    return sweep, (grids if study else None)
 
 
 def _load_config(args, variant, backbone, seed, run_dir):
@@ -269,6 +277,8 @@ def make_plan(args):
             tasks = _list(args.tasks) if args.tasks is not None else list(cfg.eval.tasks)
             task_ids = tasks_lib.select_tasks(suites or None, tasks or None)
             tasks_lib.check_selection(task_ids, args.episodes, args.split)
+            if sweep is not None and "episodes_per_task" in sweep:
+                tasks_lib.check_selection(task_ids, sweep["episodes_per_task"], "validation")
             libero_states.check_episodes(cfg.eval.init_states, args.episodes)
             pipeline.check_settings(cfg.sampling.guidance, cfg.sampling.lambda0,
                                     cfg.sampling.beta, cfg.sampling.num_steps,

@@ -93,7 +93,8 @@ def evaluate_run(run, guidance, log, envs=None):
 
     sel, s = run.selection, run.cfg.sampling
     scales = ({"do_sweep": True, "lambda0s": [float(x) for x in run.sweep["lambda0s"]],
-               "betas": [float(x) for x in run.sweep["betas"]]}  # "inf" as JSON writes it
+               "betas": [float(x) for x in run.sweep["betas"]],  # "inf" as JSON writes it
+               "sweep_episodes": run.sweep.get("episodes_per_task")}
               if "sweep" in wanted else
               {"lambda0": float(wanted["lambda0"]), "beta": float(s.beta)})
     pipeline.run(run.dir, tasks=sel["task_ids"], episodes=sel["episodes_per_task"],
