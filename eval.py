@@ -1,7 +1,8 @@
 """Evaluate an exported action expert on the MJX LIBERO-like suites (one jitted program a scene).
 
     python eval.py --checkpoint runs/libero_freqfm/export [--suites spatial,goal] [--episodes 50]
-        [--guidance stb --lambda0 1 --beta 1] [--split test] [--sweep] [--videos 2] [--out DIR]
+        [--guidance stb --lambda0 1 --beta 1] [--split test] [--sweep [--sweep_episodes 10]]
+        [--videos 2] [--out DIR]
         [--nodeterministic] [--init_states libero] [--perturb FAMILY[:LEVEL]]
 
 DIR may be an export bundle or a train workdir holding export/. Prints the markdown table and
