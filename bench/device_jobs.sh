@@ -55,7 +55,8 @@ paper() { # out dir, extra args...
   local out=$1; shift
   (while sleep 20; do pack; done) & local packer=$!
   # shellcheck disable=SC2086
-  TAILN=14 run "$(basename "$out")" 600 python -c "$PAPER" $PAPER_COMMON --out "$out" "$@" $PAPER_ARGS
+  TAILN=14 run "$(basename "$out")" "${PAPER_TIMEOUT:-600}" python -c "$PAPER" $PAPER_COMMON \
+      --out "$out" "$@" $PAPER_ARGS
   kill $packer; pack
 }
 DBG=jax._src.compiler,jax._src.compilation_cache
@@ -82,11 +83,35 @@ runpy.run_path('train.py', run_name='__main__')" --config configs/libero.py \
   find /tmp/fq/data \( -name expert_success.json -o -name quality.json \) -exec cp {} "$OUT/main/" \; ;;
 paper) paper /tmp/fq/paper ;;
 paper_sweep) paper /tmp/fq/paper_sweep --sweep ;;
-study) # the study of record on the human-like dataset (results/study/README.md): the
-  # finished runs committed there are restored first, so calls on fresh machines add up (a run
-  # cut off mid-way is lost with its machine: its checkpoints do not come back)
-  mkdir -p /tmp/fq/paper_study
-  [ -d results/study/runs ] && cp -rn results/study/runs /tmp/fq/paper_study/
+study) # the study of record on the human-like dataset (results/study/README.md), run by a
+  # daemon in a process session of its own (setsid), which outlives this call: calls made back
+  # to back on one warm machine are one process (nothing traced or compiled twice, no run cut
+  # off at a call's end). A call starts it where none runs (from a copy of this tree, with the
+  # finished runs committed under results/study/runs restored, so calls on fresh machines add
+  # up), else re-attaches; either way it packs the finished runs into $OUT until LIMIT.
+  pidfile=/tmp/fq/study.pid
+  if ! { [ -f $pidfile ] && kill -0 "$(cat $pidfile)" 2>/dev/null; }; then
+    rm -rf /tmp/fq/tree /tmp/fq/study_out && mkdir -p /tmp/fq/tree /tmp/fq/paper_study
+    tar --exclude=./.whl -cf - . | tar -C /tmp/fq/tree -xf -
+    [ -d results/study/runs ] && cp -rn results/study/runs /tmp/fq/paper_study/
+    wheels=$(cd "$WHEELS" 2>/dev/null && pwd)
+    (cd /tmp/fq/tree || exit 1  # the job in the background is setsid alone (its pid, no pipe)
+     WHEELS="$wheels" JOBS=study_daemon LIMIT=86400 OUT=/tmp/fq/study_out \
+       setsid bash bench/device_jobs.sh > /tmp/fq/study.log 2>&1 < /dev/null &
+     echo $! > $pidfile)
+    echo "study daemon started (pid $(cat $pidfile))"
+  else
+    echo "study daemon running (pid $(cat $pidfile)): attached"
+  fi
+  while kill -0 "$(cat $pidfile)" 2>/dev/null && [ "$(left)" -gt 15 ]; do sleep 10; pack; done
+  pack; cp /tmp/fq/study_out/logs/*.log /tmp/fq/study.log "$OUT/logs/" 2>/dev/null
+  kill -0 "$(cat $pidfile)" 2>/dev/null || echo "study daemon ended: $(tail -3 /tmp/fq/study.log)"
+  tr '\r' '\n' 2>/dev/null < /tmp/fq/study_out/logs/paper_study.log | grep "paper_tables\]" \
+    | grep -v "compiling\|reset [0-9]* episodes\|: running$\|env built" | tail -"${TAILN:-14}" ;;
+study_daemon) # the study job's daemon: the dataset where there is none, then the runner
+  PAPER_TIMEOUT=86400
+  ls /tmp/fq/data/libero_mjx/*/dataset_info.json >/dev/null 2>&1 || JOBS=data LIMIT=86400 OUT=/tmp/fq/study_out \
+    bash bench/device_jobs.sh
   paper /tmp/fq/paper_study --sweep --seeds 0,1,2 --variants temporal,freqfm --backbones pi0,pi05 \
       --episodes 50 --sweep_episodes 10 ;;
 eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 400 \

@@ -534,6 +534,21 @@ def test_sweep_ties_go_to_the_smaller_value_in_any_grid_order():
     assert sweep_lib._best(rows, "lambda0") == 1.0
 
 
+def test_side_by_side_settings_are_checked_before_anything_compiles():
+    agent = Agent(None, None, {"sampler": {"lambda0": 1.0, "beta": 1.0}})
+    scaled = agents.with_scales(agent, np.ones(4), np.full(4, np.inf))
+    assert scaled.params["sampler"]["beta"].shape == (4,)
+    with pytest.raises(ValueError, match="one shape"):
+        agents.with_scales(agent, np.ones(4), np.ones(3))
+    with pytest.raises(ValueError, match="replicas must be a positive integer"):
+        rollout_lib.evaluate(lambda env: agent, [0], 1, replicas=0)
+    with pytest.raises(ValueError, match="without videos or perturbations"):
+        rollout_lib.evaluate(lambda env: agent, [0], 1, videos=1, replicas=2)
+    # the episodes of a scene's batch (one replica): the tasks of that scene only
+    spatial = [t for t in range(3) if tasks.get(t).scene == tasks.get(0).scene]
+    assert rollout_lib.scene_episodes(range(3), 5, tasks.get(0).scene) == 5 * len(spatial)
+
+
 @pytest.mark.slow
 def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
     cfg, _ = trained_with_eval
@@ -549,6 +564,42 @@ def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
     assert res["settings"]["lambda0"] == sw["selected"]["lambda0"]
     with open(os.path.join(out, "results.md")) as f:
         assert "validation sweep" in f.read()
+    # A stage's points run side by side in one batch (per-episode scales), each as an
+    # evaluation of its own up to float rounding (a batch of another size): the test run here
+    # is the selected point's, on the same states.
+    def same_episodes(a, b):
+        a, b = a["overall"], b["overall"]
+        assert (a["successes"], a["mean_length"]) == (b["successes"], b["mean_length"])
+        for jerk_key in ("mean_jerk_joint", "mean_jerk_action"):
+            np.testing.assert_allclose(a[jerk_key], b[jerk_key], rtol=1e-4)
+    chosen = [r for r in sw["beta"] if r["beta"] == sw["selected"]["beta"]][0]
+    same_episodes(chosen["summary"], res["summary"])
+    policy = policy_lib.load(res["settings"]["checkpoint"])
+    jerks = set()
+    for row in sw["lambda0"]:
+        alone, _ = pipeline.evaluate_policy(policy, [0], 2, "validation", "stb", row["lambda0"],
+                                            row["beta"], max_steps=10)
+        same_episodes(alone, row["summary"])
+        jerks.add(round(row["summary"]["overall"]["mean_jerk_joint"], 3))
+    assert len(jerks) == 2  # the points' scales reached their own episodes
+    # Each finished stage is kept: a killed sweep resumes at the stage it had not finished.
+    progress = os.path.join(out, pipeline.SWEEP_PROGRESS)
+    with open(progress) as f:
+        saved = json.load(f)
+    assert [r["lambda0"] for r in saved["lambda0"]] == [0.0, 1.0]
+    del saved["beta"]
+    with open(progress, "w") as f:
+        json.dump(saved, f)
+    log = []
+    again = pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, split="validation",
+                         max_steps=10, do_sweep=True, lambda0s=(0.0, 1.0), betas=(0.5, 2.0),
+                         out=out, log=log.append)
+    assert any("lambda0 stage: kept" in m for m in log)
+    assert not any("beta stage: kept" in m for m in log)
+    assert again["sweep"]["selected"] == sw["selected"]
+    assert [r["summary"]["overall"]["mean_jerk_joint"] for r in again["sweep"]["beta"]] == \
+        [r["summary"]["overall"]["mean_jerk_joint"] for r in sw["beta"]]
+    assert sweep_lib._read_progress(progress, {**saved["settings"], "episodes_per_task": 3}) == {}
     with pytest.raises(ValueError, match="sweep"):
         pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, guidance="cfg", do_sweep=True)
     # The sweep at its own episodes per task (fewer than the test's), recorded with its grids

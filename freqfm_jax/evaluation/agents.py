@@ -129,6 +129,20 @@ def with_tokens(agent: Agent, tokens, token_mask) -> Agent:
                               "token_mask": jnp.asarray(token_mask)})
 
 
+def with_scales(agent: Agent, lambda0, beta) -> Agent:
+    """`agent` (a policy_agent, or a chunk_agent of one) sampling with guidance scales lambda0
+    and beta: scalars, or float32 [B] one per episode of the batch it acts on, so that one
+    rollout evaluates several settings (a sweep's points side by side). Traced params: settings
+    of the same shape run the same program."""
+    lambda0, beta = jnp.asarray(lambda0, jnp.float32), jnp.asarray(beta, jnp.float32)
+    if lambda0.shape != beta.shape or lambda0.ndim > 1:
+        raise ValueError(f"lambda0 and beta must be scalars or [B] vectors of one shape, got "
+                         f"{lambda0.shape} and {beta.shape}")
+    sampler = agent.params["sampler"]
+    return agent.with_params({**agent.params,
+                              "sampler": {**sampler, "lambda0": lambda0, "beta": beta}})
+
+
 def language_agent(agent: Agent, level: int) -> Agent:
     """`agent` prompted with every registry task's instruction reworded at the language
     family's `level` (sim/perturb.py; level 0: the instructions themselves). Agents that read no
@@ -144,7 +158,8 @@ def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every
                  model_state=None, env=None) -> Agent:
     """A trained freqfm_jax.policy.Policy as an Agent (guidance None: the policy's own).
     params = {model_state, stats, lambda0, beta} are traced (a sweep, a new EMA or another
-    bundle's statistics reuse the program); the guidance kind and num_steps are static. Each
+    bundle's statistics reuse the program); the guidance kind and num_steps are static;
+    lambda0 and beta are scalars, or one per episode of the batch (with_scales). Each
     episode's chunk is sampled with its own key (batch 1 under vmap): results do not depend on
     which episodes share a batch, and the vmapped model runs as one batched call. A guided
     agent ("cfg", "stb") keeps its sampler diagnostics in its carry (chunk_agent). env: the
@@ -154,12 +169,13 @@ def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every
     sampler = policy.sample_fn(guidance, diagnostics)
 
     def sample(params, obs, rngs):
-        def one(o, r):
+        def one(o, r, lambda0, beta):
             o = jax.tree_util.tree_map(lambda x: x[None], o)
-            out = sampler(params["model_state"], params["stats"], o, r, params["lambda0"],
-                          params["beta"])
+            out = sampler(params["model_state"], params["stats"], o, r, lambda0, beta)
             return jax.tree_util.tree_map(lambda x: x[0], out)
-        return jax.vmap(one)(obs, rngs)
+        batch = (rngs.shape[0],)  # scalar scales, or one per episode (with_scales)
+        return jax.vmap(one)(obs, rngs, jnp.broadcast_to(params["lambda0"], batch),
+                             jnp.broadcast_to(params["beta"], batch))
 
     max_tokens = int(policy.config.data.max_tokens)
     tokens, mask = task_tokens(policy.tokenizer, max_tokens)

@@ -20,6 +20,9 @@ from freqfm_jax.sim import experts
 from freqfm_jax.sim import libero_states
 from freqfm_jax.sim import tasks as tasks_lib
 
+# In an evaluation's output directory: the sweep's finished stages, so that a killed sweep
+# resumes (sweep.sweep's progress).
+SWEEP_PROGRESS = "sweep_progress.json"
 EXPERT_OBSERVATION = "state"  # the scripted expert plans from the simulator's state, no image
 
 
@@ -184,7 +187,9 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
     perturb: a robustness spec "FAMILY[:LEVEL]" (evaluation/robustness.py; None: none).
     envs: the rollout.EnvCache to evaluate in (None: a new one); a cache kept across calls
     reuses its compiled programs for every bundle of the same architecture. sweep_episodes:
-    the validation sweep's episodes per task (None: `episodes`), recorded with its grids."""
+    the validation sweep's episodes per task (None: `episodes`), recorded with its grids; with
+    `out`, the sweep keeps its finished stages in out/SWEEP_PROGRESS, and a rerun of the same
+    request resumes from them."""
     bundle, task_ids = check_request(checkpoint, suites, tasks, episodes, guidance, lambda0,
                                      beta, num_steps, split, do_sweep, videos, max_steps,
                                      replan_every, deterministic, init_states, perturb,
@@ -200,9 +205,10 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
     result = {}
     if do_sweep:
         guidance = "stb"
-        result["sweep"] = sweep_lib.sweep(policy, task_ids, sweep_episodes or episodes,
-                                          lambda0s, betas, num_steps, max_steps, envs, log,
-                                          deterministic)
+        result["sweep"] = sweep_lib.sweep(
+            policy, task_ids, sweep_episodes or episodes, lambda0s, betas, num_steps, max_steps,
+            envs, log, deterministic, progress=out and os.path.join(out, SWEEP_PROGRESS),
+            identity={"checkpoint": bundle})
         lambda0 = result["sweep"]["selected"]["lambda0"]
         beta = result["sweep"]["selected"]["beta"]
     grids = ({"lambda0s": [float(x) for x in lambda0s], "betas": [float(x) for x in betas]}

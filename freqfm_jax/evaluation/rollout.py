@@ -236,7 +236,9 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
     # Executables are kept per compile options too: a deterministic and a default program of the
     # same function are different executables (and persistent-cache entries).
     options_key = tuple(sorted(options.items()))
-    compiled_key = (fn, len(task_ids), options_key)
+    # The params' shapes too: one agent code may trace params of several shapes (with_scales'
+    # per-episode guidance scales), each its own executable.
+    compiled_key = (fn, len(task_ids), options_key, _avals(agent.params))
     reset_args = (rngs if first is None else first, ids)
     if init_present is not None:
         reset_args += (jnp.asarray(init_present),)
@@ -277,6 +279,13 @@ def rollout_scene(runner: sim_rollout.Runner, agent, task_ids, seeds, max_steps=
                     np.asarray(rec["joint_target"], np.float32),
                     np.asarray(rec["executed"], bool), num_wait, videos,
                     np.asarray(rec["action"], np.float32), _sampler_sums(final["carry"]))
+
+
+def _avals(tree):
+    """A hashable signature of the shapes and dtypes of `tree` (and its structure)."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((np.shape(x), str(getattr(x, "dtype", type(x).__name__)))
+                          for x in leaves)
 
 
 def _sampler_sums(carry):
@@ -338,7 +347,7 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
              num_wait: int = NUM_WAIT_STEPS, videos: int = 0, envs: Optional[EnvCache] = None,
              log=None, scene_workers: Optional[int] = None,
              deterministic: bool = True, init_states: str = "registry",
-             perturbation=None) -> Rollouts:
+             perturbation=None, replicas: Optional[int] = None):
     """Evaluate `make_agent(env) -> Agent` on `episodes` fixed initial states of each task in
     `task_ids` (split "test" or "validation"), one program per scene, `scene_workers` scenes at
     once in threads (sim.rollout.default_scene_workers). videos: record qpos of the first episode
@@ -353,8 +362,22 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     image families (perturb.IMAGE_FAMILIES) wrap it too (agents.view_agent: they change what a
     pixel policy's cameras render, nothing for an agent that renders none;
     evaluation/robustness.py leaves them out for those); every level of a family runs the same
-    programs."""
+    programs.
+
+    replicas R (None: one): every scene's episodes R times over in one batch, replica-major
+    (episode i of replica r at r * n + i of the scene's n), so that make_agent(env)'s agent
+    can give each replica its own settings (agents.with_scales: R x n per-episode scales;
+    scene_episodes tells n); the same seeds and keys in each. -> [Rollouts] of each replica,
+    each as an evaluation of its own would return it (R = 1 too), instead of Rollouts. Without
+    videos or perturbations."""
     ids = tasks_lib.check_selection(task_ids, episodes, split)
+    if replicas is not None:
+        if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or \
+                replicas < 1:
+            raise ValueError(f"replicas must be a positive integer, got {replicas!r}")
+        if int(videos) or perturbation is not None:
+            raise ValueError("replicas evaluate settings side by side, without videos or "
+                             "perturbations")
     family, level = check_perturbation(perturbation, ids)
     check_deterministic(deterministic)
     libero_states.check_episodes(init_states, episodes)
@@ -365,14 +388,16 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     for t in ids:
         by_scene.setdefault(tasks_lib.get(t).scene, []).append(t)
     jobs, videos_left = [], int(videos)
+    copies = int(replicas or 1)
     for scene, scene_ids in by_scene.items():
-        tids = np.repeat(np.asarray(scene_ids, np.int32), episodes)
-        seeds = np.concatenate([tasks_lib.seeds(t, split, episodes) for t in scene_ids])
+        tids = np.tile(np.repeat(np.asarray(scene_ids, np.int32), episodes), copies)
+        seeds = np.tile(np.concatenate([tasks_lib.seeds(t, split, episodes) for t in scene_ids]),
+                        copies)
         n_video = min(videos_left, len(scene_ids))
         videos_left -= n_video
         video = tuple(i * episodes for i in range(n_video))
-        qpos = (libero_states.episode_qpos(scene_ids, episodes) if init_states == "libero"
-                else None)  # mapped and validated on the host before anything compiles
+        qpos = (np.tile(libero_states.episode_qpos(scene_ids, episodes), (copies, 1))
+                if init_states == "libero" else None)  # mapped, validated before any compile
         present = None
         if family in perturb.QPOS_FAMILIES:
             base = perturb.registry_qpos(scene, tids, seeds) if qpos is None else qpos
@@ -403,6 +428,24 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
         return rollout_scene(runner, agent, tids, seeds, max_steps, num_wait, video, log,
                              deterministic, qpos, present)
     if workers == 1 or len(jobs) == 1:
-        return concatenate([run(job) for job in jobs])
-    with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:
-        return concatenate(list(pool.map(run, jobs)))
+        parts = [run(job) for job in jobs]
+    else:
+        with concurrent.futures.ThreadPoolExecutor(min(workers, len(jobs))) as pool:
+            parts = list(pool.map(run, jobs))
+    if replicas is None:
+        return concatenate(parts)
+    return [concatenate([_replica(p, r, copies) for p in parts]) for r in range(copies)]
+
+
+def scene_episodes(task_ids, episodes: int, scene: str) -> int:
+    """How many episodes of an evaluation of `task_ids` x `episodes` run in `scene`'s batch (of
+    one replica)."""
+    return int(episodes) * sum(tasks_lib.get(int(t)).scene == scene for t in task_ids)
+
+
+def _replica(rollouts: Rollouts, r: int, copies: int) -> Rollouts:
+    """Replica r of a scene's Rollouts of `copies` replica-major replicas."""
+    n = len(rollouts.task_id) // copies
+    keep = np.zeros(len(rollouts.task_id), bool)
+    keep[r * n:(r + 1) * n] = True
+    return select(rollouts, keep)

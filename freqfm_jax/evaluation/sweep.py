@@ -1,15 +1,21 @@
 """The paper's guidance selection on the validation initial states, then the test evaluation.
 
 Stage 1 picks lambda0 with STB-CFG at beta = inf (standard CFG on every dim, so lambda0 is chosen
-without the budget); stage 2 freezes it and picks beta. Both stages and the test run use the one
-"stb" program: lambda0 and beta are traced params of the agent, so nothing recompiles.
+without the budget); stage 2 freezes it and picks beta. lambda0 and beta are traced params of the
+"stb" agent, per episode in a stage (all its points in one batch), so both stages share one
+program per scene.
 Ties go to the smaller value (less guidance).
 """
+import json
+import os
+
 import numpy as np
 
+from freqfm_jax import files
 from freqfm_jax import sampling
 from freqfm_jax.evaluation import agents as agents_lib
 from freqfm_jax.evaluation import metrics
+from freqfm_jax.evaluation import report
 from freqfm_jax.evaluation import rollout as rollout_lib
 from freqfm_jax.sim import tasks as tasks_lib
 
@@ -21,9 +27,17 @@ DEFAULT_BETAS = (0.25, 0.5, 1.0, 2.0, 4.0)
 
 
 def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFAULT_BETAS,
-          num_steps=None, max_steps=None, envs=None, log=None, deterministic=True):
+          num_steps=None, max_steps=None, envs=None, log=None, deterministic=True,
+          progress=None, identity=None):
     """-> {"lambda0": [rows], "beta": [rows], "selected": {lambda0, beta}} on the validation
-    split (rows: lambda0, beta, success_rate, summary). deterministic: as rollout.evaluate's."""
+    split (rows: lambda0, beta, success_rate, summary). deterministic: as rollout.evaluate's.
+
+    Each stage evaluates its points side by side in one rollout per scene (rollout.evaluate's
+    replicas, per-episode scales): the points meet the same initial states and keys, each as an
+    evaluation of its own would, and both stages run one program per scene (the shorter grid
+    padded with its last point, whose copy is dropped). progress: a JSON file that keeps each
+    finished stage with the settings it ran under (and `identity`, e.g. the checkpoint), so a
+    killed sweep resumes at the next stage; None: nothing kept."""
     lambda0s = [float(x) for x in lambda0s]
     betas = [float(x) for x in betas]
     if not lambda0s or not betas:
@@ -32,9 +46,15 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
         sampling.Guidance(lambda0=lam)
     for b in betas:
         sampling.Guidance(beta=b)
-    tasks_lib.check_selection(task_ids, episodes, "validation")
+    task_ids = [int(t) for t in tasks_lib.check_selection(task_ids, episodes, "validation")]
     envs = envs or rollout_lib.EnvCache()
     guidance = policy.guidance.replace(kind="stb", num_steps=num_steps)
+    width = max(len(lambda0s), len(betas))
+    settings = {"task_ids": task_ids, "episodes_per_task": int(episodes),
+                "lambda0s": lambda0s, "betas": betas, "num_steps": guidance.num_steps,
+                "max_steps": max_steps, "deterministic": bool(deterministic),
+                "identity": identity}
+    kept = _read_progress(progress, settings)
     agents = {}  # by scene: pixel observations render with the scene's cameras
 
     def agent_for(env):
@@ -42,29 +62,55 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
             agents[env.scene] = agents_lib.policy_agent(policy, guidance, env=env)
         return agents[env.scene]
 
-    def score(lam, beta):
-        scales = {"lambda0": np.float32(lam), "beta": np.float32(beta)}
+    def score(stage, points):
+        if stage in kept:
+            if log:
+                log(f"[sweep] {stage} stage: kept from {progress}")
+            return kept[stage]
+        padded = points + [points[-1]] * (width - len(points))
+        lams = np.array([p[0] for p in padded], np.float32)
+        bets = np.array([p[1] for p in padded], np.float32)
 
-        def with_scales(env):  # the scales are the sampler's traced params (chunk_agent)
-            params = agent_for(env).params
-            return agent_for(env).with_params(
-                {**params, "sampler": {**params["sampler"], **scales}})
+        def make_agent(env):  # replica r's episodes sample with point r's scales
+            n = rollout_lib.scene_episodes(task_ids, episodes, env.scene)
+            return agents_lib.with_scales(agent_for(env), np.repeat(lams, n), np.repeat(bets, n))
 
-        r = rollout_lib.evaluate(with_scales, task_ids, episodes,
-                                 "validation", max_steps=max_steps, envs=envs, log=log,
-                                 deterministic=deterministic)
-        summary = metrics.summarize(r)
-        rate = summary["overall"]["success_rate"]
-        if log:
-            log(f"[sweep] lambda0={lam:g} beta={beta:g}: validation success {100 * rate:.1f}%")
-        return {"lambda0": lam, "beta": beta, "success_rate": rate, "summary": summary}
+        parts = rollout_lib.evaluate(make_agent, task_ids, episodes, "validation",
+                                     max_steps=max_steps, envs=envs, log=log,
+                                     deterministic=deterministic, replicas=width)
+        rows = []
+        for (lam, beta), r in zip(points, parts):
+            summary = metrics.summarize(r)
+            rate = summary["overall"]["success_rate"]
+            if log:
+                log(f"[sweep] lambda0={lam:g} beta={beta:g}: validation success "
+                    f"{100 * rate:.1f}%")
+            rows.append({"lambda0": lam, "beta": beta, "success_rate": rate,
+                         "summary": summary})
+        kept[stage] = rows
+        if progress:
+            files.write_atomic(progress, report.dumps({"settings": settings, **kept}))
+        return rows
 
-    stage1 = [score(lam, float("inf")) for lam in lambda0s]
+    stage1 = score("lambda0", [(lam, float("inf")) for lam in lambda0s])
     best_lam = _best(stage1, "lambda0")
-    stage2 = [score(best_lam, b) for b in betas]
+    stage2 = score("beta", [(best_lam, b) for b in betas])
     best_beta = _best(stage2, "beta")
     return {"lambda0": stage1, "beta": stage2,
             "selected": {"lambda0": best_lam, "beta": best_beta}}
+
+
+def _read_progress(path, settings) -> dict:
+    """The stages a killed sweep finished under the same settings ({} when none)."""
+    if not path or not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        saved = json.load(f)
+    if saved.get("settings") != report.json_plain(settings):
+        return {}
+    return {stage: [{**row, "lambda0": float(row["lambda0"]), "beta": float(row["beta"])}
+                    for row in saved[stage]]  # beta inf was written as "inf"
+            for stage in ("lambda0", "beta") if stage in saved}
 
 
 def _best(rows, key):
