@@ -544,6 +544,8 @@ def test_side_by_side_settings_are_checked_before_anything_compiles():
         rollout_lib.evaluate(lambda env: agent, [0], 1, replicas=0)
     with pytest.raises(ValueError, match="without videos or perturbations"):
         rollout_lib.evaluate(lambda env: agent, [0], 1, videos=1, replicas=2)
+    with pytest.raises(ValueError, match="1 to width=2 settings, got 3"):
+        rollout_lib.evaluate_scales(lambda env: agent, [(1, 1)] * 3, [0], 1, width=2)
     # the episodes of a scene's batch (one replica): the tasks of that scene only
     spatial = [t for t in range(3) if tasks.get(t).scene == tasks.get(0).scene]
     assert rollout_lib.scene_episodes(range(3), 5, tasks.get(0).scene) == 5 * len(spatial)

@@ -339,7 +339,10 @@ def test_jerk_study_evaluates_the_grid_and_the_expert_floor(produced, tmp_path, 
         name = plan.point_name((p["guidance"], p["lambda0"], float(p["beta"])))
         assert p["dir"] == os.path.join(copy, "runs", "freqfm_pi0_s0", plan.STUDY_DIR, name)
         with open(os.path.join(p["dir"], "results.json")) as f:
-            assert json.load(f)["episodes"] == p["episodes"]
+            written = json.load(f)
+        assert written["episodes"] == p["episodes"]
+        # the points of one guidance kind ran side by side, in one rollout
+        assert written["settings"]["side_by_side"] == (2 if p["guidance"] == "cfg" else 1)
         assert p["summary"]["overall"]["episodes"] == 2 and p["sampler"]["chunks"] == 4
     unguided, cfg, stb = run["study"]
     assert unguided["sampler"]["w0_norm_minv"] == [0.0] * 10  # w0 = 0 at lambda0 = 0

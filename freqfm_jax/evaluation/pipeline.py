@@ -127,17 +127,8 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
     as JSON + markdown (+ GIFs) when given. result: entries to keep (a sweep)."""
     result = dict(result or {})
     spec = policy.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
-    settings = {"checkpoint": bundle, "variant": policy.config.variant, "split": split,
-                "episodes_per_task": int(episodes), "task_ids": task_ids, "guidance": spec.kind,
-                "lambda0": spec.lambda0, "beta": spec.beta, "num_steps": spec.num_steps,
-                "max_steps": max_steps, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
-                "replan_every": int(replan_every), "deterministic": bool(deterministic),
-                "init_states": init_states,
-                # the grids the validation sweep chose lambda0 and beta from (None: given)
-                "sweep": sweep_grids, "perturb": perturb}
-    title = (f"{policy.config.variant} ({spec.kind}, lambda0={spec.lambda0:g}, "
-             f"beta={spec.beta:g}), {_states_label(split, init_states)}, {episodes} episodes "
-             f"per task")
+    settings, title = _settings(policy, bundle, task_ids, episodes, split, spec, max_steps,
+                                replan_every, deterministic, init_states, sweep_grids, perturb)
     if perturb:
         mode = observation_mode(policy)
         result.update(robustness.evaluate(
@@ -154,7 +145,13 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
         max_steps, videos, replan_every=replan_every, envs=envs, log=log,
         deterministic=deterministic, init_states=init_states)
     settings["wall_s"] = time.perf_counter() - t0
-    result.update(summary=summary, settings=settings,
+    return _write_result(policy, rollouts, result, settings, title, out, init_states, videos)
+
+
+def _write_result(policy, rollouts, result, settings, title, out, init_states, videos=0):
+    """An evaluation's result dict from its Rollouts (summary, per-episode outcomes, sampler
+    diagnostics of guided kinds), written to `out` as JSON + markdown (+ GIFs) when given."""
+    result.update(summary=metrics.summarize(rollouts), settings=settings,
                   episodes=metrics.episode_outcomes(rollouts, init_states=init_states),
                   title=title)
     sampler = metrics.sampler_diagnostics(rollouts, policy.sampler_stats.radius_sq)
@@ -168,6 +165,23 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
             result["paths"]["videos"] = report.write_videos(os.path.join(out, "videos"),
                                                             rollouts, size)
     return result
+
+
+def _settings(policy, bundle, task_ids, episodes, split, spec, max_steps, replan_every,
+              deterministic, init_states, sweep_grids=None, perturb=None):
+    """-> (the settings an evaluation records and is matched on, its title)."""
+    settings = {"checkpoint": bundle, "variant": policy.config.variant, "split": split,
+                "episodes_per_task": int(episodes), "task_ids": task_ids, "guidance": spec.kind,
+                "lambda0": spec.lambda0, "beta": spec.beta, "num_steps": spec.num_steps,
+                "max_steps": max_steps, "num_wait_steps": rollout_lib.NUM_WAIT_STEPS,
+                "replan_every": int(replan_every), "deterministic": bool(deterministic),
+                "init_states": init_states,
+                # the grids the validation sweep chose lambda0 and beta from (None: given)
+                "sweep": sweep_grids, "perturb": perturb}
+    title = (f"{policy.config.variant} ({spec.kind}, lambda0={spec.lambda0:g}, "
+             f"beta={spec.beta:g}), {_states_label(split, init_states)}, {episodes} episodes "
+             f"per task")
+    return settings, title
 
 
 def _states_label(split, init_states):
@@ -220,17 +234,30 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
                                result, grids, deterministic, init_states, perturb)
 
 
+# The most episodes one scene's batch of a side-by-side grid holds (run_grid): the points of a
+# guidance kind go in chunks of as many as fit, at the evaluation's 50 episodes of the largest
+# scene's 13 tasks six points a chunk.
+GRID_BATCH_EPISODES = 4096
+
+
 def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split="test",
              max_steps=None, replan_every=rollout_lib.REPLAN_EVERY, log=print,
-             deterministic=True, init_states="registry", envs=None) -> list:
+             deterministic=True, init_states="registry", envs=None,
+             batch_episodes=GRID_BATCH_EPISODES) -> list:
     """run() at several guidance settings of one bundle: points [(guidance, lambda0, beta,
-    out)], each written to its `out` as run() writes it (a result per point, in order, so a
-    killed grid keeps its finished points). All points are checked first; the bundle is loaded
-    once and the rollouts compile once per guidance kind (lambda0 and beta are traced) in
-    `envs` (run()'s)."""
+    out)], each written to its `out` as run() writes it -> a result per point, in order. All
+    points are checked first; the bundle is loaded once. The points of one guidance kind run
+    side by side (rollout.evaluate's replicas, per-episode scales: agents.with_scales) in
+    chunks of as many as keep every scene's batch within `batch_episodes`, the chunks of a
+    kind one program per scene (the last padded with copies of its last point), in `envs`
+    (run()'s); a chunk's points are written as it ends, so a killed grid keeps its finished
+    chunks. Each point scores as its own evaluation would, up to float rounding (a batch of
+    another size); settings["side_by_side"] records the chunk's width."""
     points = [(g, lam, beta, out) for g, lam, beta, out in points]
     if not points:
         raise ValueError("run_grid needs at least one (guidance, lambda0, beta, out) point")
+    if int(batch_episodes) < 1:
+        raise ValueError(f"batch_episodes must be >= 1, got {batch_episodes}")
     bundle, task_ids = check_request(checkpoint, tasks=tasks, episodes=episodes,
                                      num_steps=num_steps, split=split, max_steps=max_steps,
                                      replan_every=replan_every, deterministic=deterministic,
@@ -243,14 +270,34 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
     policy = policy_lib.load(bundle)
     log(f"[eval] loaded {bundle} (variant {policy.config.variant}): {len(points)} settings")
     envs = envs or rollout_lib.EnvCache()
-    results = []
-    for g, lam, beta, out in points:
-        log(f"[eval] {g} lambda0={lam:g} beta={beta:g}")
-        results.append(_evaluate_and_write(policy, bundle, task_ids, episodes, split, g, lam,
-                                           beta, num_steps, max_steps, 0, replan_every, envs,
-                                           out, log, time.perf_counter(),
-                                           deterministic=deterministic,
-                                           init_states=init_states))
+    largest = max(rollout_lib.scene_episodes(task_ids, episodes, tasks_lib.get(t).scene)
+                  for t in task_ids)
+    results = [None] * len(points)
+    kinds = {}
+    for i, (g, *_rest) in enumerate(points):
+        kinds.setdefault(g, []).append(i)
+    for kind, members in kinds.items():
+        width = max(1, min(len(members), int(batch_episodes) // largest))
+        for c in range(0, len(members), width):
+            chunk = members[c:c + width]
+            t0 = time.perf_counter()
+            specs = [policy.guidance.replace(kind=kind, lambda0=points[i][1],
+                                             beta=points[i][2], num_steps=num_steps)
+                     for i in chunk]
+            log(f"[eval] {kind}: " + ", ".join(f"lambda0={sp.lambda0:g} beta={sp.beta:g}"
+                                                for sp in specs))
+            parts = rollout_lib.evaluate_scales(
+                agent_maker(policy, specs[0], replan_every),
+                [(sp.lambda0, sp.beta) for sp in specs], task_ids, episodes, split, width,
+                max_steps=max_steps, envs=envs, log=log, deterministic=deterministic,
+                init_states=init_states)
+            for i, spec, rollouts in zip(chunk, specs, parts):
+                settings, title = _settings(policy, bundle, task_ids, episodes, split, spec,
+                                            max_steps, replan_every, deterministic,
+                                            init_states)
+                settings.update(wall_s=time.perf_counter() - t0, side_by_side=width)
+                results[i] = _write_result(policy, rollouts, {}, settings, title,
+                                           points[i][3], init_states)
     return results
 
 

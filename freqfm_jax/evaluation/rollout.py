@@ -437,6 +437,27 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     return [concatenate([_replica(p, r, copies) for p in parts]) for r in range(copies)]
 
 
+def evaluate_scales(make_agent, scales, task_ids, episodes: int, split: str = "test",
+                    width: Optional[int] = None, **kwargs) -> list:
+    """make_agent(env)'s agent (a policy agent) at each guidance setting (lambda0, beta) of
+    `scales`, side by side in one rollout per scene (evaluate's replicas; the agent gets
+    per-episode scales, agents.with_scales), padded to `width` settings (None: as many as
+    given) with copies of the last, so that grids of one width share one program per scene.
+    -> [Rollouts] per setting, in order. kwargs: evaluate's (no videos or perturbations)."""
+    scales = [(float(lam), float(beta)) for lam, beta in scales]
+    width = len(scales) if width is None else int(width)
+    if not 1 <= len(scales) <= width:
+        raise ValueError(f"evaluate_scales needs 1 to width={width} settings, got {len(scales)}")
+    padded = scales + [scales[-1]] * (width - len(scales))
+    lams = np.array([lam for lam, _ in padded], np.float32)
+    betas = np.array([beta for _, beta in padded], np.float32)
+
+    def scaled(env):  # replica r's episodes sample at setting r
+        n = scene_episodes(task_ids, episodes, env.scene)
+        return agents_lib.with_scales(make_agent(env), np.repeat(lams, n), np.repeat(betas, n))
+    return evaluate(scaled, task_ids, episodes, split, replicas=width, **kwargs)[:len(scales)]
+
+
 def scene_episodes(task_ids, episodes: int, scene: str) -> int:
     """How many episodes of an evaluation of `task_ids` x `episodes` run in `scene`'s batch (of
     one replica)."""

@@ -9,8 +9,6 @@ Ties go to the smaller value (less guidance).
 import json
 import os
 
-import numpy as np
-
 from freqfm_jax import files
 from freqfm_jax import sampling
 from freqfm_jax.evaluation import agents as agents_lib
@@ -67,17 +65,9 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
             if log:
                 log(f"[sweep] {stage} stage: kept from {progress}")
             return kept[stage]
-        padded = points + [points[-1]] * (width - len(points))
-        lams = np.array([p[0] for p in padded], np.float32)
-        bets = np.array([p[1] for p in padded], np.float32)
-
-        def make_agent(env):  # replica r's episodes sample with point r's scales
-            n = rollout_lib.scene_episodes(task_ids, episodes, env.scene)
-            return agents_lib.with_scales(agent_for(env), np.repeat(lams, n), np.repeat(bets, n))
-
-        parts = rollout_lib.evaluate(make_agent, task_ids, episodes, "validation",
-                                     max_steps=max_steps, envs=envs, log=log,
-                                     deterministic=deterministic, replicas=width)
+        parts = rollout_lib.evaluate_scales(agent_for, points, task_ids, episodes, "validation",
+                                            width, max_steps=max_steps, envs=envs, log=log,
+                                            deterministic=deterministic)
         rows = []
         for (lam, beta), r in zip(points, parts):
             summary = metrics.summarize(r)

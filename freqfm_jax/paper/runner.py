@@ -117,9 +117,9 @@ def _saved(out, wanted):
 
 def evaluate_study(run, log, envs=None):
     """The jerk study of the run's policy (plan.study_points of run.study) on the plan's
-    selection, one evaluation per point under <run>/jerk_study/<point>/ (a killed study keeps
-    its finished points; those whose settings match are not repeated), in `envs` as
-    evaluate_run. -> [{"guidance",
+    selection, one evaluation per point under <run>/jerk_study/<point>/ (pipeline.run_grid:
+    a guidance kind's points side by side; a killed study keeps its finished chunks, and points
+    whose settings match are not repeated), in `envs` as evaluate_run. -> [{"guidance",
     "lambda0", "beta", **evaluation record}] in point order."""
     source = run.trained_by or run  # the policy's own directory
     points = plan_lib.study_points(run.study)
