@@ -341,8 +341,8 @@ def test_jerk_study_evaluates_the_grid_and_the_expert_floor(produced, tmp_path, 
         with open(os.path.join(p["dir"], "results.json")) as f:
             written = json.load(f)
         assert written["episodes"] == p["episodes"]
-        # the points of one guidance kind ran side by side, in one rollout
-        assert written["settings"]["side_by_side"] == (2 if p["guidance"] == "cfg" else 1)
+        # the points ran side by side in one rollout (CFG's as STB-CFG's at beta = inf)
+        assert written["settings"]["side_by_side"] == 3
         assert p["summary"]["overall"]["episodes"] == 2 and p["sampler"]["chunks"] == 4
     unguided, cfg, stb = run["study"]
     assert unguided["sampler"]["w0_norm_minv"] == [0.0] * 10  # w0 = 0 at lambda0 = 0

@@ -159,13 +159,17 @@ def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every
     """A trained freqfm_jax.policy.Policy as an Agent (guidance None: the policy's own).
     params = {model_state, stats, lambda0, beta} are traced (a sweep, a new EMA or another
     bundle's statistics reuse the program); the guidance kind and num_steps are static;
-    lambda0 and beta are scalars, or one per episode of the batch (with_scales). Each
+    lambda0 and beta are scalars, or one per episode of the batch (with_scales). Standard CFG
+    runs as STB-CFG at beta = inf (sampling.guided_velocity: the same velocity), so both kinds
+    share one compiled rollout. Each
     episode's chunk is sampled with its own key (batch 1 under vmap): results do not depend on
     which episodes share a batch, and the vmapped model runs as one batched call. A guided
     agent ("cfg", "stb") keeps its sampler diagnostics in its carry (chunk_agent). env: the
     sim.env.Env the agent acts in, required by pixel observation modes (its scene's cameras)."""
     guidance = policy.guidance if guidance is None else guidance
     diagnostics = guidance.kind != "none"
+    if guidance.kind == "cfg":  # STB-CFG at beta = inf is CFG's velocity bit for bit
+        guidance = guidance.replace(kind="stb", beta=float("inf"))  # (one program for both)
     sampler = policy.sample_fn(guidance, diagnostics)
 
     def sample(params, obs, rngs):

@@ -6,6 +6,8 @@
 import os
 import time
 
+import numpy as np
+
 from freqfm_jax import bundle as bundle_lib
 from freqfm_jax import observation as observation_lib
 from freqfm_jax import policy as policy_lib
@@ -246,10 +248,11 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
              batch_episodes=GRID_BATCH_EPISODES) -> list:
     """run() at several guidance settings of one bundle: points [(guidance, lambda0, beta,
     out)], each written to its `out` as run() writes it -> a result per point, in order. All
-    points are checked first; the bundle is loaded once. The points of one guidance kind run
-    side by side (rollout.evaluate's replicas, per-episode scales: agents.with_scales) in
-    chunks of as many as keep every scene's batch within `batch_episodes`, the chunks of a
-    kind one program per scene (the last padded with copies of its last point), in `envs`
+    points are checked first; the bundle is loaded once. The points of one sampler run side by
+    side (rollout.evaluate's replicas, per-episode scales: agents.with_scales) in chunks of as
+    many as keep every scene's batch within `batch_episodes`, the chunks of a sampler one
+    program per scene (the last padded with copies of its last point); standard CFG's points
+    run as STB-CFG's at beta = inf, the same velocity (sampling.guided_velocity), in `envs`
     (run()'s); a chunk's points are written as it ends, so a killed grid keeps its finished
     chunks. Each point scores as its own evaluation would, up to float rounding (a batch of
     another size); settings["side_by_side"] records the chunk's width."""
@@ -273,24 +276,24 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
     largest = max(rollout_lib.scene_episodes(task_ids, episodes, tasks_lib.get(t).scene)
                   for t in task_ids)
     results = [None] * len(points)
-    kinds = {}
+    samplers = {}  # the sampler kind that runs each point: standard CFG is STB-CFG at beta inf
     for i, (g, *_rest) in enumerate(points):
-        kinds.setdefault(g, []).append(i)
-    for kind, members in kinds.items():
+        samplers.setdefault("stb" if g == "cfg" else g, []).append(i)
+    for kind, members in samplers.items():
         width = max(1, min(len(members), int(batch_episodes) // largest))
         for c in range(0, len(members), width):
             chunk = members[c:c + width]
             t0 = time.perf_counter()
-            specs = [policy.guidance.replace(kind=kind, lambda0=points[i][1],
+            specs = [policy.guidance.replace(kind=points[i][0], lambda0=points[i][1],
                                              beta=points[i][2], num_steps=num_steps)
                      for i in chunk]
-            log(f"[eval] {kind}: " + ", ".join(f"lambda0={sp.lambda0:g} beta={sp.beta:g}"
-                                                for sp in specs))
+            log("[eval] " + ", ".join(f"{sp.kind} lambda0={sp.lambda0:g} beta={sp.beta:g}"
+                                       for sp in specs))
+            scales = [(sp.lambda0, np.inf if sp.kind == "cfg" else sp.beta) for sp in specs]
             parts = rollout_lib.evaluate_scales(
-                agent_maker(policy, specs[0], replan_every),
-                [(sp.lambda0, sp.beta) for sp in specs], task_ids, episodes, split, width,
-                max_steps=max_steps, envs=envs, log=log, deterministic=deterministic,
-                init_states=init_states)
+                agent_maker(policy, specs[0].replace(kind=kind), replan_every), scales, task_ids,
+                episodes, split, width, max_steps=max_steps, envs=envs, log=log,
+                deterministic=deterministic, init_states=init_states)
             for i, spec, rollouts in zip(chunk, specs, parts):
                 settings, title = _settings(policy, bundle, task_ids, episodes, split, spec,
                                             max_steps, replan_every, deterministic,
