@@ -237,8 +237,7 @@ def run(checkpoint, suites=None, tasks=None, episodes=50, guidance=None, lambda0
 
 
 # The most episodes one scene's batch of a side-by-side grid holds (run_grid): the points of a
-# guidance kind go in chunks of as many as fit, at the evaluation's 50 episodes of the largest
-# scene's 13 tasks six points a chunk.
+# sampler go in chunks of as many as fit (at 50 episodes of the largest scene's 13 tasks, six).
 GRID_BATCH_EPISODES = 4096
 
 

@@ -367,9 +367,9 @@ def evaluate(make_agent, task_ids, episodes: int, split: str = "test", max_steps
     replicas R (None: one): every scene's episodes R times over in one batch, replica-major
     (episode i of replica r at r * n + i of the scene's n), so that make_agent(env)'s agent
     can give each replica its own settings (agents.with_scales: R x n per-episode scales;
-    scene_episodes tells n); the same seeds and keys in each. -> [Rollouts] of each replica,
-    each as an evaluation of its own would return it (R = 1 too), instead of Rollouts. Without
-    videos or perturbations."""
+    scene_episodes tells n); the same seeds and keys in each. -> [Rollouts] of each replica
+    (R = 1 too) instead of Rollouts, each as an evaluation of its own would return it up to
+    float rounding (a batch of another size). Without videos or perturbations."""
     ids = tasks_lib.check_selection(task_ids, episodes, split)
     if replicas is not None:
         if isinstance(replicas, bool) or not isinstance(replicas, (int, np.integer)) or \
