@@ -555,9 +555,10 @@ def test_side_by_side_settings_are_checked_before_anything_compiles():
 def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
     cfg, _ = trained_with_eval
     out = str(tmp_path / "sweep")
+    envs = rollout_lib.EnvCache()  # every evaluation here: programs traced once
     res = pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, split="validation",
                        max_steps=10, do_sweep=True, lambda0s=(0.0, 1.0), betas=(0.5, 2.0),
-                       out=out, log=lambda m: None)
+                       out=out, log=lambda m: None, envs=envs)
     sw = res["sweep"]
     assert [r["lambda0"] for r in sw["lambda0"]] == [0.0, 1.0]
     assert all(r["beta"] == float("inf") for r in sw["lambda0"])  # stage 1: plain CFG
@@ -580,7 +581,7 @@ def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
     jerks = set()
     for row in sw["lambda0"]:
         alone, _ = pipeline.evaluate_policy(policy, [0], 2, "validation", "stb", row["lambda0"],
-                                            row["beta"], max_steps=10)
+                                            row["beta"], max_steps=10, envs=envs)
         same_episodes(alone, row["summary"])
         jerks.add(round(row["summary"]["overall"]["mean_jerk_joint"], 3))
     assert len(jerks) == 2  # the points' scales reached their own episodes
@@ -595,7 +596,7 @@ def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
     log = []
     again = pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, split="validation",
                          max_steps=10, do_sweep=True, lambda0s=(0.0, 1.0), betas=(0.5, 2.0),
-                         out=out, log=log.append)
+                         out=out, log=log.append, envs=envs)
     assert any("lambda0 stage: kept" in m for m in log)
     assert not any("beta stage: kept" in m for m in log)
     assert again["sweep"]["selected"] == sw["selected"]
@@ -605,13 +606,14 @@ def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
     with pytest.raises(ValueError, match="sweep"):
         pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, guidance="cfg", do_sweep=True)
     # The sweep at its own episodes per task (fewer than the test's), recorded with its grids
+    # (4 points x 1 episode: the shapes of the first sweep's program)
     fewer = pipeline.run(cfg.train.workdir, tasks=["0"], episodes=2, split="validation",
-                         max_steps=10, do_sweep=True, lambda0s=(1.0,), betas=(2.0,),
-                         sweep_episodes=1, log=lambda m: None)
+                         max_steps=10, do_sweep=True, lambda0s=(0.0, 0.5, 1.0, 2.0),
+                         betas=(2.0,), sweep_episodes=1, log=lambda m: None, envs=envs)
     rows = fewer["sweep"]["lambda0"] + fewer["sweep"]["beta"]
-    assert [r["summary"]["overall"]["episodes"] for r in rows] == [1, 1]
+    assert [r["summary"]["overall"]["episodes"] for r in rows] == [1] * 5
     assert fewer["summary"]["overall"]["episodes"] == 2
-    assert fewer["settings"]["sweep"] == {"lambda0s": [1.0], "betas": [2.0],
+    assert fewer["settings"]["sweep"] == {"lambda0s": [0.0, 0.5, 1.0, 2.0], "betas": [2.0],
                                           "episodes_per_task": 1}
     with pytest.raises(ValueError, match="add --sweep"):
         pipeline.check_request(cfg.train.workdir, tasks=["0"], sweep_episodes=1)
