@@ -154,22 +154,45 @@ def language_agent(agent: Agent, level: int) -> Agent:
     return with_tokens(agent, *agent.tokenize(texts))
 
 
+def sampled_as(guidance: sampling.Guidance) -> sampling.Guidance:
+    """The guidance a policy agent samples with for `guidance`: standard CFG as STB-CFG at
+    beta = inf, whose guided velocity is CFG's bit for bit (sampling.guided_velocity), so that
+    both kinds share one compiled rollout; the others as they are."""
+    if guidance.kind == "cfg":
+        return guidance.replace(kind="stb", beta=float("inf"))
+    return guidance
+
+
+def agent_maker(policy, spec, replan_every: int = 5, model_state=None):
+    """-> make_agent(env) -> Agent: `policy` sampling with guidance `spec`, one Agent for every
+    env, or, for pixel observations, one per scene (its cameras render each query's images),
+    built once (a robustness family's levels and a sweep's stages reuse it)."""
+    if not observation_lib.uses_pixels(policy.config.model.get("observation", "state")):
+        agent = policy_agent(policy, spec, replan_every, model_state=model_state)
+        return lambda env: agent
+    agents = {}
+
+    def make_agent(env):
+        if env.scene not in agents:
+            agents[env.scene] = policy_agent(policy, spec, replan_every,
+                                             model_state=model_state, env=env)
+        return agents[env.scene]
+    return make_agent
+
+
 def policy_agent(policy, guidance: sampling.Guidance | None = None, replan_every: int = 5,
                  model_state=None, env=None) -> Agent:
     """A trained freqfm_jax.policy.Policy as an Agent (guidance None: the policy's own).
     params = {model_state, stats, lambda0, beta} are traced (a sweep, a new EMA or another
     bundle's statistics reuse the program); the guidance kind and num_steps are static;
-    lambda0 and beta are scalars, or one per episode of the batch (with_scales). Standard CFG
-    runs as STB-CFG at beta = inf (sampling.guided_velocity: the same velocity), so both kinds
-    share one compiled rollout. Each
+    lambda0 and beta are scalars, or one per episode of the batch (with_scales); standard CFG
+    samples as `sampled_as` says. Each
     episode's chunk is sampled with its own key (batch 1 under vmap): results do not depend on
     which episodes share a batch, and the vmapped model runs as one batched call. A guided
     agent ("cfg", "stb") keeps its sampler diagnostics in its carry (chunk_agent). env: the
     sim.env.Env the agent acts in, required by pixel observation modes (its scene's cameras)."""
-    guidance = policy.guidance if guidance is None else guidance
+    guidance = sampled_as(policy.guidance if guidance is None else guidance)
     diagnostics = guidance.kind != "none"
-    if guidance.kind == "cfg":  # STB-CFG at beta = inf is CFG's velocity bit for bit
-        guidance = guidance.replace(kind="stb", beta=float("inf"))  # (one program for both)
     sampler = policy.sample_fn(guidance, diagnostics)
 
     def sample(params, obs, rngs):

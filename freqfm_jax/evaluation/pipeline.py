@@ -6,8 +6,6 @@
 import os
 import time
 
-import numpy as np
-
 from freqfm_jax import bundle as bundle_lib
 from freqfm_jax import observation as observation_lib
 from freqfm_jax import policy as policy_lib
@@ -87,23 +85,6 @@ def observation_mode(policy) -> str:
     return policy.config.model.get("observation", "state")
 
 
-def agent_maker(policy, spec, replan_every=rollout_lib.REPLAN_EVERY, model_state=None):
-    """-> make_agent(env) -> Agent: `policy` sampling with guidance `spec`, one Agent for every
-    env, or, for pixel observations, one per scene (its cameras render each query's images),
-    built once (a robustness family's levels reuse it)."""
-    if not observation_lib.uses_pixels(observation_mode(policy)):
-        agent = agents_lib.policy_agent(policy, spec, replan_every, model_state=model_state)
-        return lambda env: agent
-    agents = {}
-
-    def make_agent(env):
-        if env.scene not in agents:
-            agents[env.scene] = agents_lib.policy_agent(policy, spec, replan_every,
-                                                        model_state=model_state, env=env)
-        return agents[env.scene]
-    return make_agent
-
-
 def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lambda0=None,
                     beta=None, num_steps=None, max_steps=None, videos=0, model_state=None,
                     replan_every=rollout_lib.REPLAN_EVERY, envs=None, log=None,
@@ -113,7 +94,7 @@ def evaluate_policy(policy, task_ids, episodes, split="test", guidance=None, lam
     so repeated calls reuse the compiled rollout. deterministic: rollout.compiler_options'.
     init_states: rollout.evaluate's ("registry" or "libero")."""
     spec = policy.guidance.replace(kind=guidance, lambda0=lambda0, beta=beta, num_steps=num_steps)
-    make_agent = agent_maker(policy, spec, replan_every, model_state)
+    make_agent = agents_lib.agent_maker(policy, spec, replan_every, model_state)
     rollouts = rollout_lib.evaluate(make_agent, task_ids, episodes, split, max_steps,
                                     videos=videos, envs=envs, log=log,
                                     deterministic=deterministic, init_states=init_states)
@@ -134,7 +115,7 @@ def _evaluate_and_write(policy, bundle, task_ids, episodes, split, guidance, lam
     if perturb:
         mode = observation_mode(policy)
         result.update(robustness.evaluate(
-            agent_maker(policy, spec, replan_every), task_ids, episodes,
+            agents_lib.agent_maker(policy, spec, replan_every), task_ids, episodes,
             check_perturb(perturb, task_ids, observation=mode), split, max_steps, envs, log,
             deterministic, init_states, observation=mode))
         settings["wall_s"] = time.perf_counter() - t0
@@ -275,9 +256,10 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
     largest = max(rollout_lib.scene_episodes(task_ids, episodes, tasks_lib.get(t).scene)
                   for t in task_ids)
     results = [None] * len(points)
-    samplers = {}  # the sampler kind that runs each point: standard CFG is STB-CFG at beta inf
+    samplers = {}  # the points by the sampler that runs them (agents.sampled_as)
     for i, (g, *_rest) in enumerate(points):
-        samplers.setdefault("stb" if g == "cfg" else g, []).append(i)
+        samplers.setdefault(agents_lib.sampled_as(sampling_lib.Guidance(kind=g)).kind,
+                            []).append(i)
     for kind, members in samplers.items():
         width = max(1, min(len(members), int(batch_episodes) // largest))
         for c in range(0, len(members), width):
@@ -288,11 +270,12 @@ def run_grid(checkpoint, points, tasks=None, episodes=50, num_steps=None, split=
                      for i in chunk]
             log("[eval] " + ", ".join(f"{sp.kind} lambda0={sp.lambda0:g} beta={sp.beta:g}"
                                        for sp in specs))
-            scales = [(sp.lambda0, np.inf if sp.kind == "cfg" else sp.beta) for sp in specs]
+            sampled = [agents_lib.sampled_as(sp) for sp in specs]
             parts = rollout_lib.evaluate_scales(
-                agent_maker(policy, specs[0].replace(kind=kind), replan_every), scales, task_ids,
-                episodes, split, width, max_steps=max_steps, envs=envs, log=log,
-                deterministic=deterministic, init_states=init_states)
+                agents_lib.agent_maker(policy, sampled[0], replan_every),
+                [(sp.lambda0, sp.beta) for sp in sampled], task_ids, episodes, split, width,
+                max_steps=max_steps, envs=envs, log=log, deterministic=deterministic,
+                init_states=init_states)
             for i, spec, rollouts in zip(chunk, specs, parts):
                 settings, title = _settings(policy, bundle, task_ids, episodes, split, spec,
                                             max_steps, replan_every, deterministic,

@@ -53,12 +53,7 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
                 "max_steps": max_steps, "deterministic": bool(deterministic),
                 "identity": identity}
     kept = _read_progress(progress, settings)
-    agents = {}  # by scene: pixel observations render with the scene's cameras
-
-    def agent_for(env):
-        if env.scene not in agents:
-            agents[env.scene] = agents_lib.policy_agent(policy, guidance, env=env)
-        return agents[env.scene]
+    agent_for = agents_lib.agent_maker(policy, guidance)  # both stages' agents
 
     def score(stage, points):
         if stage in kept:
