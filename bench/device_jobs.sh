@@ -113,7 +113,7 @@ study_daemon) # the study job's daemon: the dataset where there is none, then th
   ls /tmp/fq/data/libero_mjx/*/dataset_info.json >/dev/null 2>&1 || JOBS=data LIMIT=86400 OUT=/tmp/fq/study_out \
     bash bench/device_jobs.sh
   paper /tmp/fq/paper_study --sweep --seeds 0,1,2 --variants temporal,freqfm --backbones pi0,pi05 \
-      --episodes 50 --sweep_episodes 10 ;;
+      --episodes 50 --sweep_episodes 10 --eval_workers 2 ;;
 eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 400 \
     python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval
   grep -i "jit_program" "$OUT/logs/$job.log" | cut -c1-200 | head -6 ;;

@@ -573,3 +573,43 @@ def test_perturb_evaluates_the_policy_and_reuses_it(produced, tmp_path, monkeypa
     assert os.path.exists(os.path.join(copy, "robustness.png"))
     refuse_work(monkeypatch)
     assert paper.main(perturb_argv)["skipped"] == ["freqfm_pi0_s0"]
+
+
+@pytest.mark.parametrize("workers, order", [
+    (1, ["train r0", "evaluated r0", "train r1", "evaluated r1", "train r2", "evaluated r2"]),
+    (2, ["train r0", "train r1", "evaluated r0", "train r2", "evaluated r1", "evaluated r2"]),
+])
+def test_training_runs_no_further_ahead_than_the_evaluation_workers(tmp_path, monkeypatch,
+                                                                     workers, order):
+    """A run trained but not evaluated is lost with its machine: the runner trains the next
+    run only while an evaluation worker is free (training here is instant, an evaluation takes
+    a moment, so without the bound every run would train first)."""
+    import time
+    from types import SimpleNamespace
+
+    events = []
+
+    def train_run(run, log):
+        events.append(f"train {run.name}")
+        return {}
+
+    def submit_evaluations(pool, run, log, envs=None):
+        def evaluate():
+            time.sleep(0.3 + 0.1 * int(run.name[1:]))  # the earlier run finishes first
+            events.append(f"evaluated {run.name}")
+            return {"none": {}}
+        return [pool.submit(evaluate)]
+
+    monkeypatch.setattr(runner, "train_run", train_run)
+    monkeypatch.setattr(runner, "submit_evaluations", submit_evaluations)
+    monkeypatch.setattr(runner, "write_outputs", lambda out, record: None)
+    runs = [SimpleNamespace(
+        name=f"r{i}", variant="temporal", backbone="pi0", seed=i, main_guidance="none",
+        guidances=["none"], trained_by=None, perturb=None, spec={}, dir=str(tmp_path / f"r{i}"),
+        cfg=SimpleNamespace(train=SimpleNamespace(steps=1)),
+        path=lambda *parts, i=i: os.path.join(str(tmp_path), f"r{i}", *parts))
+        for i in range(3)]
+    record = {"command": "c", "git": {"commit": "x"}, "date": "d", "runs": {}}
+    runner.execute(runs, record, str(tmp_path), workers, lambda m: None, envs=object())
+    assert events == order
+    assert sorted(record["runs"]) == ["r0", "r1", "r2"]

@@ -86,8 +86,9 @@ def parse_args(argv):
                    metavar="FIELD=VALUE", help="config override for every run, typed like the "
                    "field (freqfm_jax.config.load; repeatable)")
     p.add_argument("--eval_workers", type=int, default=0,
-                   help="evaluate in this many threads while the next runs train (0: evaluate "
-                        "each run right after its training). Compilation is CPU-bound, so on a "
+                   help="evaluate in this many threads while the next runs train, no more runs "
+                        "trained ahead than this (0: evaluate each run right after its "
+                        "training). Compilation is CPU-bound, so on a "
                         "GPU host a few workers overlap it with training")
     p.add_argument("--sweep", action="store_true",
                    help="the paper's protocol: for each guided policy select lambda0, then beta, "

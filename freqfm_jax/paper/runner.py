@@ -248,8 +248,9 @@ def run_record(run, train, evals, made_by, study=None, robustness=None):
 def execute(todo, record, out, eval_workers, log, envs=None):
     """Trains and evaluates the runs of `todo` in order, adding each finished one to
     record["runs"] and rewriting the outputs; with eval_workers, evaluations run in that many
-    threads while the next runs train; all of them in one evaluation.rollout.EnvCache, `envs`
-    (None: a new one), so that the runs of one architecture compile their programs once."""
+    threads while the next runs train (at most eval_workers runs trained and not yet
+    evaluated); all of them in one evaluation.rollout.EnvCache, `envs` (None: a new one), so
+    that the runs of one architecture compile their programs once."""
     made_by = {"command": record["command"], "commit": record["git"]["commit"],
                "date": record["date"]}
     if envs is None and todo:
@@ -294,6 +295,12 @@ def execute(todo, record, out, eval_workers, log, envs=None):
             t0 = time.perf_counter()
             if run.trained_by is not None:  # its source's evaluations first (no two writers)
                 collect(wait=True)
+            if pool is not None:  # train no further ahead than the workers evaluate: a run
+                while len(pending) >= eval_workers:  # cut off mid-way is lost with its machine
+                    concurrent.futures.wait(
+                        [f for _, _, fs, _ in pending.values() for f in fs if not f.done()],
+                        return_when=concurrent.futures.FIRST_COMPLETED)
+                    collect()
             os.makedirs(run.dir, exist_ok=True)
             train = train_run(run, log)
             if pool is None or run.trained_by is not None:
