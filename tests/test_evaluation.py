@@ -577,6 +577,14 @@ def test_sweep_selects_on_validation_then_tests(trained_with_eval, tmp_path):
             np.testing.assert_allclose(a[jerk_key], b[jerk_key], rtol=1e-4)
     chosen = [r for r in sw["beta"] if r["beta"] == sw["selected"]["beta"]][0]
     same_episodes(chosen["summary"], res["summary"])
+    # Each point keeps its sampler diagnostics: whether beta clipped at all (stage 1's beta =
+    # inf never does), as the test evaluation of the chosen point measures them.
+    horizon = len(res["sampler"]["clip_rate"])
+    for row in sw["lambda0"] + sw["beta"]:
+        assert len(row["sampler"]["clip_rate"]) == horizon and row["sampler"]["chunks"] > 0
+    assert all(c == 0 for r in sw["lambda0"] for c in r["sampler"]["clip_rate"])
+    np.testing.assert_allclose(chosen["sampler"]["clip_rate"], res["sampler"]["clip_rate"],
+                               atol=0.02)
     policy = policy_lib.load(res["settings"]["checkpoint"])
     jerks = set()
     for row in sw["lambda0"]:

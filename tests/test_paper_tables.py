@@ -273,17 +273,33 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
     assert cells[:2] == ["FreqFM", "0"] and len(cells) == 6
     assert [c.endswith("*") for c in cells[2:4]] == [best == 1.0, best == 0.0]
     assert sum(c.endswith("*") for c in cells[4:]) == 1
+    # Stage 2's clip rate per point, the mean over k of what each point's sampler measured:
+    # at beta = inf nothing is ever clipped.
+    clip_table = _md(copy, "sweep.md").split("Stage 2's clip rate")[1]
+    clip_cells = _row(clip_table, "FreqFM")
+    assert clip_cells[2:] == [f"{100 * np.mean(r['sampler']['clip_rate']):.2f}"
+                              for r in sw["beta"]]
+    assert clip_cells[-1] == "0.00"
     assert f"λ0 = {best:g} (selected on the validation split)" in _md(copy, "jerk.md")
     # sweep.png draws the same numbers: stage 1 by lambda0, stage 2 by beta with inf last.
     with open(os.path.join(copy, "sweep.png"), "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
     lam_ax, beta_ax = render.sweep_figure(record, tmp_path / "sweep.png").axes
-    (lam_x, lam_y), (ring_x, ring_y) = [(list(ln.get_xdata()), list(ln.get_ydata()))
-                                        for ln in lam_ax.lines]
+
+    def points(ax):  # the drawn points (the error bars' caps are lines of their own)
+        return [(list(ln.get_xdata()), list(ln.get_ydata())) for ln in ax.lines
+                if ln.get_marker() == "o"]
+    (lam_x, lam_y), (ring_x, ring_y) = points(lam_ax)
     assert lam_x == [0.0, 1.0] and lam_y == [100 * rates[0.0], 100 * rates[1.0]]
     assert ring_x == [best] and ring_y == [100 * rates[best]]
+    # each point's 95% Wilson interval as its error bar
+    (bars,) = [c for c in lam_ax.collections if len(c.get_segments()) == 2]
+    for (lam, seg) in zip((0.0, 1.0), bars.get_segments()):
+        row = next(r for r in sw["lambda0"] if r["lambda0"] == lam)
+        np.testing.assert_allclose([seg[0][1], seg[1][1]],
+                                   [100 * x for x in row["summary"]["overall"]["ci95"]])
     beta_rates = [100 * r["success_rate"] for r in sw["beta"]]  # grid 0.5, inf
-    assert list(beta_ax.lines[0].get_ydata()) == beta_rates
+    assert points(beta_ax)[0][1] == beta_rates
     assert [t.get_text() for t in beta_ax.get_xticklabels()] == ["0.5", "∞ (CFG)"]
     assert "selected on the validation split (sweep.md)" in _md(copy, "main.md")
     # A rerun does nothing; without --sweep the swept evaluations do not stand in.
@@ -296,6 +312,10 @@ def test_sweep_selects_lambda0_then_beta_on_validation_and_cfg_reuses_lambda0(
     runs, _ = plan.make_plan(cli.parse_args([*sweep_argv, "--sweep_episodes", "1"]))
     freqfm = next(r for r in runs if r.name == "freqfm_pi0_s0")
     assert freqfm.sweep["episodes_per_task"] == 1 and runner.finished_result(freqfm) is None
+    # Tables of such a plan have no swept run: sweep.png of the earlier command goes with it.
+    paper.main([*sweep_argv, "--sweep_episodes", "1", "--tables_only"])
+    assert "no swept run finished yet" in _md(copy, "sweep.md")
+    assert not os.path.exists(os.path.join(copy, "sweep.png"))
     with pytest.raises(paper.UsageError, match="grids of --sweep and --jerk_study"):
         paper.main(argv(copy, data, extra=("--lambda0s", "1")))
     with pytest.raises(paper.UsageError, match="lambda0 must be a finite number"):

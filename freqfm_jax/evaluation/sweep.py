@@ -19,16 +19,21 @@ from freqfm_jax.sim import tasks as tasks_lib
 
 # The guidance grids (of this sweep and of the paper tables' jerk study). The paper names none:
 # lambda0 "is selected via a validation sweep", then beta "on validation after lambda0 has been
-# frozen" (eqs. cfg_residual, stb_projection); the beta grid spans the reference radius R_k.
+# frozen" (eqs. cfg_residual, stb_projection). STB-CFG clips where b_k > beta R_k (eq.
+# stb_scale), and a trained policy's residual sits far inside the reference ball (b_k / R_k
+# well below 1 at every k: bench/RESULTS.md), so the beta grid halves from 1, where the budget
+# hardly binds, to 1/32, where it binds at every frequency. As many points as lambda0's: both
+# stages share one program.
 DEFAULT_LAMBDA0S = (0.0, 0.25, 0.5, 1.0, 2.0, 3.0)
-DEFAULT_BETAS = (0.25, 0.5, 1.0, 2.0, 4.0)
+DEFAULT_BETAS = (0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0)
 
 
 def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFAULT_BETAS,
           num_steps=None, max_steps=None, envs=None, log=None, deterministic=True,
           progress=None, identity=None):
     """-> {"lambda0": [rows], "beta": [rows], "selected": {lambda0, beta}} on the validation
-    split (rows: lambda0, beta, success_rate, summary). deterministic: as rollout.evaluate's.
+    split (rows: lambda0, beta, success_rate, summary, sampler: metrics.sampler_diagnostics of
+    the point). deterministic: as rollout.evaluate's.
 
     Each stage evaluates its points side by side in one rollout per scene (rollout.evaluate's
     replicas, per-episode scales): the points meet the same initial states and keys, each as an
@@ -54,6 +59,7 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
                 "identity": identity}
     kept = _read_progress(progress, settings)
     agent_for = agents_lib.agent_maker(policy, guidance)  # both stages' agents
+    radius_sq = policy.sampler_stats.radius_sq
 
     def score(stage, points):
         if stage in kept:
@@ -70,8 +76,11 @@ def sweep(policy, task_ids, episodes: int, lambda0s=DEFAULT_LAMBDA0S, betas=DEFA
             if log:
                 log(f"[sweep] lambda0={lam:g} beta={beta:g}: validation success "
                     f"{100 * rate:.1f}%")
+            # The clip rate tells whether beta acted at all: at gamma_k = 1 everywhere the
+            # point is standard CFG bit for bit, and only batch rounding can tell them apart.
             rows.append({"lambda0": lam, "beta": beta, "success_rate": rate,
-                         "summary": summary})
+                         "summary": summary,
+                         "sampler": metrics.sampler_diagnostics(r, radius_sq)})
         kept[stage] = rows
         if progress:
             files.write_atomic(progress, report.dumps({"settings": settings, **kept}))

@@ -6,7 +6,7 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
         [--backbones pi0,pi05] [--seeds 0,1] [--steps 2000] [--episodes 50] \\
         [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4] \\
         [--sweep [--sweep_episodes 10]] [--jerk_study] [--lambda0s 0,0.25,0.5,1,2,3] \\
-        [--betas 0.25,0.5,1,2,4] \\
+        [--betas 0.03125,0.0625,0.125,0.25,0.5,1] \\
         [--perturb all [--perturb_episodes 10]] [--tables_only]
 
 For every (variant, backbone, seed) the run trains with `freqfm_jax.experiment.run` into

@@ -398,7 +398,7 @@ def sweep_markdown(record, tables):
     head = (["Variant", "seed"] + [f"λ0 = {x:g}" for x in grids["lambda0s"]]
             + [f"β = {x}" if isinstance(x, str) else f"β = {x:g}" for x in grids["betas"]])
     for bb in record["plan"]["backbones"]:
-        rows = []
+        rows, clip_rows = [], []
         for v, seed, sw in _swept_policies(record, bb):
             cells = []
             for stage, key in (("lambda0", "lambda0"), ("beta", "beta")):
@@ -406,14 +406,23 @@ def sweep_markdown(record, tables):
                     mark = "*" if row[key] == sw["selected"][key] else ""
                     cells.append(f"{100 * row['success_rate']:.1f}{mark}")
             rows.append([_variant_label(v, bb), str(seed)] + cells)
+            if all(r.get("sampler") for r in sw["beta"]):  # sweeps from before had none
+                clip_rows.append([_variant_label(v, bb), str(seed)] + [
+                    f"{100 * np.mean(r['sampler']['clip_rate']):.2f}" for r in sw["beta"]])
         text += f"## {BACKBONE_LABELS[bb]}\n\n" + (
             report.markdown_table(head, rows) if rows else "no swept run finished yet\n") + "\n"
+        if clip_rows:
+            text += ("Stage 2's clip rate (% of solver evaluations with γ_k < 1, mean over k; "
+                     "0: β never acted, the point is standard CFG's):\n\n"
+                     + report.markdown_table(head[:2] + head[2 + len(grids["lambda0s"]):],
+                                             clip_rows) + "\n")
+    per_point = grids.get("episodes_per_task") or record["plan"]["selection"]["episodes_per_task"]
     return text + (
         "Stage 1 runs STB-CFG at β = ∞ (standard CFG) over the λ0 grid; stage 2 freezes the best "
         "λ0 and runs the β grid (freqfm_jax/evaluation/sweep.py; ties go to the smaller value). "
         "Standard CFG evaluations (jerk.md, w/o Transport Budget) use the same λ0. "
-        f"Validation split, {record['plan']['selection']['episodes_per_task']} episodes per "
-        "task.\n")
+        f"Validation split, {per_point} episodes per task at each point (sweep.png: their 95% "
+        "Wilson intervals).\n")
 
 
 def _scale_order(scale):
@@ -444,8 +453,14 @@ def sweep_figure(record, path):
             for ax, stage, x_of in ((lam_ax, "lambda0", float),
                                     (beta_ax, "beta", betas.index)):
                 rows = sorted(sw[stage], key=lambda r: _scale_order(r[stage]))
-                ax.plot([x_of(r[stage]) for r in rows], [100 * r["success_rate"] for r in rows],
-                        "o-", label=label, **style)
+                xs = [x_of(r[stage]) for r in rows]
+                ys = [100 * r["success_rate"] for r in rows]
+                ax.plot(xs, ys, "o-", label=label, **style)
+                ci = [r.get("summary", {}).get("overall", {}).get("ci95") for r in rows]
+                if all(ci):  # each point's 95% Wilson interval
+                    ax.errorbar(xs, ys, yerr=[[y - 100 * c[0] for y, c in zip(ys, ci)],
+                                              [100 * c[1] - y for y, c in zip(ys, ci)]],
+                                fmt="none", capsize=3, alpha=0.6, **style)
                 chosen = next(r for r in rows if r[stage] == sw["selected"][stage])
                 ax.plot([x_of(chosen[stage])], [100 * chosen["success_rate"]], "o", ms=13,
                         mfc="none", mew=1.5, **style)
@@ -458,8 +473,10 @@ def sweep_figure(record, path):
         beta_ax.legend(fontsize=7)
         for ax in (lam_ax, beta_ax):
             ax.grid(True, alpha=0.3)
-    fig.suptitle(f"Guidance scales selected on the validation split (ringed; "
-                 f"{record['plan']['selection']['episodes_per_task']} episodes per task)")
+    per_point = (record["plan"]["sweep"].get("episodes_per_task")
+                 or record["plan"]["selection"]["episodes_per_task"])
+    fig.suptitle(f"Guidance scales selected on the validation split (ringed; {per_point} "
+                 "episodes per task a point, 95% Wilson intervals)")
     fig.tight_layout()
     fig.savefig(os.fspath(path), format="png", dpi=100)
     return fig
@@ -590,8 +607,10 @@ def write_outputs(out, record):
     for name, fn in writers:
         with open(os.path.join(out, name), "w") as f:
             f.write(fn(record, record["tables"]))
-    if record["plan"].get("sweep"):
-        sweep_figure(record, os.path.join(out, "sweep.png"))
+    figure = os.path.join(out, "sweep.png")
+    if record["plan"].get("sweep") and sweep_figure(record, figure) is None and \
+            os.path.exists(figure):
+        os.remove(figure)  # an earlier command's figure of runs no longer finished
     if record["plan"].get("perturb"):
         robustness_figure(record, os.path.join(out, "robustness.png"))
     files.write_atomic(os.path.join(out, "results.json"), report.dumps(record))
