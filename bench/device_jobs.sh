@@ -87,13 +87,18 @@ study) # the study of record on the human-like dataset (results/study/README.md)
   # daemon in a process session of its own (setsid), which outlives this call: calls made back
   # to back on one warm machine are one process (nothing traced or compiled twice, no run cut
   # off at a call's end). A call starts it where none runs (from a copy of this tree, with the
-  # finished runs committed under results/study/runs restored, so calls on fresh machines add
+  # finished runs committed under results/study[/$STUDY]/runs restored, so calls on fresh machines add
   # up), else re-attaches; either way it packs the finished runs into $OUT until LIMIT.
+  # STUDY: study (the main and ablation tables, default), jerk_pi0 or jerk_pi05 (the jerk study
+  # of that backbone's seed-0 FreqFM policy, JERK_EPISODES test episodes a task, default 5:
+  # sized so that the run, which lives only as long as its machine, finishes in one session).
+  export STUDY=${STUDY:-study}
   pidfile=/tmp/fq/study.pid
   if ! { [ -f $pidfile ] && kill -0 "$(cat $pidfile)" 2>/dev/null; }; then
-    rm -rf /tmp/fq/tree /tmp/fq/study_out && mkdir -p /tmp/fq/tree /tmp/fq/paper_study
+    rm -rf /tmp/fq/tree /tmp/fq/study_out && mkdir -p /tmp/fq/tree "/tmp/fq/paper_$STUDY"
     tar --exclude=./.whl -cf - . | tar -C /tmp/fq/tree -xf -
-    [ -d results/study/runs ] && cp -rn results/study/runs /tmp/fq/paper_study/
+    committed=results/study; [ "$STUDY" = study ] || committed=results/study/$STUDY
+    [ -d "$committed/runs" ] && cp -rn "$committed/runs" "/tmp/fq/paper_$STUDY/"
     wheels=$(cd "$WHEELS" 2>/dev/null && pwd)
     (cd /tmp/fq/tree || exit 1  # the job in the background is setsid alone (its pid, no pipe)
      WHEELS="$wheels" JOBS=study_daemon LIMIT=86400 OUT=/tmp/fq/study_out \
@@ -106,14 +111,19 @@ study) # the study of record on the human-like dataset (results/study/README.md)
   while kill -0 "$(cat $pidfile)" 2>/dev/null && [ "$(left)" -gt 15 ]; do sleep 10; pack; done
   pack; cp /tmp/fq/study_out/logs/*.log /tmp/fq/study.log "$OUT/logs/" 2>/dev/null
   kill -0 "$(cat $pidfile)" 2>/dev/null || echo "study daemon ended: $(tail -3 /tmp/fq/study.log)"
-  tr '\r' '\n' 2>/dev/null < /tmp/fq/study_out/logs/paper_study.log | grep "paper_tables\]" \
+  tr '\r' '\n' 2>/dev/null < "/tmp/fq/study_out/logs/paper_$STUDY.log" | grep "paper_tables\]" \
     | grep -v "compiling\|reset [0-9]* episodes\|: running$\|env built" | tail -"${TAILN:-14}" ;;
 study_daemon) # the study job's daemon: the dataset where there is none, then the runner
   PAPER_TIMEOUT=86400
   ls /tmp/fq/data/libero_mjx/*/dataset_info.json >/dev/null 2>&1 || JOBS=data LIMIT=86400 OUT=/tmp/fq/study_out \
     bash bench/device_jobs.sh
-  paper /tmp/fq/paper_study --sweep --seeds 0,1,2 --variants temporal,freqfm --backbones pi0,pi05 \
-      --episodes 50 --sweep_episodes 10 --eval_workers 2 ;;
+  case $STUDY in
+    study) paper /tmp/fq/paper_study --sweep --seeds 0,1,2 --variants temporal,freqfm \
+        --backbones pi0,pi05 --episodes 50 --sweep_episodes 10 --eval_workers 2 ;;
+    jerk_pi0|jerk_pi05) paper "/tmp/fq/paper_$STUDY" --variants freqfm --backbones "${STUDY#jerk_}" \
+        --seeds 0 --episodes "${JERK_EPISODES:-5}" --jerk_study --eval_workers 2 ;;
+    *) echo "unknown STUDY $STUDY" ;;
+  esac ;;
 eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 400 \
     python bench/eval.py --episodes 50 --compile_cache /tmp/fq/xla_eval
   grep -i "jit_program" "$OUT/logs/$job.log" | cut -c1-200 | head -6 ;;
@@ -191,6 +201,14 @@ repro|repro_processes) # run-to-run spread with and without XLA's deterministic 
   mode=(); [ "$job" = repro_processes ] && mode=(--processes)
   # shellcheck disable=SC2086
   TAILN=24 run "$job" 560 python bench/repro.py "${policy[@]}" "${mode[@]}" $REPRO_ARGS ;;
+repro_replicas) # does an episode's outcome depend on its place in the batch? A study policy's
+  # own guidance 3 times side by side (as the validation sweep runs its points), on a warm
+  # study machine (REPRO_BUNDLE: another export)
+  bundle=${REPRO_BUNDLE:-$(ls -d /tmp/fq/paper_*/runs/freqfm_*/export 2>/dev/null | head -1)}
+  [ -n "$bundle" ] || { echo "repro_replicas: no FreqFM export under /tmp/fq/paper_* yet"; continue; }
+  # shellcheck disable=SC2086
+  TAILN=24 run repro_replicas 300 python bench/repro.py --bundle "$bundle" --replicas 3 --runs 2 \
+      --settings on --episodes 20 --tasks 0,10,20,30 $REPRO_ARGS ;;
 *) echo "unknown job $job" ;;
 esac; done
 ls -la "$OUT"

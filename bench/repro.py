@@ -3,7 +3,7 @@ deterministic ops (eval.deterministic, `rollout.compiler_options`).
 
     python bench/repro.py (--expert | --bundle DIR) [--runs 3] [--episodes 50]
         [--suites spatial,goal | --tasks 0,4] [--split test] [--max_steps N] [--settings on,off]
-        [--processes]
+        [--processes] [--replicas R]
 
 For each setting and run: successes, the episodes whose outcome (success or length) differs from
 run 1's, and the fraction of episodes whose commanded joint-target trajectory is bit-identical to
@@ -14,6 +14,11 @@ compiles, and on a GPU autotunes, again; the settings alternate,
 and each run's row is printed as it finishes. The policy: --expert, the scripted experts
 (`sim.experts.expert_agent`), or --bundle DIR, an exported inference bundle or a train workdir
 holding export/. Wall times include compiles (run 1, or every run with --processes).
+
+--replicas R (with --bundle): each run evaluates the policy's own guidance R times over side by
+side in one batch per scene (`rollout.evaluate_scales`, as the validation sweep runs its points),
+the same states, keys and scales in every replica: a row per replica, each against run 1's
+replica 1, tells whether an episode's outcome depends on its place in the batch.
 """
 import argparse
 import hashlib
@@ -51,6 +56,9 @@ def parse_args(argv=None):
                    help="deterministic settings to compare, in order: on, off or both")
     p.add_argument("--processes", action="store_true",
                    help="each run in a fresh process with an empty compilation cache")
+    p.add_argument("--replicas", type=int, default=0,
+                   help="with --bundle: the same settings this many times side by side in one "
+                        "batch (0: one evaluation)")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)  # one run -> this JSON
     args = p.parse_args(argv)
     if args.runs < 1:
@@ -60,6 +68,8 @@ def parse_args(argv=None):
         p.error(f"--settings must be a comma list of {tuple(SETTINGS)}, got {args.settings}")
     if args.max_steps is not None and args.max_steps < 1:
         p.error(f"--max_steps must be a positive integer, got {args.max_steps}")
+    if args.replicas < 0 or (args.replicas and args.bundle is None):
+        p.error(f"--replicas must be >= 0 and goes with --bundle, got {args.replicas}")
     try:  # before anything compiles
         args.task_ids = tasks_lib.select_tasks(_list(args.suites) or None,
                                                _list(args.tasks) or None)
@@ -93,30 +103,41 @@ class Evaluator:
 
             self.policy = policy_lib.load(args.bundle)
 
-    def __call__(self, setting: str) -> dict:
-        """One evaluation -> its record: per-episode columns (task_id, seed, success, length,
-        jerk), a digest of each episode's joint-target trajectory, wall seconds, XLA options."""
-        from freqfm_jax.evaluation import metrics, pipeline, rollout
+    def __call__(self, setting: str) -> list:
+        """One evaluation -> a record per replica (one without --replicas): per-episode
+        columns (task_id, seed, success, length, jerk), a digest of each episode's joint-target
+        trajectory, wall seconds, XLA options."""
+        from freqfm_jax.evaluation import agents, metrics, pipeline, rollout
         from freqfm_jax.sim import experts
 
         a, deterministic = self.args, SETTINGS[setting]
         log = lambda m: print(m, flush=True)  # noqa: E731
         t0 = time.perf_counter()
         if self.policy is None:
-            r = rollout.evaluate(experts.expert_agent, a.task_ids, a.episodes, a.split,
-                                 a.max_steps, envs=self.envs, log=log,
-                                 deterministic=deterministic)
+            parts = [rollout.evaluate(experts.expert_agent, a.task_ids, a.episodes, a.split,
+                                      a.max_steps, envs=self.envs, log=log,
+                                      deterministic=deterministic)]
+        elif a.replicas:
+            g = self.policy.guidance
+            parts = rollout.evaluate_scales(
+                agents.agent_maker(self.policy, g), [(g.lambda0, g.beta)] * a.replicas,
+                a.task_ids, a.episodes, a.split, max_steps=a.max_steps, envs=self.envs,
+                log=log, deterministic=deterministic)
         else:
-            _, r = pipeline.evaluate_policy(self.policy, a.task_ids, a.episodes, a.split,
-                                            max_steps=a.max_steps, envs=self.envs, log=log,
-                                            deterministic=deterministic)
+            parts = [pipeline.evaluate_policy(self.policy, a.task_ids, a.episodes, a.split,
+                                              max_steps=a.max_steps, envs=self.envs, log=log,
+                                              deterministic=deterministic)[1]]
         wall = time.perf_counter() - t0
-        record = metrics.episode_outcomes(r)
-        record["trajectory"] = [hashlib.sha256(np.ascontiguousarray(q).tobytes()).hexdigest()
-                                for q in r.joint_target]
-        record.update(setting=setting, wall_s=wall,
-                      options=rollout.compiler_options(deterministic))
-        return record
+        records = []
+        for replica, r in enumerate(parts, 1):
+            record = metrics.episode_outcomes(r)
+            record["trajectory"] = [
+                hashlib.sha256(np.ascontiguousarray(q).tobytes()).hexdigest()
+                for q in r.joint_target]
+            record.update(setting=setting, wall_s=wall, replica=replica,
+                          options=rollout.compiler_options(deterministic))
+            records.append(record)
+        return records
 
 
 def compare(record, first) -> list:
@@ -135,6 +156,7 @@ def run_worker(args, setting, path):
                "--runs", "1", "--episodes", str(args.episodes), "--split", args.split,
                "--tasks", ",".join(str(t) for t in args.task_ids)]
     command += ["--expert"] if args.bundle is None else ["--bundle", args.bundle]
+    command += ["--replicas", str(args.replicas)]
     if args.max_steps is not None:
         command += ["--max_steps", str(args.max_steps)]
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": cache}
@@ -149,21 +171,22 @@ def run_worker(args, setting, path):
 def main(argv=None):
     args = parse_args(argv)
     if args.worker:
-        record = Evaluator(args)(args.settings[0])
+        records = Evaluator(args)(args.settings[0])
         with open(args.worker, "w") as f:
-            json.dump(record, f)
+            json.dump(records, f)
         return
-    header = ["deterministic", "run", "successes", "outcomes differing from run 1",
+    header = ["deterministic", "run", "replica", "successes", "outcomes differing from run 1",
               "trajectories identical to run 1", "wall s"]
     records = {s: [] for s in args.settings}
     rows = []
 
-    def add(record, run):
-        s = record["setting"]
-        records[s].append(record)
-        row = [s, run] + compare(record, records[s][0])
-        rows.append(row)
-        print("| " + " | ".join(str(c) for c in row) + " |", flush=True)
+    def add(run_records, run):  # each against run 1's first replica
+        for record in run_records:
+            s = record["setting"]
+            records[s].append(record)
+            row = [s, run, record["replica"]] + compare(record, records[s][0])
+            rows.append(row)
+            print("| " + " | ".join(str(c) for c in row) + " |", flush=True)
 
     if args.processes:
         # The parent never touches the accelerator (a child's GPU needs its memory); the
@@ -185,11 +208,11 @@ def main(argv=None):
     common.print_table(
         f"run-to-run spread, {policy}, {len(args.task_ids)} tasks x {args.episodes} "
         f"{args.split} episodes, {where}, {common.device_name()}", header,
-        sorted(rows, key=lambda row: (args.settings.index(row[0]), row[1])))
+        sorted(rows, key=lambda row: (args.settings.index(row[0]), row[1], row[2])))
     for s in args.settings:
         succ = [sum(r["success"]) for r in records[s]]
         print(f"deterministic {s}: XLA options {records[s][0]['options']}; successes "
-              f"{min(succ)}-{max(succ)} over {len(succ)} runs")
+              f"{min(succ)}-{max(succ)} over {len(succ)} evaluations (runs x replicas)")
 
 
 if __name__ == "__main__":

@@ -384,6 +384,42 @@ def test_jerk_study_evaluates_the_grid_and_the_expert_floor(produced, tmp_path, 
     monkeypatch.setattr(pipeline, "run_grid", lambda *a, **k: pytest.fail("re-evaluated"))
     monkeypatch.setattr(pipeline, "run_expert", lambda *a, **k: pytest.fail("re-evaluated"))
     assert sorted(paper.main(study_argv)["skipped"]) == sorted(RUNS)
+    # At episodes of its own (--study_episodes) the study is another: this one is not it.
+    runs, _ = plan.make_plan(cli.parse_args([*study_argv, "--study_episodes", "1"]))
+    freqfm = next(r for r in runs if r.name == "freqfm_pi0_s0")
+    assert runner.finished_result(freqfm) is None
+
+
+def test_study_episodes_are_the_jerk_studys_own(tmp_path):
+    """--study_episodes: the jerk study's evaluations and its expert floor at their own
+    episodes per task (the first of the test's states), the main evaluations at --episodes."""
+    out, data = str(tmp_path / "out"), str(tmp_path / "data")
+    study = ("--jerk_study", "--lambda0s", "0,1", "--betas", "0.5,inf")
+    runs, made = plan.make_plan(cli.parse_args(argv(out, data,
+                                                    extra=(*study, "--study_episodes", "1"))))
+    freqfm = next(r for r in runs if r.variant == "freqfm")
+    assert made["jerk_study"]["episodes_per_task"] == 1
+    assert [freqfm.study_settings(p)["episodes_per_task"]
+            for p in plan.study_points(freqfm.study)] == [1, 1, 1]
+    assert freqfm.eval_settings("stb")["episodes_per_task"] == 2
+    assert plan.study_selection(made["selection"], made["jerk_study"]) == {
+        **made["selection"], "episodes_per_task": 1}
+    _, default = plan.make_plan(cli.parse_args(argv(out, data, extra=study)))
+    assert plan.study_selection(default["selection"], default["jerk_study"]) == \
+        default["selection"]
+    assert list(tasks.seeds(0, "test", 1)) == list(tasks.seeds(0, "test", 2)[:1])  # the first
+    with pytest.raises(paper.UsageError, match="--study_episodes sets the jerk study's"):
+        paper.main(argv(out, data, extra=("--study_episodes", "1")))
+    # --study_seeds: the study of those seeds' policies only, recorded with its grids
+    runs, made = plan.make_plan(cli.parse_args(argv(out, data, extra=(
+        *study, "--seeds", "0,1", "--study_seeds", "1"))))
+    assert {r.name: r.study is not None for r in runs if r.variant == "freqfm"} == {
+        "freqfm_pi0_s0": False, "freqfm_pi0_s1": True}
+    assert made["jerk_study"]["seeds"] == [1]
+    with pytest.raises(paper.UsageError, match="--study_seeds 2: not all of them are in"):
+        paper.main(argv(out, data, extra=(*study, "--study_seeds", "2")))
+    with pytest.raises(paper.UsageError, match="--study_seeds names the jerk study's seeds"):
+        paper.main(argv(out, data, extra=("--study_seeds", "0")))
 
 
 @pytest.mark.slow
@@ -633,3 +669,36 @@ def test_training_runs_no_further_ahead_than_the_evaluation_workers(tmp_path, mo
     runner.execute(runs, record, str(tmp_path), workers, lambda m: None, envs=object())
     assert events == order
     assert sorted(record["runs"]) == ["r0", "r1", "r2"]
+
+
+def test_training_afresh_drops_the_evaluations_of_earlier_weights(tmp_path, monkeypatch):
+    """A run restored without its weights (results committed, checkpoints not) trains again:
+    its evaluations on disk are of other weights and must not be reused for the new ones; a
+    finished training (train.json and export/ there) keeps them."""
+    out, data = str(tmp_path / "out"), str(tmp_path / "data")
+    runs, _ = plan.make_plan(cli.parse_args(argv(out, data, extra=("--jerk_study", "--lambda0s",
+                                                                   "0,1", "--betas", "0.5"))))
+    run = next(r for r in runs if r.variant == "freqfm")
+    for name in ("eval_stb", "eval_cfg", plan.STUDY_DIR):
+        os.makedirs(run.path(name))
+        with open(run.path(name, "results.json"), "w") as f:
+            f.write("{}")
+    for name in ("result.json", "metrics.jsonl"):
+        with open(run.path(name), "w") as f:
+            f.write("{}")
+    trained = []
+    from freqfm_jax import experiment
+
+    monkeypatch.setattr(experiment, "run", lambda cfg: trained.append(cfg) or {
+        "step": 30, "metrics": {}, "export": run.path("export")})
+    log = []
+    runner.train_run(run, log.append)
+    assert len(trained) == 1 and not trained[0].resume
+    assert sorted(os.listdir(run.dir)) == ["metrics.jsonl", "spec.json", "train.json"]
+    assert "removed the evaluations of earlier weights (eval_cfg, eval_stb, jerk_study, " \
+        "result.json)" in log[0]
+    # Trained already: read back, nothing removed.
+    os.makedirs(run.path("export"))
+    os.makedirs(run.path("eval_stb"))
+    runner.train_run(run, log.append)
+    assert len(trained) == 1 and os.path.isdir(run.path("eval_stb"))

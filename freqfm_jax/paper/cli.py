@@ -5,7 +5,8 @@ same seeds and budget, evaluate each with its own guidance, and write the compar
         [--variants temporal,freqfm,time_components,no_source,no_objective,no_budget] \\
         [--backbones pi0,pi05] [--seeds 0,1] [--steps 2000] [--episodes 50] \\
         [--suites spatial,goal | --tasks 0,4] [--set FIELD=VALUE ...] [--eval_workers 4] \\
-        [--sweep [--sweep_episodes 10]] [--jerk_study] [--lambda0s 0,0.25,0.5,1,2,3] \\
+        [--sweep [--sweep_episodes 10]] [--jerk_study [--study_seeds 0] [--study_episodes 10]] \\
+        [--lambda0s 0,0.25,0.5,1,2,3] \\
         [--betas 0.03125,0.0625,0.125,0.25,0.5,1] \\
         [--perturb all [--perturb_episodes 10]] [--tables_only]
 
@@ -101,6 +102,12 @@ def parse_args(argv):
                    help="evaluate the freqfm policy over the lambda0 x beta grids (standard CFG "
                         "and STB-CFG at each lambda0) and the scripted experts on the same "
                         "initial states: jerk.md's study")
+    p.add_argument("--study_seeds", default=None,
+                   help="the training seeds whose freqfm policy --jerk_study evaluates, comma "
+                        "list (default: every seed of --seeds)")
+    p.add_argument("--study_episodes", type=int, default=None,
+                   help="episodes per task of --jerk_study's evaluations and its expert floor, "
+                        "the first of the test's initial states (default: --episodes)")
     p.add_argument("--lambda0s", default=None,
                    help="lambda0 grid of --sweep and --jerk_study, comma list (default: "
                         f"{','.join(f'{x:g}' for x in DEFAULT_LAMBDA0S)})")
@@ -175,7 +182,8 @@ def main(argv=None) -> dict:
             record["runs"][r.name] = finished[r.name]
             record["skipped"].append(r.name)
     if plan["jerk_study"] is not None:  # the floor, before the runs: it needs no training
-        record["expert"] = runner.expert_floor(plan["selection"], out, log,
+        record["expert"] = runner.expert_floor(
+            plan_lib.study_selection(plan["selection"], plan["jerk_study"]), out, log,
                                                evaluate=not args.tables_only)
     write_outputs(out, record)
     if args.tables_only:

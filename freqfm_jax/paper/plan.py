@@ -66,6 +66,13 @@ def study_points(grids):
     return points
 
 
+def study_selection(selection, study):
+    """The evaluation `selection` at the jerk study's episodes per task (`study`'s own under
+    --study_episodes: the first of the same initial states), which the experts' floor shares."""
+    episodes = (study or {}).get("episodes_per_task") or selection["episodes_per_task"]
+    return {**selection, "episodes_per_task": int(episodes)}
+
+
 def point_name(point):
     """The directory name of a study point: e.g. "stb_lambda1_beta0.5"."""
     guidance, lam, beta = point
@@ -120,9 +127,10 @@ class Run:
         return None if selected is None else round_trip({**base, "lambda0": selected["lambda0"]})
 
     def study_settings(self, point):
-        """The settings a jerk-study evaluation at point (guidance, lambda0, beta) must have."""
+        """The settings a jerk-study evaluation at point (guidance, lambda0, beta) must have
+        (at the study's episodes per task, --study_episodes, where it has its own)."""
         guidance, lam, beta = point
-        return round_trip({**self.selection, "guidance": guidance,
+        return round_trip({**study_selection(self.selection, self.study), "guidance": guidance,
                            "num_steps": int(self.cfg.sampling.num_steps), "lambda0": lam,
                            "beta": beta})
 
@@ -203,6 +211,9 @@ def _grids(args):
     if args.sweep_episodes is not None and not args.sweep:
         raise UsageError("--sweep_episodes sets the validation sweep's episodes per task; add "
                          "--sweep")
+    if args.study_episodes is not None and not study:
+        raise UsageError("--study_episodes sets the jerk study's episodes per task; add "
+                         "--jerk_study")
     if not (args.sweep or study):
         return None, None
     grids = {"lambda0s": _scales("--lambda0s", args.lambda0s, DEFAULT_LAMBDA0S),
@@ -222,7 +233,10 @@ def _grids(args):
     sweep = grids if args.sweep else None
     if sweep is not None and args.sweep_episodes is not None:
         sweep = {**grids, "episodes_per_task": args.sweep_episodes}  # recorded with its grids
-    return sweep, (grids if study else None)
+    study = grids if study else None
+    if study is not None and args.study_episodes is not None:
+        study = {**grids, "episodes_per_task": args.study_episodes}  # likewise
+    return sweep, study
 
 
 def _load_config(args, variant, backbone, seed, run_dir):
@@ -254,6 +268,14 @@ def make_plan(args):
     if args.eval_workers < 0:
         raise UsageError(f"--eval_workers must be >= 0, got {args.eval_workers}")
     sweep, study = _grids(args)
+    if args.study_seeds is not None:
+        if study is None:
+            raise UsageError("--study_seeds names the jerk study's seeds; add --jerk_study")
+        chosen = _distinct("--study_seeds", args.study_seeds, int, "integers")
+        if not set(chosen) <= set(seeds):
+            raise UsageError(f"--study_seeds {args.study_seeds}: not all of them are in --seeds "
+                             f"{args.seeds}")
+        study = {**study, "seeds": chosen}  # recorded with its grids
     if args.perturb is None and args.perturb_episodes is not None:
         raise UsageError("--perturb_episodes sets the robustness evaluation's episodes; add "
                          "--perturb")
@@ -279,6 +301,8 @@ def make_plan(args):
             tasks_lib.check_selection(task_ids, args.episodes, args.split)
             if sweep is not None and "episodes_per_task" in sweep:
                 tasks_lib.check_selection(task_ids, sweep["episodes_per_task"], "validation")
+            if study is not None and "episodes_per_task" in study:
+                tasks_lib.check_selection(task_ids, study["episodes_per_task"], args.split)
             libero_states.check_episodes(cfg.eval.init_states, args.episodes)
             pipeline.check_settings(cfg.sampling.guidance, cfg.sampling.lambda0,
                                     cfg.sampling.beta, cfg.sampling.num_steps,
@@ -298,8 +322,9 @@ def make_plan(args):
             raise UsageError(f"the evaluation selection differs between runs ({sel} vs "
                              f"{selection}); give --tasks / --suites explicitly")
         selection = sel
+        studied = variant == METHOD and seed in (study or {}).get("seeds", [seed])
         return Run(variant, backbone, seed, cfg, run_dir, sel, round_trip(sweep),
-                   round_trip(study) if variant == METHOD else None,
+                   round_trip(study) if studied else None,
                    perturb if variant in PERTURBED else None)
 
     if study is not None and METHOD not in variants:

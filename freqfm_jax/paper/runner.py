@@ -5,6 +5,7 @@ evaluations whose saved settings match are not repeated."""
 import concurrent.futures
 import json
 import os
+import shutil
 import time
 
 from freqfm_jax.evaluation import report
@@ -47,7 +48,8 @@ def _record(out, wanted, result):
 
 def train_run(run, log):
     """The run's train.json record: trained now, resumed, or read back (trained before, or by
-    the run it shares its training with)."""
+    the run it shares its training with). Training afresh removes the run's evaluations on disk
+    (of a run restored without its weights), so that none of them is reused for new weights."""
     if run.trained_by is not None:
         log(f"{run.name}: trains exactly as {run.trained_by.name}; reusing its policy")
         return train_run(run.trained_by, log)
@@ -61,6 +63,15 @@ def train_run(run, log):
     # workdir without one is refused).
     run.cfg.resume = ckpt_lib.has_checkpoint(run.cfg.train.workdir)
     os.makedirs(run.dir, exist_ok=True)
+    if not run.cfg.resume:  # new weights: evaluations on disk (e.g. restored) are of others
+        stale = [n for n in sorted(os.listdir(run.dir)) if n.startswith("eval_")
+                 or n in (plan_lib.STUDY_DIR, plan_lib.ROBUSTNESS_DIR, "result.json")]
+        for name in stale:
+            path = run.path(name)
+            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+        if stale:
+            log(f"{run.name}: trains afresh; removed the evaluations of earlier weights "
+                f"({', '.join(stale)})")
     with open(run.path("spec.json"), "w") as f:
         json.dump(run.spec, f, indent=2)
     t0 = time.perf_counter()
@@ -117,7 +128,7 @@ def _saved(out, wanted):
 
 def evaluate_study(run, log, envs=None):
     """The jerk study of the run's policy (plan.study_points of run.study) on the plan's
-    selection, one evaluation per point under <run>/jerk_study/<point>/ (pipeline.run_grid:
+    selection at the study's episodes per task (plan.study_selection), one evaluation per point under <run>/jerk_study/<point>/ (pipeline.run_grid:
     a guidance kind's points side by side; a killed study keeps its finished chunks, and points
     whose settings match are not repeated), in `envs` as evaluate_run. -> [{"guidance",
     "lambda0", "beta", **evaluation record}] in point order."""
@@ -129,7 +140,7 @@ def evaluate_study(run, log, envs=None):
     if todo:
         from freqfm_jax.evaluation import pipeline
 
-        sel, s = run.selection, run.cfg.sampling
+        sel, s = plan_lib.study_selection(run.selection, run.study), run.cfg.sampling
         log(f"{run.name}: jerk study, {len(todo)} of {len(points)} evaluations to run")
         pipeline.run_grid(source.dir, todo, tasks=sel["task_ids"],
                           episodes=sel["episodes_per_task"], num_steps=int(s.num_steps),
