@@ -4,8 +4,8 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
 # XLA:CPU's legacy LLVM emitters compile the MJX programs (thousands of small fusions) about 30%
-# faster than its fusion emitters, with no slower rollouts (bench/RESULTS.md, "The CPU test
-# suite"); set before jax loads, and inherited by the train.py / eval.py subprocesses.
+# faster than its fusion emitters, with no slower rollouts (docs/decisions.md, Compilation);
+# set before jax loads, and inherited by the train.py / eval.py subprocesses.
 _FLAG = "--xla_cpu_use_fusion_emitters=false"
 if _FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
