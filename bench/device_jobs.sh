@@ -87,8 +87,8 @@ study) # the study of record on the human-like dataset (results/study/README.md)
   # daemon in a process session of its own (setsid), which outlives this call: calls made back
   # to back on one warm machine are one process (nothing traced or compiled twice, no run cut
   # off at a call's end). A call starts it where none runs (from a copy of this tree, with the
-  # finished runs committed under results/study[/$STUDY]/runs restored, so calls on fresh machines add
-  # up), else re-attaches; either way it packs the finished runs into $OUT until LIMIT.
+  # finished runs committed under results/study[/$STUDY]/runs restored, so calls on fresh
+  # machines add up), else re-attaches; either way it packs the finished runs into $OUT until LIMIT.
   # STUDY: study (the main and ablation tables, default), jerk_pi0 or jerk_pi05 (the jerk study
   # of that backbone's seed-0 FreqFM policy, JERK_EPISODES test episodes a task, default 5:
   # sized so that the run, which lives only as long as its machine, finishes in one session).
@@ -120,8 +120,9 @@ study_daemon) # the study job's daemon: the dataset where there is none, then th
   case $STUDY in
     study) paper /tmp/fq/paper_study --sweep --seeds 0,1,2 --variants temporal,freqfm \
         --backbones pi0,pi05 --episodes 50 --sweep_episodes 10 --eval_workers 2 ;;
-    jerk_pi0|jerk_pi05) paper "/tmp/fq/paper_$STUDY" --variants freqfm --backbones "${STUDY#jerk_}" \
-        --seeds 0 --episodes "${JERK_EPISODES:-5}" --jerk_study --eval_workers 2 ;;
+    jerk_pi0|jerk_pi05) paper "/tmp/fq/paper_$STUDY" --variants freqfm \
+        --backbones "${STUDY#jerk_}" --seeds 0 --episodes "${JERK_EPISODES:-5}" --jerk_study \
+        --eval_workers 2 ;;
     *) echo "unknown STUDY $STUDY" ;;
   esac ;;
 eval_cold|eval_warm) JAX_DEBUG_LOG_MODULES=$DBG TAILN=10 run "$job" 400 \
@@ -205,7 +206,8 @@ repro_replicas) # does an episode's outcome depend on its place in the batch? A 
   # own guidance 3 times side by side (as the validation sweep runs its points), on a warm
   # study machine (REPRO_BUNDLE: another export)
   bundle=${REPRO_BUNDLE:-$(ls -d /tmp/fq/paper_*/runs/freqfm_*/export 2>/dev/null | head -1)}
-  [ -n "$bundle" ] || { echo "repro_replicas: no FreqFM export under /tmp/fq/paper_* yet"; continue; }
+  [ -n "$bundle" ] || { echo "repro_replicas: no FreqFM export under /tmp/fq/paper_* yet"
+                        continue; }
   # shellcheck disable=SC2086
   TAILN=24 run repro_replicas 300 python bench/repro.py --bundle "$bundle" --replicas 3 --runs 2 \
       --settings on --episodes 20 --tasks 0,10,20,30 $REPRO_ARGS ;;

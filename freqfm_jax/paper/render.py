@@ -390,6 +390,12 @@ def _variant_label(variant, backbone):
             .replace("&emsp;", ""))
 
 
+def _sweep_episodes(record):
+    """Validation episodes per task at each sweep point (--sweep_episodes, else the plan's)."""
+    plan = record["plan"]
+    return plan["sweep"].get("episodes_per_task") or plan["selection"]["episodes_per_task"]
+
+
 def sweep_markdown(record, tables):
     """Validation success (%) of every swept policy at each lambda0 (stage 1, beta = inf) and
     each beta (stage 2, at the chosen lambda0); * marks the choice."""
@@ -416,7 +422,7 @@ def sweep_markdown(record, tables):
                      "0: β never acted, the point is standard CFG's):\n\n"
                      + report.markdown_table(head[:2] + head[2 + len(grids["lambda0s"]):],
                                              clip_rows) + "\n")
-    per_point = grids.get("episodes_per_task") or record["plan"]["selection"]["episodes_per_task"]
+    per_point = _sweep_episodes(record)
     return text + (
         "Stage 1 runs STB-CFG at β = ∞ (standard CFG) over the λ0 grid; stage 2 freezes the best "
         "λ0 and runs the β grid (freqfm_jax/evaluation/sweep.py; ties go to the smaller value). "
@@ -473,8 +479,7 @@ def sweep_figure(record, path):
         beta_ax.legend(fontsize=7)
         for ax in (lam_ax, beta_ax):
             ax.grid(True, alpha=0.3)
-    per_point = (record["plan"]["sweep"].get("episodes_per_task")
-                 or record["plan"]["selection"]["episodes_per_task"])
+    per_point = _sweep_episodes(record)
     fig.suptitle(f"Guidance scales selected on the validation split (ringed; {per_point} "
                  "episodes per task a point, 95% Wilson intervals)")
     fig.tight_layout()

@@ -68,7 +68,10 @@ def train_run(run, log):
                  or n in (plan_lib.STUDY_DIR, plan_lib.ROBUSTNESS_DIR, "result.json")]
         for name in stale:
             path = run.path(name)
-            shutil.rmtree(path) if os.path.isdir(path) else os.remove(path)
+            if os.path.isdir(path):
+                shutil.rmtree(path)
+            else:
+                os.remove(path)
         if stale:
             log(f"{run.name}: trains afresh; removed the evaluations of earlier weights "
                 f"({', '.join(stale)})")
@@ -128,9 +131,10 @@ def _saved(out, wanted):
 
 def evaluate_study(run, log, envs=None):
     """The jerk study of the run's policy (plan.study_points of run.study) on the plan's
-    selection at the study's episodes per task (plan.study_selection), one evaluation per point under <run>/jerk_study/<point>/ (pipeline.run_grid:
-    a guidance kind's points side by side; a killed study keeps its finished chunks, and points
-    whose settings match are not repeated), in `envs` as evaluate_run. -> [{"guidance",
+    selection at the study's episodes per task (plan.study_selection), one evaluation per
+    point under <run>/jerk_study/<point>/ (pipeline.run_grid: a guidance kind's points side by
+    side; a killed study keeps its finished chunks, and points whose settings match are not
+    repeated), in `envs` as evaluate_run. -> [{"guidance",
     "lambda0", "beta", **evaluation record}] in point order."""
     source = run.trained_by or run  # the policy's own directory
     points = plan_lib.study_points(run.study)
